@@ -1,0 +1,2 @@
+"""Data for gnnreg: readers per format and dataset, preprocessing (reorient, resample, crop,
+meshes, cache), vertebra phantoms, sub-region labelling and Lightning DataModules."""

@@ -1,0 +1,1 @@
+"""gnnreg.losses"""
