@@ -1,0 +1,122 @@
+"""The paper's piecewise linear interpolator ``Phi(R^{a,b}, p)`` (Sec. 2).
+
+``Phi`` carries any point ``p`` of image a into image b using the paired points
+``R^{a,b} = {(src_i, dst_i)}``: the source points are tetrahedralised (Delaunay) and the
+displacement ``dst - src`` is interpolated linearly inside each tetrahedron with barycentric
+coordinates, ``Phi(p) = p + sum_j lambda_j(p) (dst_j - src_j)``. The map is continuous, exact at
+the source points, and reproduces any affine map exactly inside the convex hull.
+
+Outside the convex hull of the source points barycentric interpolation is undefined. There the
+displacement is the inverse-distance-weighted mean of the displacements of the ``k`` nearest source
+points, ``d(p) = sum_i w_i d_i / sum_i w_i`` with ``w_i = 1 / |p - src_i|^power`` (the exact
+displacement of a source point if ``p`` coincides with one), and the point is flagged in
+:attr:`TransferResult.outside_hull`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial import Delaunay, QhullError, cKDTree
+
+from gnnreg.registration.correspondence import as_points
+
+__all__ = ["DegenerateCorrespondenceError", "PiecewiseLinearInterpolator", "TransferResult"]
+
+
+class DegenerateCorrespondenceError(ValueError):
+    """The source points span no volume (fewer than 4 points, or all coplanar/collinear)."""
+
+
+class TransferResult(NamedTuple):
+    """Transferred points (M, 3) and, per point, whether it lay outside the source hull (M,)."""
+
+    points: np.ndarray
+    outside_hull: np.ndarray
+
+
+class PiecewiseLinearInterpolator:
+    """``Phi(R^{a,b}, .)`` built from paired ``src`` (N, 3) and ``dst`` (N, 3) points (world mm).
+
+    Parameters
+    ----------
+    src, dst:
+        Corresponding points, row ``i`` of ``src`` maps to row ``i`` of ``dst``.
+    k:
+        Number of nearest source points used by the outside-hull fallback (capped at N).
+    power:
+        Inverse-distance exponent of the fallback.
+
+    Calling the interpolator on points (M, 3) (or one point (3,)) returns a
+    :class:`TransferResult`; a single point gives arrays of shape (1, 3) and (1,).
+    Duplicate source points are merged by Qhull (one of them is used).
+    """
+
+    def __init__(self, src, dst, *, k: int = 8, power: float = 2.0):
+        self.src = as_points(src, "src")
+        self.dst = as_points(dst, "dst", n=len(self.src))
+        if k < 1:
+            raise ValueError(f"k: must be at least 1, got {k}")
+        if power <= 0:
+            raise ValueError(f"power: must be positive, got {power}")
+        self.k = min(int(k), len(self.src))
+        self.power = float(power)
+        self.displacements = self.dst - self.src
+        _check_spans_volume(self.src)
+        try:
+            self.tri = Delaunay(self.src)
+        except QhullError as err:
+            raise DegenerateCorrespondenceError(f"src: Delaunay tetrahedralisation failed: {err}") from err
+        self._tree: cKDTree | None = None
+
+    def __call__(self, points) -> TransferResult:
+        pts = np.asarray(points, dtype=np.float64)
+        pts = as_points(pts.reshape(1, 3) if pts.shape == (3,) else pts, "points")
+        simplex = self.tri.find_simplex(pts)
+        outside = simplex < 0
+        disp = np.empty_like(pts)
+        inside = ~outside
+        if inside.any():
+            disp[inside] = self._barycentric(pts[inside], simplex[inside])
+        if outside.any():
+            disp[outside] = self._inverse_distance(pts[outside])
+        return TransferResult(pts + disp, outside)
+
+    def _barycentric(self, pts: np.ndarray, simplex: np.ndarray) -> np.ndarray:
+        """Displacement by barycentric coordinates in the containing tetrahedra.
+
+        ``transform[s]`` holds ``T^{-1}`` (3x3) and the reference vertex ``r``:
+        ``lambda_{0..2} = T^{-1} (p - r)``, ``lambda_3 = 1 - sum``."""
+        t = self.tri.transform[simplex]
+        lam3 = np.einsum("mij,mj->mi", t[:, :3, :], pts - t[:, 3, :])
+        lam = np.concatenate([lam3, 1.0 - lam3.sum(axis=1, keepdims=True)], axis=1)
+        corners = self.displacements[self.tri.simplices[simplex]]  # (M, 4, 3)
+        return np.einsum("mj,mjc->mc", lam, corners)
+
+    def _inverse_distance(self, pts: np.ndarray) -> np.ndarray:
+        """Fallback outside the hull: IDW of the ``k`` nearest source displacements."""
+        if self._tree is None:
+            self._tree = cKDTree(self.src)
+        dist, idx = self._tree.query(pts, k=self.k)
+        dist = dist.reshape(len(pts), self.k)
+        idx = idx.reshape(len(pts), self.k)
+        out = np.empty_like(pts)
+        hit = dist[:, 0] == 0.0
+        out[hit] = self.displacements[idx[hit, 0]]
+        miss = ~hit
+        w = 1.0 / dist[miss] ** self.power
+        out[miss] = np.einsum("mk,mkc->mc", w, self.displacements[idx[miss]]) / w.sum(axis=1)[:, None]
+        return out
+
+
+def _check_spans_volume(src: np.ndarray) -> None:
+    if len(src) < 4:
+        raise DegenerateCorrespondenceError(f"src: need at least 4 points to tetrahedralise, got {len(src)}")
+    centred = src - src.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[2] <= 1e-9 * max(sv[0], 1e-300):
+        raise DegenerateCorrespondenceError(
+            "src: points are coplanar or collinear (singular values "
+            f"{sv[0]:.3g}, {sv[1]:.3g}, {sv[2]:.3g}); a volume tetrahedralisation needs 3-D spread"
+        )
