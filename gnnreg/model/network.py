@@ -1,0 +1,160 @@
+"""The registration network f_theta (Sec. 3): a residual U-Net (CNN module) and a GNN that
+deforms the reference mesh in ``steps`` deformation steps, after Vox2Cortex (Bongratz et al.,
+CVPR 2022)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from gnnreg.mesh import topology
+from gnnreg.model.deformation import DeformationStep
+from gnnreg.model.global_pose import MODES as POSE_MODES
+from gnnreg.model.global_pose import GlobalAffine, transform_points
+from gnnreg.model.sampling import alphas_to_model, model_to_norm_for, sample_features
+from gnnreg.model.unet import ResidualUNet3D
+
+
+def batched_vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Unit vertex normals (B, V, 3) of meshes (B, V, 3) sharing ``faces``.
+
+    :func:`gnnreg.mesh.topology.vertex_normals` indexes and accumulates along dim 0 only, so the
+    batch is moved behind the vertex axis for the call.
+    """
+    return topology.vertex_normals(verts.transpose(0, 1), faces).transpose(0, 1)
+
+
+class CNNGNN(nn.Module):
+    """CNN + GNN registration network.
+
+    Args:
+        encoder_channels: U-Net encoder channels, fine -> coarse (Vox2Cortex: 16-32-64-128-256).
+        decoder_channels: U-Net decoder channels, coarse -> fine; ``None`` mirrors the encoder.
+        norm: U-Net normalisation, ``"instance"``, ``"batch"`` or ``"none"``.
+        gnn_hidden: width of the GNN features f_GNN.
+        gnn_layers_per_step: Eq. 1 layers per deformation step (before the displacement head).
+        steps: number of deformation steps M (Vox2Cortex: 4).
+        alphas: the distances list of Eq. 3 in **millimetres** along the vertex normal
+            (default 0, +-1, +-2 mm, i.e. 0, +-2, +-4 voxels at the paper's 0.5 mm); converted at
+            each call to model-frame units from the image's shape and ``spacing_mm``. ``[0.0]``
+            is the "w/o norm. feat." ablation.
+        spacing_mm: the (isotropic) voxel spacing of the prepared crops.
+        feature_levels: which U-Net feature maps are sampled, indices into its ``features``
+            (coarse -> fine; 0 = bottleneck, -1 = full resolution); ``None`` takes all of them.
+        global_pose: ``"none"``, ``"affine"`` or ``"similarity"`` -- an optional global transform
+            (our addition) predicted from the bottleneck and applied before the GNN steps.
+        propagate_coords: append the current vertex coordinates to the GNN features passed to the
+            next step (Vox2Cortex's ``PROPAGATE_COORDS``). The first step's "previous GNN
+            features" of Eq. 2 are always the vertex coordinates.
+        deep_supervision: also return the U-Net's coarser logits (``seg_logits_aux``).
+
+    ``forward(image, verts, faces, edge_index=None)`` takes the image (B, 1, D, H, W), the reference
+    mesh in the model frame -- ``verts`` (V, 3) or (B, V, 3) -- and its ``faces`` (F, 3); any
+    topology works (``edge_index`` (2, E) is built from ``faces`` when not given). It returns a dict:
+
+    * ``seg_logits`` (B, 1, D, H, W);
+    * ``meshes``: vertices (B, V, 3) after each stage -- the global pose (only when it is on), then
+      each of the ``steps`` deformation steps; the last is the prediction M_p^tgt;
+    * ``displacements``: D_p = final - input vertices (B, V, 3), including the global stage;
+    * ``global_affine``: (B, 4, 4) or ``None``;
+    * ``seg_logits_aux`` (list) only with ``deep_supervision``.
+    """
+
+    def __init__(
+        self,
+        encoder_channels: Sequence[int] = (16, 32, 64, 128, 256),
+        decoder_channels: Sequence[int] | None = None,
+        norm: str = "instance",
+        gnn_hidden: int = 64,
+        gnn_layers_per_step: int = 3,
+        steps: int = 4,
+        alphas: Sequence[float] = (-2.0, -1.0, 0.0, 1.0, 2.0),
+        spacing_mm: float = 0.5,
+        feature_levels: Sequence[int] | None = None,
+        global_pose: str = "none",
+        propagate_coords: bool = True,
+        deep_supervision: bool = False,
+    ):
+        super().__init__()
+        if steps < 1:
+            raise ValueError(f"steps: need at least one deformation step, got {steps}")
+        if len(alphas) == 0:
+            raise ValueError("alphas: need at least one distance (use [0.0] for on-surface sampling only)")
+        if spacing_mm <= 0:
+            raise ValueError(f"spacing_mm: must be positive, got {spacing_mm}")
+        if global_pose not in ("none", *POSE_MODES):
+            raise ValueError(f"global_pose: expected one of {('none', *POSE_MODES)}, got {global_pose!r}")
+        self.unet = ResidualUNet3D(
+            1, 1, encoder_channels, decoder_channels, norm=norm, deep_supervision=deep_supervision
+        )
+        channels = self.unet.feature_channels
+        levels = range(len(channels)) if feature_levels is None else feature_levels
+        try:
+            self.feature_levels = sorted({range(len(channels))[int(level)] for level in levels})
+        except IndexError:
+            raise ValueError(
+                f"feature_levels: indices must lie in [-{len(channels)}, {len(channels) - 1}] "
+                f"({len(channels)} U-Net feature maps), got {list(levels)}"
+            ) from None
+        if not self.feature_levels:
+            raise ValueError("feature_levels: need at least one level")
+        self.alphas = [float(a) for a in alphas]
+        self.spacing_mm = float(spacing_mm)
+        self.propagate_coords = bool(propagate_coords)
+        cnn_channels = len(self.alphas) * sum(channels[level] for level in self.feature_levels)
+        self.global_pose = None if global_pose == "none" else GlobalAffine(channels[0], mode=global_pose)
+        later_gnn = gnn_hidden + (3 if self.propagate_coords else 0)
+        self.steps = nn.ModuleList(
+            DeformationStep(cnn_channels, 3 if m == 0 else later_gnn, gnn_hidden, gnn_layers_per_step)
+            for m in range(int(steps))
+        )
+
+    def forward(
+        self,
+        image: torch.Tensor,
+        verts: torch.Tensor,
+        faces: torch.Tensor,
+        edge_index: torch.Tensor | None = None,
+    ) -> dict:
+        if image.dim() != 5 or image.shape[1] != 1:
+            raise ValueError(f"image: expected (B, 1, D, H, W), got shape {tuple(image.shape)}")
+        batch, shape = image.shape[0], tuple(image.shape[2:])
+        if verts.dim() == 2:
+            verts = verts[None]
+        if verts.dim() != 3 or verts.shape[-1] != 3 or verts.shape[0] not in (1, batch):
+            raise ValueError(f"verts: expected (V, 3) or (B={batch}, V, 3), got shape {tuple(verts.shape)}")
+        verts = verts.to(image.dtype).expand(batch, -1, -1)
+        if faces.dim() != 2 or faces.shape[1] != 3 or faces.numel() == 0:
+            raise ValueError(f"faces: expected (F, 3) vertex indices, got shape {tuple(faces.shape)}")
+        if int(faces.max()) >= verts.shape[1] or int(faces.min()) < 0:
+            raise ValueError(f"faces: indices must lie in [0, {verts.shape[1] - 1}] (the vertex count)")
+        faces = faces.long()
+        if edge_index is None:
+            edge_index = topology.edge_index(faces)
+        elif edge_index.dim() != 2 or edge_index.shape[0] != 2:
+            raise ValueError(f"edge_index: expected (2, E), got shape {tuple(edge_index.shape)}")
+
+        logits, features, *aux = self.unet(image)
+        maps = [features[level] for level in self.feature_levels]
+        model_to_norm = model_to_norm_for(shape, verts)
+        alphas = alphas_to_model(self.alphas, shape, self.spacing_mm)
+
+        v, meshes, affine = verts, [], None
+        if self.global_pose is not None:
+            affine = self.global_pose(features[0])
+            v = transform_points(affine, v)
+            meshes.append(v)
+        f_gnn = v
+        for step in self.steps:
+            f_cnn = sample_features(maps, v, batched_vertex_normals(v, faces), alphas, model_to_norm)
+            h, displacement = step(f_cnn, f_gnn, edge_index)
+            v = v + displacement
+            meshes.append(v)
+            f_gnn = torch.cat([h, v], dim=-1) if self.propagate_coords else h
+
+        out = {"seg_logits": logits, "meshes": meshes, "displacements": v - verts, "global_affine": affine}
+        if aux:
+            out["seg_logits_aux"] = aux[0]
+        return out

@@ -1,0 +1,149 @@
+"""The CNN module: a 3-D residual U-Net (Vox2Cortex's voxel encoder/decoder).
+
+It predicts the vertebra segmentation logits and exposes its feature maps so that the GNN can
+sample them at the mesh vertices (Eq. 3). Vox2Cortex (Bongratz et al., CVPR 2022) used encoder
+channels 16-32-64-128-256; any depth >= 2 works here, and so does any input size: each strided
+convolution gives ``ceil(n / 2)`` voxels and every up-sampled map is cropped (or padded) to its
+skip connection's size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+NORMS = ("instance", "batch", "none")
+
+
+def _norm(kind: str, channels: int) -> nn.Module:
+    if kind == "instance":
+        return nn.InstanceNorm3d(channels, affine=True)
+    if kind == "batch":
+        return nn.BatchNorm3d(channels)
+    if kind == "none":
+        return nn.Identity()
+    raise ValueError(f"norm: expected one of {NORMS}, got {kind!r}")
+
+
+class ResidualBlock3D(nn.Module):
+    """Two 3x3x3 convolutions with normalisation and LeakyReLU, plus a skip that is a 1x1x1
+    projection (with the same stride) whenever the channel count or resolution changes."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1, norm: str = "instance"):
+        super().__init__()
+        self.conv1 = nn.Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False)
+        self.norm1 = _norm(norm, out_channels)
+        self.conv2 = nn.Conv3d(out_channels, out_channels, 3, padding=1, bias=False)
+        self.norm2 = _norm(norm, out_channels)
+        self.act = nn.LeakyReLU(0.01, inplace=True)
+        if stride != 1 or in_channels != out_channels:
+            self.skip = nn.Sequential(
+                nn.Conv3d(in_channels, out_channels, 1, stride=stride, bias=False), _norm(norm, out_channels)
+            )
+        else:
+            self.skip = nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.act(self.norm1(self.conv1(x)))
+        y = self.norm2(self.conv2(y))
+        return self.act(y + self.skip(x))
+
+
+def match_spatial(x: torch.Tensor, shape: Sequence[int]) -> torch.Tensor:
+    """Crop (at the far end) or zero-pad ``x`` (B, C, D, H, W) to the spatial ``shape``."""
+    pad = []
+    for have, want in zip(reversed(x.shape[2:]), reversed(tuple(shape)), strict=True):
+        pad += [0, want - have]  # negative padding crops
+    return F.pad(x, pad) if any(pad) else x
+
+
+class ResidualUNet3D(nn.Module):
+    """3-D residual U-Net.
+
+    Args:
+        in_channels: image channels (1 for CT).
+        out_channels: segmentation channels (1: vertebra-vs-background logits for the BCE loss).
+        encoder_channels: channels per encoder level, fine -> coarse; the last is the bottleneck.
+        decoder_channels: channels per decoder level, coarse -> fine, one fewer than the encoder
+            levels; ``None`` mirrors the encoder (``encoder_channels[-2::-1]``).
+        norm: ``"instance"``, ``"batch"`` or ``"none"``.
+        deep_supervision: also predict logits at every decoder level but the finest.
+
+    ``forward(x)`` returns ``(logits, features)``: ``logits`` (B, out_channels, D, H, W) and
+    ``features``, the maps the GNN may sample, coarse -> fine: ``features[0]`` is the bottleneck
+    and ``features[l]`` (l >= 1) the output of decoder level l, so ``features[-1]`` has the input's
+    resolution and there are ``len(encoder_channels)`` of them (channels :attr:`feature_channels`).
+    With ``deep_supervision`` a third element lists the coarser decoder levels' logits (coarse ->
+    fine, at their own resolution).
+    """
+
+    def __init__(
+        self,
+        in_channels: int = 1,
+        out_channels: int = 1,
+        encoder_channels: Sequence[int] = (16, 32, 64, 128, 256),
+        decoder_channels: Sequence[int] | None = None,
+        norm: str = "instance",
+        deep_supervision: bool = False,
+    ):
+        super().__init__()
+        encoder_channels = tuple(int(c) for c in encoder_channels)
+        if len(encoder_channels) < 2 or min(encoder_channels) < 1:
+            raise ValueError(f"encoder_channels: need >= 2 positive entries, got {encoder_channels}")
+        if decoder_channels is None:
+            decoder_channels = encoder_channels[-2::-1]
+        decoder_channels = tuple(int(c) for c in decoder_channels)
+        if len(decoder_channels) != len(encoder_channels) - 1 or min(decoder_channels) < 1:
+            raise ValueError(
+                f"decoder_channels: need {len(encoder_channels) - 1} positive entries (one per decoder "
+                f"level), got {decoder_channels}"
+            )
+        _norm(norm, 1)  # validates the name
+        self.encoder_channels = encoder_channels
+        self.decoder_channels = decoder_channels
+        self.deep_supervision = bool(deep_supervision)
+
+        self.encoder = nn.ModuleList()
+        prev = in_channels
+        for level, ch in enumerate(encoder_channels):
+            self.encoder.append(ResidualBlock3D(prev, ch, stride=1 if level == 0 else 2, norm=norm))
+            prev = ch
+        self.upsample = nn.ModuleList()
+        self.decoder = nn.ModuleList()
+        skips = encoder_channels[-2::-1]
+        for ch, skip in zip(decoder_channels, skips, strict=True):
+            self.upsample.append(nn.ConvTranspose3d(prev, ch, kernel_size=2, stride=2))
+            self.decoder.append(ResidualBlock3D(ch + skip, ch, norm=norm))
+            prev = ch
+        self.head = nn.Conv3d(prev, out_channels, 1)
+        self.aux_heads = (
+            nn.ModuleList(nn.Conv3d(ch, out_channels, 1) for ch in decoder_channels[:-1])
+            if self.deep_supervision
+            else None
+        )
+
+    @property
+    def feature_channels(self) -> tuple[int, ...]:
+        """Channels of the returned feature maps, coarse -> fine."""
+        return (self.encoder_channels[-1], *self.decoder_channels)
+
+    def forward(self, x: torch.Tensor):
+        if x.dim() != 5:
+            raise ValueError(f"ResidualUNet3D input: expected (B, C, D, H, W), got shape {tuple(x.shape)}")
+        skips = []
+        for block in self.encoder:
+            x = block(x)
+            skips.append(x)
+        features = [x]
+        for up, block, skip in zip(self.upsample, self.decoder, reversed(skips[:-1]), strict=True):
+            x = match_spatial(up(x), skip.shape[2:])
+            x = block(torch.cat([x, skip], dim=1))
+            features.append(x)
+        logits = self.head(x)
+        if self.aux_heads is None:
+            return logits, features
+        aux = [head(f) for head, f in zip(self.aux_heads, features[1:-1], strict=True)]
+        return logits, features, aux

@@ -1,0 +1,328 @@
+"""Tests for gnnreg.model: U-Net shapes, Eq. 3 sampling, Eq. 1 graph convolution, the assembled
+network's zero-init, training signal, topology independence, batching and global pose."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from gnnreg.mesh import frames, topology
+from gnnreg.model import (
+    CNNGNN,
+    GraphConvEq1,
+    ResidualUNet3D,
+    alphas_to_model,
+    batched_vertex_normals,
+    model_to_norm_for,
+    params_to_matrix,
+    sample_features,
+)
+from gnnreg.model.unet import ResidualBlock3D
+
+torch.set_num_threads(2)
+
+
+def _sphere(subdivisions: int, radius: float = 0.5):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return torch.tensor(m.vertices, dtype=torch.float32), torch.tensor(m.faces, dtype=torch.long)
+
+
+def _tiny_net(**kw) -> CNNGNN:
+    torch.manual_seed(0)
+    args = dict(encoder_channels=(4, 8, 16), gnn_hidden=8, gnn_layers_per_step=2, steps=3,
+                alphas=(-1.5, 0.0, 1.5), spacing_mm=1.5)
+    args.update(kw)
+    return CNNGNN(**args)
+
+
+def _image(batch: int = 1, shape=(12, 14, 15), seed: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(batch, 1, *shape, generator=g)
+
+
+def _randomise_heads(net: CNNGNN, scale: float = 0.05) -> None:
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for step in net.steps:
+            for p in step.displacement_head.parameters():
+                p.copy_(scale * torch.randn(p.shape, generator=g))
+
+
+# ---------------------------------------------------------------- U-Net
+
+
+@pytest.mark.parametrize("shape", [(16, 16, 16), (13, 17, 20), (9, 11, 7)])
+def test_unet_shapes_any_size(shape):
+    torch.manual_seed(0)
+    net = ResidualUNet3D(encoder_channels=(4, 8, 16), deep_supervision=True)
+    logits, feats, aux = net(torch.randn(2, 1, *shape))
+    assert logits.shape == (2, 1, *shape)
+    half = [math.ceil(s / 2) for s in shape]
+    quarter = [math.ceil(s / 2) for s in half]
+    assert [tuple(f.shape) for f in feats] == [(2, 16, *quarter), (2, 8, *half), (2, 4, *shape)]
+    assert net.feature_channels == (16, 8, 4)
+    assert [tuple(a.shape) for a in aux] == [(2, 1, *half)]
+
+
+def test_unet_custom_decoder_and_bad_args():
+    net = ResidualUNet3D(encoder_channels=(4, 8, 16, 32), decoder_channels=(12, 6, 3))
+    logits, feats = net(torch.randn(1, 1, 10, 10, 10))
+    assert [f.shape[1] for f in feats] == [32, 12, 6, 3] and logits.shape == (1, 1, 10, 10, 10)
+    with pytest.raises(ValueError, match="decoder_channels"):
+        ResidualUNet3D(encoder_channels=(4, 8, 16), decoder_channels=(8,))
+    with pytest.raises(ValueError, match="norm"):
+        ResidualUNet3D(norm="group")
+    with pytest.raises(ValueError, match="input"):
+        net(torch.randn(1, 10, 10, 10))
+
+
+def test_residual_block_is_skip_plus_convs():
+    """With the conv branch switched off (zero second-norm scale and shift) the block is
+    LeakyReLU(skip(x)); with an identity skip that is LeakyReLU(x)."""
+    torch.manual_seed(0)
+    block = ResidualBlock3D(3, 3, norm="instance")
+    with torch.no_grad():
+        block.norm2.weight.zero_()
+        block.norm2.bias.zero_()
+    x = torch.randn(1, 3, 5, 5, 5)
+    torch.testing.assert_close(block(x), torch.nn.functional.leaky_relu(x, 0.01))
+    proj = ResidualBlock3D(3, 6, stride=2)
+    assert proj(x).shape == (1, 6, 3, 3, 3)
+
+
+# ---------------------------------------------------------------- sampling (Eq. 3)
+
+SHAPE = (5, 6, 7)
+SPACING = 1.5
+
+
+def _index_map(channels_offset: float = 0.0) -> torch.Tensor:
+    """A (1, 2, 5, 6, 7) map: channel 0 holds the voxel's flat index, channel 1 its negative."""
+    flat = torch.arange(np.prod(SHAPE), dtype=torch.float64).reshape(SHAPE)
+    return torch.stack([flat + channels_offset, -flat - channels_offset])[None]
+
+
+def _model_point(ijk) -> torch.Tensor:
+    xyz = frames.apply_affine(frames.model_frame(SHAPE, SPACING), np.asarray(ijk, dtype=np.float64))
+    return torch.tensor(xyz, dtype=torch.float64).reshape(1, 1, 3)
+
+
+def _flat(i, j, k) -> float:
+    return float((i * SHAPE[1] + j) * SHAPE[2] + k)
+
+
+def test_model_to_norm_independent_of_spacing():
+    m2n = model_to_norm_for(SHAPE, torch.zeros(1, dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(m2n, frames.model_to_normalised(SHAPE, 0.37), atol=1e-12)
+    np.testing.assert_allclose(m2n, frames.model_to_normalised(SHAPE, 2.0), atol=1e-12)
+
+
+def test_sampling_at_voxel_and_along_normal():
+    m2n = model_to_norm_for(SHAPE, torch.zeros(1, dtype=torch.float64))
+    v = _model_point((3, 2, 4))
+    n = torch.tensor([[[0.0, 1.0, 0.0]]], dtype=torch.float64)  # model axis 1 = voxel axis j
+    one_voxel = alphas_to_model([SPACING], SHAPE, SPACING)[0]
+    np.testing.assert_allclose(one_voxel, 2.0 / (max(SHAPE) - 1))
+    fmap = _index_map()
+    out = sample_features([fmap], v, n, [0.0, one_voxel, -2 * one_voxel], m2n)
+    assert out.shape == (1, 1, 6)
+    expected = [sign * _flat(3, j, 4) for j in (2, 3, 0) for sign in (1, -1)]
+    np.testing.assert_allclose(out[0, 0].numpy(), expected, atol=1e-9)
+
+
+def test_sampling_is_trilinear_and_layout_alpha_major():
+    m2n = model_to_norm_for(SHAPE, torch.zeros(1, dtype=torch.float64))
+    a, b = _model_point((1, 4, 2)), _model_point((2, 5, 3))
+    mid = (a + b) / 2  # centre of a voxel cube: mean of its 8 corners
+    corners = [_flat(i, j, k) for i in (1, 2) for j in (4, 5) for k in (2, 3)]
+    n = torch.tensor([[[0.0, 0.0, 1.0]]], dtype=torch.float64)
+    one_voxel = alphas_to_model([SPACING], SHAPE, SPACING)[0]
+    second = _index_map(channels_offset=1000.0)[:, :1]  # a second map, one channel
+    out = sample_features([_index_map(), second], mid, n, [0.0, one_voxel], m2n)[0, 0].numpy()
+    c0 = np.mean(corners)
+    c1 = np.mean([_flat(i, j, k + 1) for i in (1, 2) for j in (4, 5) for k in (2, 3)])
+    np.testing.assert_allclose(out, [c0, -c0, c0 + 1000, c1, -c1, c1 + 1000], atol=1e-9)
+
+
+def test_sampling_border_padding_and_errors():
+    m2n = model_to_norm_for(SHAPE, torch.zeros(1, dtype=torch.float64))
+    far = _model_point((0, 0, -5))  # 5 voxels outside along k: clamps to voxel (0, 0, 0)
+    out = sample_features([_index_map()], far, torch.zeros_like(far), [0.0], m2n)
+    np.testing.assert_allclose(out[0, 0].numpy(), [0.0, 0.0], atol=1e-9)
+    with pytest.raises(ValueError, match="alphas"):
+        sample_features([_index_map()], far, far, [], m2n)
+    with pytest.raises(ValueError, match="feature_maps"):
+        sample_features([_index_map()[0]], far, far, [0.0], m2n)
+
+
+# ---------------------------------------------------------------- graph convolution (Eq. 1)
+
+EDGES = [(0, 1), (1, 2), (2, 3), (0, 2)]  # node 2 has 3 neighbours, node 3 one
+
+
+def _eq1_numpy(x, w0, b0, w1, b1, relu):
+    nbrs = {i: set() for i in range(4)}
+    for a, b in EDGES:
+        nbrs[a].add(b)
+        nbrs[b].add(a)
+    out = np.zeros((4, w0.shape[0]))
+    for i in range(4):
+        s = w0 @ x[i] + b0 + sum(w1 @ x[j] + b1 for j in nbrs[i])
+        out[i] = s / (1 + len(nbrs[i]))
+    return np.maximum(out, 0) if relu else out
+
+
+@pytest.mark.parametrize("relu", [True, False])
+def test_graph_conv_matches_eq1(relu):
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(4, 3))
+    w0, w1 = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    b0, b1 = rng.normal(size=5), rng.normal(size=5)
+    conv = GraphConvEq1(3, 5, activation=relu).double()
+    with torch.no_grad():
+        for lin, w, b in ((conv.lin0, w0, b0), (conv.lin1, w1, b1)):
+            lin.weight.copy_(torch.tensor(w))
+            lin.bias.copy_(torch.tensor(b))
+    e = torch.tensor(EDGES).T
+    ei = torch.cat([e, e.flip(0)], dim=1)
+    expected = _eq1_numpy(x, w0, b0, w1, b1, relu)
+    if relu:
+        assert (expected == 0).any() and (expected > 0).any()  # the activation matters here
+    out = conv(torch.tensor(x), ei)
+    np.testing.assert_allclose(out.detach().numpy(), expected, atol=1e-12)
+    batched = conv(torch.tensor(np.stack([x, 2 * x])), ei).detach().numpy()
+    np.testing.assert_allclose(batched[0], expected, atol=1e-12)
+    np.testing.assert_allclose(batched[1], _eq1_numpy(2 * x, w0, b0, w1, b1, relu), atol=1e-12)
+
+
+def test_graph_conv_zero_init_and_width_check():
+    conv = GraphConvEq1(3, 2, activation=False, zero_init=True)
+    ei = torch.tensor([[0, 1], [1, 0]])
+    assert torch.equal(conv(torch.randn(2, 3), ei), torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="input features"):
+        conv(torch.randn(2, 4), ei)
+
+
+# ---------------------------------------------------------------- network
+
+
+def test_batched_normals_match_radial_and_per_sample():
+    v, f = _sphere(2)
+    batch = torch.stack([v, 2 * v + 0.1])
+    n = batched_vertex_normals(batch, f)
+    radial = v / v.norm(dim=-1, keepdim=True)
+    assert (n[0] * radial).sum(-1).min() > 0.99
+    torch.testing.assert_close(n[1], topology.vertex_normals(batch[1], f))
+
+
+def test_zero_init_outputs_reference_mesh():
+    net = _tiny_net()
+    v, f = _sphere(1)
+    out = net(_image(), v, f)
+    assert out["seg_logits"].shape == (1, 1, 12, 14, 15)
+    assert len(out["meshes"]) == 3 and out["global_affine"] is None
+    for mesh in out["meshes"]:
+        assert torch.equal(mesh, v[None])
+    assert torch.equal(out["displacements"], torch.zeros(1, len(v), 3))
+
+
+def test_one_training_step_moves_mesh_and_gradients_reach_all_modules():
+    net = _tiny_net()
+    v, f = _sphere(1)
+    target = 1.3 * v
+    image = _image()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+
+    def chamfer(pred):
+        d = torch.cdist(pred[0], target)
+        return d.min(1).values.pow(2).mean() + d.min(0).values.pow(2).mean()
+
+    loss = chamfer(net(image, v, f)["meshes"][-1])
+    loss.backward()
+    # Zero-init: only the displacement heads see a gradient at the very first step.
+    assert net.steps[-1].displacement_head.lin0.weight.grad.abs().sum() > 0
+    assert net.steps[0].convs[0].lin0.weight.grad.abs().sum() == 0
+    opt.step()
+    opt.zero_grad()
+
+    out = net(image, v, f)
+    assert out["displacements"].abs().max() > 1e-4
+    torch.testing.assert_close(out["displacements"], out["meshes"][-1] - v[None])
+    chamfer(out["meshes"][-1]).backward()
+    for name, p in [("unet encoder", net.unet.encoder[0].conv1.weight),
+                    ("unet bottleneck", net.unet.encoder[-1].conv2.weight),
+                    ("gnn step 0", net.steps[0].convs[0].lin1.weight),
+                    ("gnn step 1", net.steps[1].convs[-1].lin0.weight)]:
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_any_topology_and_batch_matches_single_samples():
+    net = _tiny_net()
+    _randomise_heads(net)
+    image = _image(batch=2)
+    for subdivisions, n_verts in ((1, 42), (2, 162)):
+        v, f = _sphere(subdivisions)
+        with torch.no_grad():
+            out = net(image, v, f)
+            assert out["meshes"][-1].shape == (2, n_verts, 3)
+            assert out["displacements"].abs().max() > 1e-4
+            for b in range(2):
+                single = net(image[b:b + 1], v, f)
+                torch.testing.assert_close(single["displacements"][0], out["displacements"][b],
+                                           atol=1e-5, rtol=1e-4)
+        assert not torch.allclose(out["displacements"][0], out["displacements"][1])
+
+
+def test_feature_levels_alphas_and_bad_input():
+    net = _tiny_net(alphas=[0.0], feature_levels=[-1, 0])
+    assert net.feature_levels == [0, 2]
+    assert net.steps[0].cnn_channels == 16 + 4 and net.steps[1].gnn_channels == 8 + 3
+    v, f = _sphere(1)
+    with pytest.raises(ValueError, match="feature_levels"):
+        _tiny_net(feature_levels=[3])
+    with pytest.raises(ValueError, match="global_pose"):
+        _tiny_net(global_pose="rigid")
+    with pytest.raises(ValueError, match="image"):
+        net(torch.randn(1, 12, 14, 15), v, f)
+    with pytest.raises(ValueError, match="faces"):
+        net(_image(), v, f + len(v))
+    with pytest.raises(ValueError, match="verts"):
+        net(_image(), v[:, :2], f)
+
+
+# ---------------------------------------------------------------- global pose
+
+
+def test_global_affine_identity_then_hand_set():
+    net = _tiny_net(global_pose="affine")
+    v, f = _sphere(1)
+    out = net(_image(), v, f)
+    torch.testing.assert_close(out["global_affine"], torch.eye(4)[None])
+    assert len(out["meshes"]) == 4 and torch.equal(out["meshes"][0], v[None])
+
+    a = np.array([[1.1, 0.2, 0.0], [0.0, 0.9, 0.0], [0.1, 0.0, 1.0]])
+    t = np.array([0.05, -0.1, 0.2])
+    with torch.no_grad():
+        net.global_pose.mlp[-1].bias.copy_(torch.tensor(np.concatenate([(a - np.eye(3)).ravel(), t])))
+    out = net(_image(), v, f)
+    expected = v.double().numpy() @ a.T + t
+    np.testing.assert_allclose(out["meshes"][0][0].detach().numpy(), expected, atol=1e-6)
+    # The GNN steps are still zero, so the global stage is the whole displacement.
+    np.testing.assert_allclose(out["displacements"][0].detach().numpy(), expected - v.numpy(), atol=1e-6)
+
+
+def test_similarity_parameters():
+    p = torch.tensor([[0.0, 0.0, math.pi / 2, math.log(2.0), 0.1, 0.2, 0.3]], dtype=torch.float64)
+    m = params_to_matrix(p, "similarity")[0].numpy()
+    rz90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(m[:3, :3], 2.0 * rz90, atol=1e-12)
+    np.testing.assert_allclose(m[:3, 3], [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(m[3], [0, 0, 0, 1])
+    np.testing.assert_allclose(params_to_matrix(torch.zeros(2, 7), "similarity").numpy(),
+                               np.broadcast_to(np.eye(4), (2, 4, 4)), atol=1e-7)
+    with pytest.raises(ValueError, match="similarity"):
+        params_to_matrix(torch.zeros(1, 12), "similarity")
