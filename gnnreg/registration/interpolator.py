@@ -11,6 +11,11 @@ displacement is the inverse-distance-weighted mean of the displacements of the `
 points, ``d(p) = sum_i w_i d_i / sum_i w_i`` with ``w_i = 1 / |p - src_i|^power`` (the exact
 displacement of a source point if ``p`` coincides with one), and the point is flagged in
 :attr:`TransferResult.outside_hull`.
+
+Performance: the first query makes scipy compute a barycentric transform for every tetrahedron
+with one small LAPACK call each. With multithreaded OpenBLAS on a busy 2-core machine that took
+23 s for 10k source points (67k tetrahedra), against 0.5 s with ``OPENBLAS_NUM_THREADS=1``; set it
+(or limit threads with threadpoolctl) in evaluation processes. Later queries take milliseconds.
 """
 
 from __future__ import annotations
