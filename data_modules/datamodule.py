@@ -1,0 +1,195 @@
+"""Lightning DataModules over prepared vertebrae (configured entirely from YAML).
+
+``VertebraDataModule`` reads any dataset the registry knows (the folder format by default:
+``--data.root DIR``), prepares every vertebra once into the cache (:mod:`data_modules.cache`),
+splits subjects by seed and builds the reference mesh from one training vertebra."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from data_modules.cache import SampleCache, case_key, digest, load_sample
+from data_modules.dataset import VertebraDataset, collate
+from data_modules.errors import DataError
+from data_modules.preprocess import PreprocessConfig, prepare_case
+from data_modules.records import CaseRecord
+from data_modules.reference import ReferenceMesh, build_reference
+from data_modules.splits import split_subjects
+
+log = logging.getLogger(__name__)
+
+
+class VertebraDataModule(L.LightningDataModule):
+    """One sample = one vertebra.
+
+    Args:
+        root: dataset folder (for ``dataset="folder"``: the project's folder format).
+        dataset: reader name in :data:`data_modules.datasets.registry.DATASET_READERS`.
+        dataset_options: extra keyword arguments of that reader.
+        cache_dir: where prepared vertebrae and the reference mesh are cached.
+        spacing: isotropic voxel size in mm (paper: 0.5).
+        crop_size: crop in voxels, (R, A, S) axis order (paper's 128x192x192 = [192, 192, 128]).
+        margin: extra voxels stored around the crop; training crops are offset by up to this
+            many voxels from the vertebral centre (the paper's random crop).
+        vertebrae: names to use (e.g. ``[L1, L2, L3, L4, L5]``); ``None`` = every complete one.
+        reference_case / reference_vertebra: the training vertebra whose surface becomes the
+            reference mesh; ``None`` = drawn from the training split with ``seed``.
+        reference_vertices: vertex count of the decimated reference mesh.
+        reference_smoothing: Laplacian smoothing iterations of the reference surface.
+        split: subject fractions per split; ``seed`` draws it.
+        augment_rotation_deg / augment_scale: random rotation (per axis, degrees) and scale
+            (relative) of training crops.
+        reference_pool: also build a reference-like mesh for every training vertebra (the
+            "variable reference" ablation draws from it).
+    """
+
+    def __init__(
+        self,
+        root: str = "data/phantoms",
+        dataset: str = "folder",
+        dataset_options: dict | None = None,
+        cache_dir: str = ".cache/gnnreg",
+        spacing: float = 2.0,
+        crop_size: list[int] = (48, 48, 32),
+        margin: int = 2,
+        hu_window: list[float] = (-1000.0, 2000.0),
+        image_order: int = 1,
+        mesh_smoothing: int = 10,
+        vertebrae: list[str] | None = None,
+        reference_case: str | None = None,
+        reference_vertebra: str | None = None,
+        reference_vertices: int = 1500,
+        reference_smoothing: int = 30,
+        split: dict[str, float] | None = None,
+        seed: int = 0,
+        batch_size: int = 1,
+        num_workers: int = 0,
+        augment_rotation_deg: float = 0.0,
+        augment_scale: float = 0.0,
+        reference_pool: bool = False,
+    ):
+        super().__init__()
+        self.root = Path(root)
+        self.dataset = dataset
+        self.dataset_options = dict(dataset_options or {})
+        self.cache = SampleCache(cache_dir)
+        self.preprocess = PreprocessConfig(
+            spacing=float(spacing), crop_size=tuple(int(c) for c in crop_size), margin=int(margin),
+            hu_window=tuple(float(h) for h in hu_window), image_order=int(image_order),
+            mesh_smoothing=int(mesh_smoothing))
+        self.vertebrae = list(vertebrae) if vertebrae else None
+        self.reference_case = reference_case
+        self.reference_vertebra = reference_vertebra
+        self.reference_vertices = int(reference_vertices)
+        self.reference_smoothing = int(reference_smoothing)
+        self.split = dict(split or {"train": 0.7, "val": 0.1, "test": 0.2})
+        self.seed = int(seed)
+        self.batch_size = int(batch_size)
+        self.num_workers = int(num_workers)
+        self.augment_rotation_deg = float(augment_rotation_deg)
+        self.augment_scale = float(augment_scale)
+        self.reference_pool_enabled = bool(reference_pool)
+        self.samples: dict[str, list[Path]] = {}
+        self.splits: dict[str, list[str]] = {}
+        self.reference_mesh: ReferenceMesh | None = None
+        self.reference_pool: list[ReferenceMesh] = []
+        self._prepared_paths: dict[str, list[Path]] | None = None
+
+    # ------------------------------------------------------------------ records and cache
+    def records(self) -> list[CaseRecord]:
+        from data_modules.datasets.registry import read_dataset
+
+        return read_dataset(self.dataset, self.root, **self.dataset_options)
+
+    def prepare_data(self, progress: bool = True) -> dict[str, list[Path]]:
+        """Prepare (or find in the cache) every vertebra of every case."""
+        if self._prepared_paths is not None:
+            return self._prepared_paths
+        records = self.records()
+        out: dict[str, list[Path]] = {}
+        bar = tqdm(records, desc="prepare", unit="case", disable=not progress)
+        for rec in bar:
+            key = case_key(rec, self.preprocess, self.vertebrae)
+            paths = self.cache.get(rec, key)
+            if paths is None:
+                bar.set_postfix_str(rec.case)
+                paths = self.cache.put(rec, key, prepare_case(rec, self.preprocess, self.vertebrae))
+            out[rec.case] = paths
+        self._records = {r.case: r for r in records}
+        self._prepared_paths = out
+        return out
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.samples:
+            return
+        prepared = self.prepare_data(progress=False)
+        subjects = {self._records[c].subject for c in prepared}
+        self.splits = split_subjects(sorted(subjects), self.split, self.seed)
+        for name, subs in self.splits.items():
+            keep = set(subs)
+            self.samples[name] = [p for c, ps in sorted(prepared.items())
+                                  if self._records[c].subject in keep for p in ps]
+        if not self.samples.get("train"):
+            raise DataError(self.root, f"no training vertebrae after the split {self.split}")
+        self.reference_mesh = self._reference()
+        if self.reference_pool_enabled:
+            self.reference_pool = [self._reference(path) for path in self.samples["train"]]
+
+    # ------------------------------------------------------------------ reference mesh
+    def _reference_source(self) -> Path:
+        train = self.samples["train"]
+        if self.reference_case is None:
+            return train[int(np.random.default_rng(self.seed).integers(len(train)))]
+        for path in train:
+            s = path.name.split(".")[0]
+            case, _, vertebra = s.partition("__")
+            if case == self.reference_case and self.reference_vertebra in (None, vertebra):
+                return path
+        raise DataError(self.root, f"reference case {self.reference_case!r} "
+                                   f"(vertebra {self.reference_vertebra}) is not in the training split")
+
+    def _reference(self, source: Path | None = None) -> ReferenceMesh:
+        source = source or self._reference_source()
+        key = digest([source.name, self.reference_vertices, self.reference_smoothing])
+        path = self.cache.root / "references" / f"{source.name.split('.')[0]}.{key}.ply"
+        if path.is_file() and path.with_suffix(".npz").is_file():
+            return ReferenceMesh.load(path)
+        ref = build_reference(load_sample(source), self.reference_vertices, self.reference_smoothing)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ref.save(path)
+        return ref
+
+    @property
+    def reference_path(self) -> Path | None:
+        paths = sorted((self.cache.root / "references").glob("*.ply"))
+        return paths[0] if paths else None
+
+    # ------------------------------------------------------------------ loaders
+    def dataset_for(self, split: str, train: bool = False) -> VertebraDataset:
+        return VertebraDataset(
+            self.samples.get(split, []), self.preprocess.crop_size, self.preprocess.spacing, train=train,
+            seed=self.seed, rotation_deg=self.augment_rotation_deg if train else 0.0,
+            scale=self.augment_scale if train else 0.0)
+
+    def _loader(self, split: str, train: bool) -> torch.utils.data.DataLoader:
+        return torch.utils.data.DataLoader(
+            self.dataset_for(split, train), batch_size=self.batch_size if train else 1, shuffle=train,
+            num_workers=self.num_workers, collate_fn=collate, persistent_workers=self.num_workers > 0)
+
+    def train_dataloader(self):
+        return self._loader("train", True)
+
+    def val_dataloader(self):
+        return self._loader("val" if self.samples.get("val") else "test", False)
+
+    def test_dataloader(self):
+        return self._loader("test", False)
+
+    def predict_dataloader(self):
+        return self._loader("test", False)

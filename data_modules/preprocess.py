@@ -1,0 +1,262 @@
+"""Preprocessing of one vertebra: the paper's Section 4.1 pipeline.
+
+Reorientation, resampling and cropping happen in ONE interpolation: the crop is a RAS-aligned
+isotropic grid (``spacing`` mm, ``crop_size`` voxels in (R, A, S) axis order) centred on the
+vertebra's centroid, and every crop voxel is sampled from the source volume at its world
+position (``scipy.ndimage.map_coordinates``). Any source orientation or oblique direction cosines
+therefore land in the same canonical frame. The crop is stored ``margin`` voxels larger on every
+side so training can draw the paper's random offset "from the vertebral center" without going
+back to the source.
+
+The ground-truth surface is marching cubes + Laplacian smoothing of the resampled mask, kept in
+world mm (``crop_to_world`` maps crop voxels to world); vertex sub-region labels come from a voxel
+sub-region map (nearest labelled voxel) or from the 9 cutting planes; target points are the
+centroids of each category's vertices (the paper's protocol).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from data_modules.errors import DataError
+from data_modules.io import Volume, load_volume
+from data_modules.records import CaseRecord
+from gnnreg import SUBREGIONS
+from gnnreg.mesh import frames
+from gnnreg.mesh.curvature import mean_curvature
+from gnnreg.mesh.labels import labels_from_planes, read_planes, vertex_labels_from_volume
+from gnnreg.mesh.surface import mask_to_mesh
+
+log = logging.getLogger(__name__)
+
+#: bump when the output of this module changes, so cached entries are rebuilt
+PREPROCESS_VERSION = 1
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    spacing: float = 2.0
+    crop_size: tuple[int, int, int] = (48, 48, 32)
+    margin: int = 2
+    hu_window: tuple[float, float] = (-1000.0, 2000.0)
+    image_order: int = 1
+    mesh_smoothing: int = 10
+    version: int = PREPROCESS_VERSION
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["crop_size"] = list(self.crop_size)
+        d["hu_window"] = list(self.hu_window)
+        return d
+
+
+@dataclass
+class VertebraSample:
+    """A prepared vertebra (the DESIGN's data contract), numpy arrays only."""
+
+    case: str
+    subject: str
+    vertebra: str
+    label: int
+    image: np.ndarray            # (X+2m, Y+2m, Z+2m) float32 in [0, 1] (clipped HU window)
+    mask: np.ndarray             # same shape, uint8
+    crop_to_world: np.ndarray    # 4x4 of the stored (padded) crop
+    margin: int
+    verts: np.ndarray            # (V, 3) world mm
+    faces: np.ndarray            # (F, 3)
+    normals: np.ndarray          # (V, 3) outward unit normals
+    curvature: np.ndarray        # (V,) discrete mean curvature, 1/mm
+    subregion: np.ndarray | None  # (V,) ids 1..10 or None
+    targets: dict[str, np.ndarray] = field(default_factory=dict)  # name -> world xyz
+    source_affine: np.ndarray | None = None
+    source_shape: tuple[int, int, int] | None = None
+
+    def to_npz_dict(self) -> dict[str, np.ndarray]:
+        d = {k: np.asarray(v) for k, v in self.__dict__.items()
+             if k not in ("targets", "subregion", "source_shape") and v is not None}
+        d["source_shape"] = np.asarray(self.source_shape)
+        if self.subregion is not None:
+            d["subregion"] = self.subregion
+        d["target_names"] = np.asarray(list(self.targets))
+        d["target_points"] = np.asarray([self.targets[k] for k in self.targets]).reshape(-1, 3)
+        return d
+
+    @classmethod
+    def from_npz(cls, data) -> VertebraSample:
+        names = [str(n) for n in data["target_names"]]
+        targets = {n: data["target_points"][i] for i, n in enumerate(names)}
+        kw = {k: data[k] for k in data.files if k not in ("target_names", "target_points")}
+        for k in ("case", "subject", "vertebra"):
+            kw[k] = str(kw[k])
+        kw["label"] = int(kw["label"])
+        kw["margin"] = int(kw["margin"])
+        kw["source_shape"] = tuple(int(x) for x in kw["source_shape"])
+        kw.setdefault("subregion", None)
+        return cls(targets=targets, **kw)
+
+
+def crop_grid(center_world: np.ndarray, shape: tuple[int, int, int], spacing: float) -> np.ndarray:
+    """4x4 crop-voxel -> world affine of a RAS-aligned isotropic grid centred on ``center_world``."""
+    affine = np.eye(4)
+    affine[:3, :3] = np.diag([spacing] * 3)
+    affine[:3, 3] = np.asarray(center_world) - spacing * (np.asarray(shape) - 1) / 2.0
+    return affine
+
+
+def resample_to_grid(volume: Volume, grid_to_world: np.ndarray, shape: tuple[int, int, int],
+                     order: int, cval: float = 0.0) -> np.ndarray:
+    """Sample ``volume`` at the world position of every voxel of the target grid.
+
+    Only the source sub-block that covers the grid is touched (cubic interpolation prefilters
+    just that block)."""
+    grid_to_src = np.linalg.inv(volume.affine) @ grid_to_world
+    corners = np.array(np.meshgrid(*[[0, s - 1] for s in shape], indexing="ij")).reshape(3, -1).T
+    src_corners = frames.apply_affine(grid_to_src, corners)
+    pad = 3
+    lo = np.maximum(np.floor(src_corners.min(0)).astype(int) - pad, 0)
+    hi = np.minimum(np.ceil(src_corners.max(0)).astype(int) + pad + 1, volume.array.shape)
+    if np.any(hi <= lo):
+        return np.full(shape, cval, dtype=np.float32)
+    block = volume.array[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].astype(np.float32)
+    matrix = grid_to_src[:3, :3]
+    offset = grid_to_src[:3, 3] - lo
+    return ndimage.affine_transform(block, matrix, offset=offset, output_shape=shape, order=order,
+                                    mode="constant", cval=cval, prefilter=order > 1)
+
+
+def touches_border(mask: np.ndarray) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
+                or mask[:, :, 0].any() or mask[:, :, -1].any())
+
+
+def check_pair(image: Volume, labels: Volume) -> None:
+    if image.array.shape != labels.array.shape:
+        raise DataError(labels.path, f"label map shape {labels.array.shape} differs from the image's "
+                                     f"{image.array.shape} ({image.path})")
+    if not np.allclose(image.affine, labels.affine, atol=1e-3):
+        raise DataError(labels.path, f"label map affine differs from the image's ({image.path})")
+
+
+def select_vertebrae(record: CaseRecord, labels: Volume, requested: list[str] | None) -> list[tuple[str, int]]:
+    """The vertebrae of a case to prepare: the requested names (each must be present and
+    complete) or every labelled vertebra not cut off by the image border (skipped ones are
+    logged by name)."""
+    present = {int(v) for v in np.unique(labels.array) if v != 0}
+    if not present:
+        raise DataError(labels.path, "empty mask: the label map has no labelled voxel")
+    chosen = []
+    if requested:
+        for name in requested:
+            try:
+                value = record.label_of(name)
+            except KeyError:
+                raise DataError(labels.path, f"unknown vertebra name {name!r} for this dataset's labels") from None
+            if value not in present:
+                raise DataError(labels.path, f"requested vertebra {name} (label {value}) is absent")
+            if touches_border(labels.array == value):
+                raise DataError(labels.path, f"requested vertebra {name} is cut off by the image border")
+            chosen.append((name, value))
+        return chosen
+    for value in sorted(present):
+        name = record.label_names.get(value)
+        if name is None:
+            log.warning("%s: label %d has no vertebra name; skipped", labels.path, value)
+            continue
+        if touches_border(labels.array == value):
+            log.warning("%s: vertebra %s is cut off by the image border; skipped", labels.path, name)
+            continue
+        chosen.append((name, value))
+    return chosen
+
+
+def available_targets(verts: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]:
+    """Target points (category centroids) of the sub-regions that have vertices; a dataset whose
+    labels lack a category simply has no target for it."""
+    labels = np.asarray(labels)
+    return {name: np.asarray(verts, np.float64)[labels == i + 1].mean(axis=0)
+            for i, name in enumerate(SUBREGIONS) if np.any(labels == i + 1)}
+
+
+def normalise_hu(image: np.ndarray, window: tuple[float, float]) -> np.ndarray:
+    lo, hi = window
+    return ((np.clip(image, lo, hi) - lo) / (hi - lo)).astype(np.float32)
+
+
+def _subregion_ids(record: CaseRecord, subregions: Volume) -> np.ndarray:
+    """Voxel sub-region map -> paper ids 1..10 (0 elsewhere); unknown ids are an error."""
+    ids = {int(v) for v in np.unique(subregions.array) if v != 0}
+    unknown = sorted(ids - set(record.subregion_names))
+    if unknown:
+        raise DataError(subregions.path, f"sub-region map has unknown ids {unknown} "
+                                         f"(known: {sorted(record.subregion_names)})")
+    lut = np.zeros(max(ids | {0}) + 1, dtype=np.int32)
+    for value in ids:
+        name = record.subregion_names[value]
+        if name not in SUBREGIONS:
+            raise DataError(subregions.path, f"sub-region id {value} is named {name!r}, "
+                                             f"not one of {SUBREGIONS}")
+        lut[value] = SUBREGIONS.index(name) + 1
+    return lut[subregions.array]
+
+
+def prepare_case(record: CaseRecord, cfg: PreprocessConfig,
+                 vertebrae: list[str] | None = None) -> list[VertebraSample]:
+    """Prepare every selected vertebra of one case (see module docstring)."""
+    from data_modules.hu import detect_hu_offset
+
+    image = load_volume(record.image)
+    labels = load_volume(record.labels, labels=True)
+    check_pair(image, labels)
+    offset = detect_hu_offset(image.array) if record.hu_offset is None else record.hu_offset
+    if offset:
+        image = Volume(image.array + np.float32(offset), image.affine, image.path)
+    subreg = None
+    if record.subregions is not None:
+        subreg = load_volume(record.subregions, labels=True)
+        check_pair(image, subreg)
+        subreg = Volume(_subregion_ids(record, subreg), subreg.affine, subreg.path)
+    planes = read_planes(record.planes) if record.planes is not None else None
+    out = []
+    for name, value in select_vertebrae(record, labels, vertebrae):
+        binary = Volume((labels.array == value).astype(np.float32), labels.affine, labels.path)
+        out.append(_prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value))
+    return out
+
+
+def _prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value) -> VertebraSample:
+    ijk = np.argwhere(binary.array > 0)
+    center = frames.apply_affine(binary.affine, ijk.mean(axis=0))
+    shape = tuple(int(s) + 2 * cfg.margin for s in cfg.crop_size)
+    crop_to_world = crop_grid(center, shape, cfg.spacing)
+    img = resample_to_grid(image, crop_to_world, shape, cfg.image_order, cval=cfg.hu_window[0])
+    mask = resample_to_grid(binary, crop_to_world, shape, order=1) > 0.5
+    if not mask.any():
+        raise DataError(binary.path, f"vertebra {name}: empty mask after resampling to {cfg.spacing} mm")
+    mesh = mask_to_mesh(mask, crop_to_world, smoothing_iterations=cfg.mesh_smoothing,
+                        name=f"{binary.path} [{name}]")
+    verts = np.asarray(mesh.vertices)
+    labels = None
+    if planes is not None:
+        vertebra_planes = planes.get(name, planes) if isinstance(planes, dict) else planes
+        labels = labels_from_planes(verts, vertebra_planes)
+    elif subreg is not None:
+        sub = np.rint(resample_to_grid(Volume(subreg.array.astype(np.float32), subreg.affine),
+                                       crop_to_world, shape, order=0)).astype(np.int32)
+        sub[~mask] = 0
+        if not sub.any():
+            raise DataError(subreg.path, f"vertebra {name}: no sub-region label inside its mask")
+        labels = vertex_labels_from_volume(frames.world_to_voxel(crop_to_world, verts), sub)
+    targets = available_targets(verts, labels) if labels is not None else {}
+    return VertebraSample(
+        case=record.case, subject=record.subject, vertebra=name, label=value,
+        image=normalise_hu(img, cfg.hu_window), mask=mask.astype(np.uint8),
+        crop_to_world=crop_to_world, margin=cfg.margin, verts=verts.astype(np.float32),
+        faces=np.asarray(mesh.faces, dtype=np.int64),
+        normals=np.asarray(mesh.vertex_normals, dtype=np.float32),
+        curvature=mean_curvature(mesh).astype(np.float32), subregion=labels, targets=targets,
+        source_affine=image.affine, source_shape=tuple(image.array.shape),
+    )

@@ -1,0 +1,77 @@
+"""The reference mesh (the paper's template M^ref): one training vertebra's surface, strongly
+smoothed "to remove the unsmooth and personalized details" and decimated to a configured vertex
+count, with its sub-region labels (nearest ground-truth vertex) and target points."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from data_modules.preprocess import VertebraSample, available_targets
+from gnnreg.atomic import atomic_write
+from gnnreg.mesh import frames
+from gnnreg.mesh.decimate import decimate
+from gnnreg.mesh.io import read_ply, write_ply
+from gnnreg.mesh.surface import check_closed_manifold, mask_to_mesh, smooth_reference
+
+
+@dataclass
+class ReferenceMesh:
+    verts: np.ndarray                 # (V, 3) world mm of the source vertebra's image
+    faces: np.ndarray                 # (F, 3)
+    subregion: np.ndarray | None      # (V,) ids 1..10
+    crop_to_world: np.ndarray         # centred crop of the source vertebra (no random offset)
+    case: str = ""
+    vertebra: str = ""
+    targets: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def model_verts(self, crop_shape, spacing: float) -> np.ndarray:
+        """Vertices in the model frame of a crop of ``crop_shape`` (the network's input mesh)."""
+        to_model = frames.model_frame(crop_shape, spacing) @ np.linalg.inv(self.crop_to_world)
+        return frames.apply_affine(to_model, self.verts).astype(np.float32)
+
+    def save(self, path: str | Path) -> None:
+        """PLY (world mm, per-vertex ``label``) plus a ``.npz`` sidecar with the source crop's
+        affine and provenance; both written atomically."""
+        path = Path(path)
+        write_ply(path, self.verts, self.faces, labels=self.subregion)
+        with atomic_write(path.with_suffix(".npz")) as tmp:
+            np.savez(tmp, crop_to_world=self.crop_to_world, case=self.case, vertebra=self.vertebra)
+
+    @classmethod
+    def load(cls, path: str | Path, name: str | None = None) -> ReferenceMesh:
+        path = Path(path)
+        ply = read_ply(path)
+        mesh = trimesh.Trimesh(ply["verts"], ply["faces"], process=False)
+        check_closed_manifold(mesh, name or str(path))
+        meta = np.load(path.with_suffix(".npz"))
+        labels = ply.get("labels")
+        targets = available_targets(ply["verts"], labels) if labels is not None else {}
+        return cls(np.asarray(ply["verts"], np.float32), np.asarray(ply["faces"], np.int64), labels,
+                   meta["crop_to_world"], str(meta["case"]), str(meta["vertebra"]), targets)
+
+
+def centred_crop_to_world(sample: VertebraSample) -> np.ndarray:
+    shift = np.eye(4)
+    shift[:3, 3] = sample.margin
+    return sample.crop_to_world @ shift
+
+
+def build_reference(sample: VertebraSample, n_vertices: int, smoothing_iterations: int) -> ReferenceMesh:
+    mesh = mask_to_mesh(sample.mask, sample.crop_to_world, smoothing_iterations=0,
+                        name=f"reference {sample.case} {sample.vertebra}")
+    mesh = smooth_reference(mesh, smoothing_iterations)
+    mesh = decimate(mesh, n_vertices)
+    check_closed_manifold(mesh, f"reference {sample.case} {sample.vertebra}")
+    verts = np.asarray(mesh.vertices, dtype=np.float32)
+    labels = targets = None
+    if sample.subregion is not None:
+        nearest = cKDTree(sample.verts).query(verts)[1]
+        labels = np.asarray(sample.subregion)[nearest]
+        targets = available_targets(verts, labels)
+    return ReferenceMesh(verts, np.asarray(mesh.faces, np.int64), labels, centred_crop_to_world(sample),
+                         sample.case, sample.vertebra, targets or {})

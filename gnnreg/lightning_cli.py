@@ -1,0 +1,109 @@
+"""LightningCLI for gnnreg: ``fit``/``validate``/``test``/``predict`` with ``--config`` files.
+
+Beyond Lightning's own arguments there are three: ``--run_dir`` (the run folder: resolved config,
+``run_info.json``, ``checkpoints/last.ckpt`` and the best one, ``metrics.csv`` and the wandb run),
+``--wandb`` (log to wandb too; offline unless the user sets ``WANDB_MODE=online``) and
+``--wandb_project``. The data spacing is linked into the model (``model.init_args.spacing_mm``),
+so a model can never be built for another resolution than its data.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+import lightning as L
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.loggers import CSVLogger
+
+PACKAGES = ("torch", "lightning", "torch-geometric", "trimesh", "numpy", "scipy", "scikit-image",
+            "nibabel", "SimpleITK", "monai", "wandb", "niftyreg")
+
+
+def run_info(seed) -> dict:
+    """Provenance of a run: git commit (and whether the tree was dirty), versions, seed."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args):
+        try:
+            return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                                  timeout=10).stdout.strip() or None
+        except (OSError, subprocess.SubprocessError):
+            return None
+
+    versions = {}
+    for pkg in PACKAGES:
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return {"git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(git("status", "--porcelain")),
+            "python": platform.python_version(), "packages": versions, "seed": seed}
+
+
+class RunInfo(Callback):
+    """Writes ``run_info.json`` into the run folder when a run starts."""
+
+    def __init__(self, run_dir: Path, seed):
+        self.run_dir, self.seed = Path(run_dir), seed
+
+    def setup(self, trainer, pl_module, stage):
+        if trainer.is_global_zero:
+            from gnnreg.atomic import atomic_write
+
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            with atomic_write(self.run_dir / "run_info.json") as tmp:
+                tmp.write_text(json.dumps(run_info(self.seed) | {"stage": stage}, indent=2))
+
+
+class GNNRegCLI(LightningCLI):
+    def add_arguments_to_parser(self, parser):
+        parser.add_argument("--run_dir", type=str, default="runs/default", help="the run folder")
+        parser.add_argument("--wandb", type=bool, default=True, help="also log to wandb (offline by default)")
+        parser.add_argument("--wandb_project", type=str, default="gnnreg")
+        parser.link_arguments("data.init_args.spacing", "model.init_args.spacing_mm")
+
+    def instantiate_trainer(self, **kwargs):
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        run_dir = Path(cfg["run_dir"])
+        monitor = "val/tre_reference"
+        callbacks = [
+            ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best-{step}", monitor=monitor,
+                            mode="min", save_last=True, save_top_k=1),
+            RunInfo(run_dir, cfg.get("seed_everything")),
+        ]
+        loggers = [CSVLogger(save_dir=str(run_dir), name="", version="")]
+        if cfg["wandb"]:
+            from lightning.pytorch.loggers import WandbLogger
+
+            os.environ.setdefault("WANDB_MODE", "offline")
+            os.environ.setdefault("WANDB_SILENT", "true")
+            loggers.append(WandbLogger(save_dir=str(run_dir), project=cfg["wandb_project"],
+                                       name=run_dir.name, config=_plain(cfg)))
+        trainer_cfg = self._get(self.config_init, "trainer", default={})
+        kwargs["default_root_dir"] = str(run_dir)
+        if trainer_cfg.get("logger") in (None, True):
+            kwargs["logger"] = loggers
+        configured = trainer_cfg.get("callbacks") or []
+        configured = [configured] if isinstance(configured, Callback) else list(configured)
+        kwargs["callbacks"] = configured + callbacks
+        return super().instantiate_trainer(**kwargs)
+
+
+def _plain(cfg) -> dict:
+    try:
+        return json.loads(json.dumps(cfg.as_dict(), default=str))
+    except (TypeError, ValueError, AttributeError):
+        return {}
+
+
+def run_lightning_cli(args: list[str]) -> GNNRegCLI:
+    return GNNRegCLI(
+        L.LightningModule, L.LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+        args=args, save_config_kwargs={"overwrite": True}, auto_configure_optimizers=False,
+    )

@@ -1,0 +1,240 @@
+"""The LightningModule: the CNN-GNN network, the paper's composite loss with its schedules, the
+optimisers of Vox2Cortex, and validation on the paper's metrics (Dice, ASSD, mean TRE-reference).
+
+All network and loss settings are flat constructor arguments so an ablation config overrides
+exactly one key (``configs/ablations/*.yaml``); ``save_hyperparameters`` stores them and the
+reference mesh travels inside the checkpoint, so a checkpoint alone rebuilds the model.
+"""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import torch
+
+from gnnreg.evaluation.metrics import dice, point_set_assd
+from gnnreg.losses import CompositeLoss
+from gnnreg.mesh import topology
+from gnnreg.model import CNNGNN
+from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
+
+
+def to_world(model_to_world: torch.Tensor, verts: torch.Tensor) -> np.ndarray:
+    m = model_to_world.detach().double().cpu().numpy()
+    v = verts.detach().double().cpu().numpy()
+    return v @ m[:3, :3].T + m[:3, 3]
+
+
+class ReferenceState:
+    """The reference mesh the network deforms: model-frame vertices, topology and, for
+    evaluation, its world vertices, sub-region labels and target points."""
+
+    def __init__(self, verts_model, faces, verts_world=None, subregion=None, target_names=(),
+                 targets_world=None):
+        self.verts_model = torch.as_tensor(np.asarray(verts_model), dtype=torch.float32)
+        self.faces = torch.as_tensor(np.asarray(faces), dtype=torch.long)
+        self.edge_index = topology.edge_index(self.faces)
+        self.edges = topology.unique_edges(self.faces)
+        self.face_pairs = topology.face_pairs(self.faces)
+        self.verts_world = None if verts_world is None else np.asarray(verts_world, dtype=np.float64)
+        self.subregion = None if subregion is None else np.asarray(subregion)
+        self.target_names = list(target_names)
+        self.targets_world = None if targets_world is None else np.asarray(targets_world, dtype=np.float64)
+
+    @classmethod
+    def from_mesh(cls, ref, crop_shape, spacing) -> ReferenceState:
+        names = list(ref.targets)
+        return cls(ref.model_verts(crop_shape, spacing), ref.faces, ref.verts, ref.subregion, names,
+                   np.stack([ref.targets[n] for n in names]) if names else None)
+
+    def state(self) -> dict:
+        return {"verts_model": self.verts_model.numpy(), "faces": self.faces.numpy(),
+                "verts_world": self.verts_world, "subregion": self.subregion,
+                "target_names": self.target_names, "targets_world": self.targets_world}
+
+    def to(self, device) -> ReferenceState:
+        for k in ("verts_model", "faces", "edge_index", "edges", "face_pairs"):
+            setattr(self, k, getattr(self, k).to(device))
+        return self
+
+
+class GNNRegModule(L.LightningModule):
+    """CNN-GNN registration-by-segmentation (the paper's "Ours").
+
+    Network (see :class:`gnnreg.model.CNNGNN`): ``encoder_channels``, ``gnn_hidden``,
+    ``gnn_layers_per_step``, ``steps`` (M), ``alphas`` (mm along the normal, Eq. 3),
+    ``feature_levels``, ``global_pose`` ("none" = the paper; "affine"/"similarity" = ours + global).
+    ``spacing_mm`` is linked from the data config.
+
+    Loss (see :class:`gnnreg.losses.CompositeLoss`): ``lambda_*``, the three schedules,
+    ``use_curvature``, ``kappa_max``, ``displacement_weighting``, ``disp_reg``.
+
+    ``variable_reference``: train with a random training vertebra's mesh as input each step
+    (the "Variable ref." ablation; needs ``data.reference_pool: true``).
+    """
+
+    def __init__(
+        self,
+        encoder_channels: list[int] = (16, 32, 64, 128, 256),
+        gnn_hidden: int = 64,
+        gnn_layers_per_step: int = 3,
+        steps: int = 4,
+        alphas: list[float] = (-2.0, -1.0, 0.0, 1.0, 2.0),
+        feature_levels: list[int] | None = None,
+        global_pose: str = "none",
+        spacing_mm: float = 0.5,
+        lambda_seg: float = 1.0,
+        lambda_chamfer: float = 1.0,
+        lambda_norm_inter: float = 0.01,
+        lambda_norm_intra: float = 0.001,
+        lambda_edge: float = 5.0,
+        lambda_disp: float = 0.1,
+        seg_schedule: dict | float | None = None,
+        delay_schedule: dict | float | None = None,
+        edge_schedule: dict | float | None = None,
+        use_curvature: bool = True,
+        kappa_max: float = 5.0,
+        displacement_weighting: str = "inverse_length",
+        disp_reg: bool = True,
+        lr_cnn: float = 1e-4,
+        lr_gnn: float = 5e-5,
+        weight_decay: float = 0.0,
+        variable_reference: bool = False,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.network = CNNGNN(
+            encoder_channels=list(encoder_channels), gnn_hidden=gnn_hidden,
+            gnn_layers_per_step=gnn_layers_per_step, steps=steps, alphas=list(alphas),
+            spacing_mm=spacing_mm, feature_levels=feature_levels, global_pose=global_pose)
+        self.loss = CompositeLoss(
+            lambda_seg=lambda_seg, lambda_chamfer=lambda_chamfer, lambda_norm_inter=lambda_norm_inter,
+            lambda_norm_intra=lambda_norm_intra, lambda_edge=lambda_edge, lambda_disp=lambda_disp,
+            seg_schedule=seg_schedule, delay_schedule=delay_schedule, edge_schedule=edge_schedule,
+            displacement_weighting=displacement_weighting, use_curvature=use_curvature, disp_reg=disp_reg)
+        self.reference: ReferenceState | None = None
+        self.reference_pool: list[ReferenceState] = []
+        self.crop_size: tuple[int, int, int] | None = None
+
+    # ----------------------------------------------------------------- reference mesh
+    def setup(self, stage: str) -> None:
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if dm is None or getattr(dm, "reference_mesh", None) is None:
+            if self.reference is None:
+                raise RuntimeError("GNNRegModule needs a DataModule with a reference_mesh (or a checkpoint)")
+            return
+        self.set_data(dm)
+
+    def set_data(self, dm) -> None:
+        """Take the reference mesh (and pool) and the crop geometry from a set-up DataModule."""
+        spacing = dm.preprocess.spacing
+        if abs(spacing - self.hparams.spacing_mm) > 1e-9:
+            raise ValueError(f"model spacing_mm={self.hparams.spacing_mm} differs from the data's spacing "
+                             f"{spacing}: a checkpoint from an incompatible config")
+        self.crop_size = tuple(dm.preprocess.crop_size)
+        if self.reference is None:  # a checkpoint's reference wins over the data's
+            self.reference = ReferenceState.from_mesh(dm.reference_mesh, self.crop_size, spacing)
+        if self.hparams.variable_reference:
+            if not dm.reference_pool:
+                raise ValueError("variable_reference=True needs data.reference_pool: true")
+            self.reference_pool = [ReferenceState.from_mesh(r, self.crop_size, spacing)
+                                   for r in dm.reference_pool]
+        self.reference.to(self.device)
+        for r in self.reference_pool:
+            r.to(self.device)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["reference_mesh"] = self.reference.state() if self.reference is not None else None
+        checkpoint["crop_size"] = self.crop_size
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        state = checkpoint.get("reference_mesh")
+        if state is not None:
+            self.reference = ReferenceState(**state)
+        self.crop_size = checkpoint.get("crop_size")
+
+    # ----------------------------------------------------------------- forward / loss
+    def forward(self, image: torch.Tensor, reference: ReferenceState | None = None) -> dict:
+        ref = reference or self.reference
+        return self.network(image, ref.verts_model.to(image.device), ref.faces.to(image.device),
+                            ref.edge_index.to(image.device))
+
+    def _input_reference(self) -> ReferenceState:
+        if self.hparams.variable_reference and self.training and self.reference_pool:
+            i = int(torch.randint(len(self.reference_pool), (1,)))
+            return self.reference_pool[i]
+        return self.reference
+
+    def compute_loss(self, batch: dict, ref: ReferenceState, out: dict):
+        gt_weights = [torch.clamp(1.0 + k, max=self.hparams.kappa_max) for k in batch["curvature"]]
+        meshes = out["meshes"]
+        # D_p regularised on the local (GNN) part: the global affine stage, when on, is smooth by
+        # construction and would otherwise be penalised by the graph Laplacian
+        start = meshes[0] if self.network.global_pose is not None else ref.verts_model[None].to(meshes[-1])
+        disp = meshes[-1] - start
+        return self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
+                         ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"], gt_weights)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        ref = self._input_reference()
+        out = self(batch["image"], ref)
+        total, terms, weights = self.compute_loss(batch, ref, out)
+        bs = batch["image"].shape[0]
+        self.log("train/loss", total, prog_bar=True, batch_size=bs)
+        for name, value in terms.items():
+            self.log(f"train/{name}", value, batch_size=bs)
+        for name, value in weights.items():
+            self.log(f"weight/{name}", float(value), batch_size=bs)
+        return total
+
+    # ----------------------------------------------------------------- evaluation
+    def evaluate_batch(self, batch: dict) -> list[dict]:
+        """Per-vertebra Dice (voxel), ASSD (predicted vs ground-truth mesh vertices, mm) and the
+        mean TRE-reference over the sub-region target points (mm), as the paper measures them."""
+        out = self(batch["image"])
+        rows = []
+        for b in range(batch["image"].shape[0]):
+            pred_mask = (out["seg_logits"][b, 0] > 0).cpu().numpy()
+            m2w = batch["model_to_world"][b]
+            pred_world = to_world(m2w, out["meshes"][-1][b])
+            gt_world = to_world(m2w, batch["verts"][b])
+            row = {"case": batch["case"][b], "vertebra": batch["vertebra"][b],
+                   "dice": dice(pred_mask, batch["mask"][b, 0].cpu().numpy() > 0.5),
+                   "assd": point_set_assd(pred_world, gt_world)}
+            ref = self.reference
+            if ref.targets_world is not None and "targets" in batch:
+                phi = PiecewiseLinearInterpolator(ref.verts_world, pred_world)
+                moved = phi(ref.targets_world).points
+                names = batch["target_names"][b]
+                truth = batch["targets"][b].numpy()
+                errors = [np.linalg.norm(moved[ref.target_names.index(n)] - truth[i])
+                          for i, n in enumerate(names) if n in ref.target_names]
+                row["tre_reference"] = float(np.mean(errors))
+            rows.append(row)
+        return rows
+
+    def _eval_step(self, batch: dict, prefix: str) -> None:
+        for row in self.evaluate_batch(batch):
+            for key in ("dice", "assd", "tre_reference"):
+                if key in row:
+                    self.log(f"{prefix}/{key}", float(row[key]), batch_size=1, prog_bar=key != "assd")
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        out = self(batch["image"])
+        return {"case": batch["case"], "vertebra": batch["vertebra"],
+                "displacements": out["displacements"].detach().cpu(),
+                "seg_logits": out["seg_logits"].detach().cpu()}
+
+    def configure_optimizers(self):
+        cnn = list(self.network.unet.parameters())
+        cnn_ids = {id(p) for p in cnn}
+        gnn = [p for p in self.network.parameters() if id(p) not in cnn_ids]
+        return torch.optim.Adam([{"params": cnn, "lr": self.hparams.lr_cnn},
+                                 {"params": gnn, "lr": self.hparams.lr_gnn}],
+                                weight_decay=self.hparams.weight_decay)
