@@ -55,9 +55,7 @@ MIRRORED = affine(np.diag([-1.0, -0.7, 1.2]) @ np.array([[1, 0, 0], [0, 0, 1], [
 # --- surface ------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    "aff", [None, np.eye(4), SCALED, MIRRORED], ids=["voxel", "identity", "scaled", "mirrored"]
-)
+@pytest.mark.parametrize("aff", [None, np.eye(4), SCALED, MIRRORED], ids=["voxel", "identity", "scaled", "mirrored"])
 def test_sphere_surface_closed_outward_and_volume(aff):
     mask = ball_mask((32, 32, 32), (15.5, 15.2, 16.1), 10.0)
     mesh = mask_to_mesh(mask, aff)
@@ -83,9 +81,7 @@ def test_box_surface_lands_on_voxel_half_planes_in_world(aff):
     corners = np.array([[(lo, hi)[b][d] for d, b in enumerate(bits)] for bits in np.ndindex(2, 2, 2)])
     expected = corners if aff is None else apply_affine(aff, corners)
     np.testing.assert_allclose(mesh.bounds, [expected.min(0), expected.max(0)], atol=1e-9)
-    assert mesh.volume == pytest.approx(
-        10 * 14 * 6 * (1.0 if aff is None else abs(np.linalg.det(aff))), rel=0.03
-    )
+    assert mesh.volume == pytest.approx(10 * 14 * 6 * (1.0 if aff is None else abs(np.linalg.det(aff))), rel=0.03)
     assert outward_score(mesh) > 0
 
 
@@ -120,9 +116,7 @@ def test_check_closed_manifold_names_each_problem():
     with pytest.raises(ValueError, match="mixed.*winding"):
         check_closed_manifold(trimesh.Trimesh(good.vertices, faces, process=False), "mixed")
     with pytest.raises(ValueError, match="inside-out.*inward"):
-        check_closed_manifold(
-            trimesh.Trimesh(good.vertices, good.faces[:, ::-1], process=False), "inside-out"
-        )
+        check_closed_manifold(trimesh.Trimesh(good.vertices, good.faces[:, ::-1], process=False), "inside-out")
     faces = good.faces.copy()
     faces[0, 1] = faces[0, 0]
     with pytest.raises(ValueError, match="flat.*degenerate"):
@@ -189,15 +183,21 @@ def test_decimate_hits_vertex_count_and_stays_closed(genus):
     if genus == 0:
         mesh = mask_to_mesh(ball_mask((32, 32, 32), (15.5, 15.5, 15.5), 11.0))
     else:
-        mesh = trimesh.creation.torus(
-            major_radius=10.0, minor_radius=4.0, major_sections=64, minor_sections=32
-        )
+        mesh = trimesh.creation.torus(major_radius=10.0, minor_radius=4.0, major_sections=64, minor_sections=32)
     target = 700
     out = decimate(mesh, target)
     assert abs(len(out.vertices) - target) <= 0.05 * target
     check_closed_manifold(out, "decimated")
     assert out.euler_number == mesh.euler_number
     assert out.volume == pytest.approx(mesh.volume, rel=0.03)
+
+
+def test_decimate_reports_a_broken_result(monkeypatch):
+    sphere = trimesh.creation.icosphere(3)
+    holey = trimesh.Trimesh(sphere.vertices, sphere.faces[1:], process=False)
+    monkeypatch.setattr(trimesh.Trimesh, "simplify_quadric_decimation", lambda self, face_count: holey)
+    with pytest.raises(ValueError, match="L4: could not decimate.*not watertight"):
+        decimate(sphere, 100, name="L4")
 
 
 def test_decimate_rejects_upsampling():

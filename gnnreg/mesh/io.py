@@ -107,9 +107,7 @@ def write_ply(
     if labels is not None:
         labels = np.asarray(labels)
         if labels.shape != (n,) or not np.issubdtype(labels.dtype, np.integer):
-            raise ValueError(
-                f"{path}: labels must be integer of shape ({n},), got {labels.dtype} {labels.shape}"
-            )
+            raise ValueError(f"{path}: labels must be integer of shape ({n},), got {labels.dtype} {labels.shape}")
         columns.append(("label", labels.astype("<i4")))
     if colors is not None:
         colors = np.asarray(colors)

@@ -93,9 +93,7 @@ def vertex_labels_from_volume(verts_voxel: np.ndarray, label_volume: np.ndarray)
     return label_volume[src[0], src[1], src[2]].astype(np.int64)
 
 
-def target_points(
-    verts: np.ndarray, labels: np.ndarray, names: Sequence[str] = SUBREGIONS
-) -> dict[str, np.ndarray]:
+def target_points(verts: np.ndarray, labels: np.ndarray, names: Sequence[str] = SUBREGIONS) -> dict[str, np.ndarray]:
     """Target point of each category: the mean of its vertices' coordinates (paper Sec. 3).
 
     ``names[i]`` is the category with label ``i + 1``. Raises ``ValueError`` naming any category
@@ -198,8 +196,6 @@ def write_planes(path: str | os.PathLike, planes: Mapping) -> None:
     doc = {
         "format": PLANES_FORMAT,
         "frame": "world",
-        "planes": {
-            name: {"point": p["point"].tolist(), "normal": p["normal"].tolist()} for name, p in planes.items()
-        },
+        "planes": {name: {"point": p["point"].tolist(), "normal": p["normal"].tolist()} for name, p in planes.items()},
     }
     atomic_write_bytes(path, (json.dumps(doc, indent=2) + "\n").encode("utf-8"))

@@ -124,9 +124,7 @@ def smooth_reference(mesh: trimesh.Trimesh, iterations: int = 100) -> trimesh.Tr
         raise ValueError(f"iterations must be >= 0, got {iterations}")
     out = mesh.copy()
     if iterations:
-        trimesh.smoothing.filter_taubin(
-            out, lamb=TAUBIN_LAMBDA, nu=TAUBIN_MU, iterations=iterations + iterations % 2
-        )
+        trimesh.smoothing.filter_taubin(out, lamb=TAUBIN_LAMBDA, nu=TAUBIN_MU, iterations=iterations + iterations % 2)
     return out
 
 
@@ -143,8 +141,7 @@ def check_closed_manifold(mesh: trimesh.Trimesh, name: str) -> None:
     tiny = areas <= DEGENERATE_AREA_FRACTION * max(float(areas.mean()), np.finfo(float).tiny)
     if repeated.any() or tiny.any():
         raise ValueError(
-            f"{name}: mesh has {int((repeated | tiny).sum())} degenerate faces "
-            "(repeated vertex index or zero area)"
+            f"{name}: mesh has {int((repeated | tiny).sum())} degenerate faces (repeated vertex index or zero area)"
         )
     if not mesh.is_watertight:
         raise ValueError(f"{name}: mesh is not watertight (some edge is not shared by exactly two faces)")
