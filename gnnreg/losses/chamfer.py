@@ -1,0 +1,128 @@
+"""Curvature-weighted Chamfer loss L_chamfer (appendix Eq. loss-chamfer) and the nearest-vertex
+correspondences it shares with the inter-mesh normal loss.
+
+Points are (V, 3) or, with a batch dimension, (B, V, 3); batched inputs must have the same
+number of points in every sample (loop over samples otherwise, as :class:`CompositeLoss` does).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+#: Largest number of pairwise distances materialised at once by :func:`nearest_index`.
+MAX_PAIRWISE = 20_000_000
+
+
+def check_points(name: str, points: torch.Tensor) -> None:
+    """Raise ValueError unless ``points`` is a floating (V, 3) or (B, V, 3) tensor with V > 0."""
+    if not isinstance(points, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(points).__name__}")
+    if points.ndim not in (2, 3) or points.shape[-1] != 3 or points.shape[-2] == 0:
+        raise ValueError(f"{name}: expected shape (V, 3) or (B, V, 3) with V > 0, got {tuple(points.shape)}")
+    if not points.is_floating_point():
+        raise ValueError(f"{name}: expected a floating-point tensor, got {points.dtype}")
+
+
+def check_point_pair(a_name: str, a: torch.Tensor, b_name: str, b: torch.Tensor) -> None:
+    """Both point sets valid and equally batched (both unbatched or the same batch size)."""
+    check_points(a_name, a)
+    check_points(b_name, b)
+    if a.ndim != b.ndim or (a.ndim == 3 and a.shape[0] != b.shape[0]):
+        raise ValueError(
+            f"{a_name} {tuple(a.shape)} and {b_name} {tuple(b.shape)} must both be unbatched "
+            "or have the same batch size"
+        )
+
+
+NEAREST_METHODS = ("auto", "kdtree", "cdist")
+
+
+@torch.no_grad()
+def nearest_index(
+    query: torch.Tensor, ref: torch.Tensor, method: str = "auto", max_pairwise: int = MAX_PAIRWISE
+) -> torch.Tensor:
+    """Index (..., Q) of the nearest ``ref`` point for every ``query`` point (Euclidean, exact).
+
+    ``method="cdist"``: brute force with ``torch.cdist`` + ``argmin``, chunked over query rows so
+    that at most ``max_pairwise`` distances exist at once (the fast path on a GPU).
+    ``method="kdtree"``: scipy's ``cKDTree`` (on a CPU, 10k x 40k points take milliseconds
+    instead of about 10 s of brute force). ``"auto"`` picks the k-d tree for finite CPU
+    tensors, else ``cdist`` (whose NaN distances then surface as a NaN loss, not an exception).
+    No gradient: the arg-min is piecewise constant; losses recompute the distances to the
+    selected points, so gradients flow through those.
+    """
+    if method not in NEAREST_METHODS:
+        raise ValueError(f"method: expected one of {NEAREST_METHODS}, got {method!r}")
+    q, r = query.detach(), ref.detach()
+    on_cpu = q.device.type == "cpu" and r.device.type == "cpu"
+    finite = bool(torch.isfinite(q).all()) and bool(torch.isfinite(r).all())
+    if method == "kdtree" and not finite:
+        raise ValueError("nearest_index: points contain NaN/inf; the k-d tree needs finite coordinates")
+    if method == "kdtree" or (method == "auto" and on_cpu and finite):
+        qs = q.reshape(-1, *q.shape[-2:]).cpu().double().numpy()
+        rs = r.reshape(-1, *r.shape[-2:]).cpu().double().numpy()
+        idx = np.stack([cKDTree(rs[b]).query(qs[b], k=1)[1] for b in range(len(qs))])
+        return torch.as_tensor(idx, dtype=torch.long, device=query.device).reshape(q.shape[:-1])
+    batch = q.shape[0] if q.ndim == 3 else 1
+    rows = max(1, max_pairwise // max(1, batch * r.shape[-2]))
+    chunks = [torch.cdist(q[..., i : i + rows, :], r).argmin(dim=-1) for i in range(0, q.shape[-2], rows)]
+    return torch.cat(chunks, dim=-1)
+
+
+def nearest_neighbours(
+    pred_verts: torch.Tensor, gt_verts: torch.Tensor, method: str = "auto"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest-vertex correspondences in both directions, ``(gt_to_pred, pred_to_gt)``.
+
+    ``gt_to_pred[..., u]`` is the index of v~ = argmin_v ||u - v||^2 in the predicted mesh and
+    ``pred_to_gt[..., v]`` that of u~ = argmin_u ||v - u||^2 in the ground truth, as used by
+    Eq. loss-chamfer and the inter-mesh normal distance.
+    """
+    check_point_pair("pred_verts", pred_verts, "gt_verts", gt_verts)
+    return nearest_index(gt_verts, pred_verts, method), nearest_index(pred_verts, gt_verts, method)
+
+
+def gather_points(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``values[..., index, :]`` per batch element: (…, N, C) gathered by (…, M) -> (…, M, C)."""
+    return torch.gather(values, -2, index.unsqueeze(-1).expand(*index.shape, values.shape[-1]))
+
+
+def curvature_weighted_chamfer(
+    pred_verts: torch.Tensor,
+    gt_verts: torch.Tensor,
+    gt_weights: torch.Tensor,
+    nearest: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """Curvature-weighted Chamfer distance, appendix Eq. (loss-chamfer):
+
+        L = 1/|V_gt| sum_u k(u) min_v ||u - v||^2  +  1/|V_p| sum_v k(u~) min_u ||v - u||^2,
+
+    with u~ the ground-truth vertex nearest to v, so both directions weight a pair by the
+    curvature of its ground-truth end.
+
+    Args:
+        pred_verts: predicted vertices (V, 3) or (B, V, 3); the loss is differentiable w.r.t. them.
+        gt_verts: ground-truth vertices (U, 3) or (B, U, 3).
+        gt_weights: k(u | k_max) = min(1 + mean_curvature(u), k_max) per ground-truth vertex,
+            shape (U,) or (B, U), precomputed by the data layer. All ones gives the classical
+            Chamfer distance (the paper's "Classical chamfer" ablation).
+        nearest: optional ``(gt_to_pred, pred_to_gt)`` from :func:`nearest_neighbours`, to share
+            the neighbour search with :func:`gnnreg.losses.normals.inter_normal_distance`.
+
+    Returns the scalar loss, averaged over the batch.
+    """
+    check_point_pair("pred_verts", pred_verts, "gt_verts", gt_verts)
+    if gt_weights.shape != gt_verts.shape[:-1]:
+        raise ValueError(
+            f"gt_weights: expected shape {tuple(gt_verts.shape[:-1])} (one weight per gt vertex), "
+            f"got {tuple(gt_weights.shape)}"
+        )
+    gt_to_pred, pred_to_gt = nearest if nearest is not None else nearest_neighbours(pred_verts, gt_verts)
+    weights = gt_weights.to(pred_verts.dtype)
+    gt_term = weights * ((gt_verts - gather_points(pred_verts, gt_to_pred)) ** 2).sum(-1)
+    pred_term = torch.gather(weights, -1, pred_to_gt) * ((pred_verts - gather_points(gt_verts, pred_to_gt)) ** 2).sum(
+        -1
+    )
+    return gt_term.mean() + pred_term.mean()

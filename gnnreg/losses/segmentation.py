@@ -1,0 +1,27 @@
+"""Segmentation loss L_seg (appendix "Segmentation Loss")."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def bce_segmentation(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Binary cross entropy between the predicted soft mask and the binary ground truth.
+
+    L_seg = -(1/N) sum_i [Y_gt,i log Y_p,i + (1 - Y_gt,i) log(1 - Y_p,i)] with Y_p = sigmoid(logits),
+    averaged over all N voxels (and the batch). Computed from the logits with
+    ``binary_cross_entropy_with_logits`` (log-sum-exp form), which stays finite where
+    ``sigmoid`` saturates to exactly 0 or 1.
+
+    Args:
+        logits: raw network output, any shape, e.g. (B, 1, D, H, W).
+        target: ground-truth mask of the same shape, values in {0, 1} (bool, int or float).
+    """
+    if logits.shape != target.shape:
+        raise ValueError(
+            f"bce_segmentation: logits shape {tuple(logits.shape)} != target shape {tuple(target.shape)}"
+        )
+    if not logits.is_floating_point():
+        raise ValueError(f"bce_segmentation: logits must be floating point, got {logits.dtype}")
+    return F.binary_cross_entropy_with_logits(logits, target.to(logits.dtype), reduction="mean")
