@@ -1,0 +1,537 @@
+"""Lumbar vertebra CT phantoms: the project's embedded default data.
+
+No public spine CT can be downloaded here, so the demo, training and tests use synthetic cases
+that look like the paper's data (Li et al., MIDL 2023, Sec. 3): a complete central vertebra L3
+(VerSe label 22) with its ten sub-regions (SP, RL, LL, RTP, LTP, RAP, LAP, RP, LP, VB) and the
+partial neighbours L2 (21) above and L4 (23) below, cut off by the image border.
+
+Geometry. Each vertebra is an implicit solid built in a vertebra-local anatomical frame (mm,
++x patient right, +y anterior, +z superior, origin at the centre of the vertebral body's
+posterior wall): one smooth signed-distance primitive per part (a waisted superelliptic cylinder
+for the body, tapered rounded boxes along a centre-line for the processes, laminae and
+pedicles), combined by a polynomial smooth-min (blend ``BLEND_MM``) and with the vertebral canal
+(an elliptic cylinder) smoothly subtracted, so the bone is one solid ring around an open canal.
+A voxel's sub-region is the part whose primitive is the most inside (smallest distance; ties go
+to the part listed first in :data:`gnnreg.SUBREGIONS`), so the ten labels partition the mask.
+
+Variability. Every part has its own size and angle jitter (left and right sampled separately),
+the vertebra is posed (rotation about each axis, offset inside the field of view) and warped by a
+smooth random displacement of a few low-frequency sine modes (:func:`_warp`).
+
+Intensities (HU). Fat outside a soft-tissue cylinder, CSF in the canal, discs between the bodies,
+bone with a ~1 mm cortical shell over cancellous bone. The Gaussian blur of the scanner (sigma
+``blur_mm``) plus the partial-volume box of a voxel are applied analytically on the signed
+distance d: a layer boundary at depth t contributes ``(I_in - I_out) * Phi((-d - t) / sigma)``
+with ``sigma^2 = blur^2 + spacing^2 / 12`` (exact for a locally flat surface), so a 2 mm
+phantom shows the same anatomy as a 0.5 mm one without staircase aliasing. Spatially correlated
+Gaussian noise is added last.
+
+Orientation. The scene is defined in world (RAS mm) coordinates; the voxel grid is a box of
+:data:`FOV_MM` around the central vertebra, optionally tilted (``oblique_deg``) and stored in any
+axis-code order (``orientation``), with the affine describing it, so world positions of every
+structure do not depend on how the array is stored.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+from scipy import ndimage
+from scipy.special import ndtr
+
+from data_modules.io import save_nifti
+from gnnreg import SUBREGIONS
+from gnnreg.atomic import atomic_dir
+
+GENERATOR_VERSION = "1"
+#: VerSe labels of the three vertebrae in a phantom: the central L3 and its partial neighbours.
+VERTEBRA_LABELS: dict[int, str] = {21: "L2", 22: "L3", 23: "L4"}
+CENTRAL_LABEL = 22
+#: physical field of view (x, y, z) in mm, the same at every spacing
+FOV_MM = (130.0, 130.0, 80.0)
+#: minimal distance (mm) between the central vertebra and the image border
+MARGIN_MM = 8.0
+BLEND_MM = 2.0
+_FAR = np.float32(1.0e3)
+_CHUNK = 1 << 20  # voxels evaluated at once (bounds memory at fine spacing)
+
+
+@dataclass
+class PhantomCase:
+    """One synthetic CT case (arrays indexed (i, j, k); ``affine`` maps voxel -> RAS world mm)."""
+
+    name: str
+    image: np.ndarray  # int16 HU
+    labels: np.ndarray  # uint8, VERTEBRA_LABELS
+    subregions: np.ndarray  # uint8, 1..10 = SUBREGIONS of the central vertebra, 0 elsewhere
+    affine: np.ndarray  # 4x4
+    params: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------
+# signed-distance primitives (points are (N, 3) float32 arrays in the vertebra-local frame)
+
+
+def _smin(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
+    """Polynomial smooth minimum: ``min(a, b) - h^2 k / 4`` with ``h = max(k - |a - b|, 0) / k``."""
+    h = np.maximum(k - np.abs(a - b), 0.0) / k
+    return np.minimum(a, b) - h * h * (k * 0.25)
+
+
+def _smax(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
+    return -_smin(-a, -b, k)
+
+
+def _superellipse(x: np.ndarray, y: np.ndarray, a, b, n: float) -> np.ndarray:
+    """Signed distance estimate ``F / |grad F|`` to the superellipse ``|x/a|^n + |y/b|^n = 1``
+    (``F = (|x/a|^n + |y/b|^n)^(1/n) - 1``); first-order exact near the curve."""
+    u = np.abs(x) / a + 1e-6
+    v = np.abs(y) / b + 1e-6
+    un, vn = u**n, v**n
+    g = un + vn
+    root = g ** (1.0 / n)
+    common = root / g
+    gx = common * un / u / a
+    gy = common * vn / v / b
+    d = (root - 1.0) / np.sqrt(gx * gx + gy * gy)
+    return np.maximum(d, -np.minimum(a, b))
+
+
+def _capped(d_xy: np.ndarray, d_z: np.ndarray, r: float) -> np.ndarray:
+    """Intersection of a 2-D profile (distance ``d_xy``) and a slab (``d_z``), edges rounded by r."""
+    qx = d_xy + r
+    qz = d_z + r
+    outside = np.sqrt(np.maximum(qx, 0.0) ** 2 + np.maximum(qz, 0.0) ** 2)
+    return outside + np.minimum(np.maximum(qx, qz), 0.0) - r
+
+
+def _body(q: np.ndarray, p: dict) -> np.ndarray:
+    """Vertebral body: superelliptic cylinder with waisted (concave) sides and rounded rims."""
+    x, y, z = q[:, 0], q[:, 1] - p["y"], q[:, 2]
+    h = p["height"] / 2.0
+    t = np.clip(z / h, -1.0, 1.0)
+    s = 1.0 - p["waist"] * (1.0 - t * t)
+    d_xy = _superellipse(x, y, p["width"] / 2.0 * s, p["depth"] / 2.0 * s, p["exponent"])
+    return _capped(d_xy, np.abs(z) - h, p["rim"])
+
+
+def _disc(q: np.ndarray, p: dict) -> np.ndarray:
+    """Intervertebral disc: an elliptic cylinder of height ``height`` centred on the origin."""
+    d_xy = _superellipse(q[:, 0], q[:, 1], p["width"] / 2.0, p["depth"] / 2.0, p["exponent"])
+    return _capped(d_xy, np.abs(q[:, 2]) - p["height"] / 2.0, 1.0)
+
+
+def _canal(q: np.ndarray, p: dict) -> np.ndarray:
+    """Vertebral canal: an elliptic cylinder along z (unbounded)."""
+    return _superellipse(q[:, 0], q[:, 1] - p["y"], p["half_width"], p["half_depth"], 2.0)
+
+
+def _segment_box(q: np.ndarray, p: dict) -> np.ndarray:
+    """Rounded box along the segment ``a -> b`` (half sizes ``half_up`` along the part of ``up``
+    normal to the segment, ``half_side`` across), cross-section scaled linearly from 1 at ``a`` to
+    ``taper`` at ``b``; exact rounded-box distance when ``taper == 1``."""
+    a, b = np.asarray(p["a"], np.float32), np.asarray(p["b"], np.float32)
+    axis = b - a
+    length = float(np.linalg.norm(axis))
+    u = axis / length
+    up = np.asarray(p["up"], np.float32)
+    w = up - up.dot(u) * u
+    w /= np.linalg.norm(w)
+    v = np.cross(u, w)
+    rel = q - (a + b) / 2.0
+    lu, lw, lv = rel @ u, rel @ w, rel @ v
+    s = 1.0 + (p.get("taper", 1.0) - 1.0) * np.clip(lu / length + 0.5, 0.0, 1.0)
+    r = p["round"] * s
+    qu = np.abs(lu) - (length / 2.0)
+    qw = np.abs(lw) - (p["half_up"] * s - r)
+    qv = np.abs(lv) - (p["half_side"] * s - r)
+    outside = np.sqrt(np.maximum(qu + r, 0.0) ** 2 + np.maximum(qw, 0.0) ** 2 + np.maximum(qv, 0.0) ** 2)
+    return outside + np.minimum(np.maximum(np.maximum(qu + r, qw), qv), 0.0) - r
+
+
+# ----------------------------------------------------------------------------------------------
+# vertebra shape: parameters and the ten parts
+
+
+def _jitter(rng: np.random.Generator, sd: float, limit: float = 0.15) -> float:
+    """A multiplicative size factor ``1 + N(0, sd)`` clipped to ``1 +- limit``."""
+    return float(1.0 + np.clip(rng.normal(0.0, sd), -limit, limit))
+
+
+def _sample_vertebra(rng: np.random.Generator, sd: float, scale: float) -> dict:
+    """Sample one lumbar vertebra's part parameters (mm, local frame). ``sd`` is the relative
+    size spread of each part, ``scale`` the vertebra's overall size (1 = typical L3)."""
+
+    def j(value: float) -> float:
+        return value * scale * _jitter(rng, sd)
+
+    def angle(mean_deg: float, sd_deg: float) -> float:
+        return math.radians(mean_deg + float(np.clip(rng.normal(0.0, sd_deg * sd / 0.08), -12, 12)))
+
+    body = {"width": j(46.0), "depth": j(32.0), "height": j(25.0), "waist": 0.08 * _jitter(rng, 2 * sd, 0.4),
+            "exponent": 2.6 * _jitter(rng, sd / 2), "rim": 2.0}
+    body["y"] = body["depth"] / 2.0  # origin on the posterior wall of the body
+    canal = {"half_width": j(11.0), "half_depth": j(8.5)}
+    canal["y"] = -canal["half_depth"]
+    back = -2.0 * canal["half_depth"]  # posterior border of the canal
+    parts: dict = {"body": body, "canal": canal}
+    lam_mid = (j(1.0), back - 3.0 * _jitter(rng, sd), -3.0 * _jitter(rng, sd))
+    for side, s in (("R", 1.0), ("L", -1.0)):
+        px = canal["half_width"] + j(4.5)
+        pz = 3.0 * _jitter(rng, sd)
+        ped_end = back + 1.0
+        parts[f"{side}P"] = {"a": (s * px, body["y"] * 0.6, pz), "b": (s * px, ped_end, pz), "up": (0, 0, 1),
+                             "half_up": j(7.0), "half_side": j(4.5), "round": 3.5}
+        parts[f"{side}L"] = {"a": (s * (px - 0.5), back, 0.0), "b": (s * lam_mid[0], lam_mid[1], lam_mid[2]),
+                             "up": (0, 0, 1), "half_up": j(9.0), "half_side": j(3.0), "round": 2.5}
+        sweep, elev, length = angle(10.0, 6.0), angle(5.0, 5.0), j(23.0)
+        base = np.array([s * (px + 1.5), back + 4.0, pz])
+        tip = base + length * np.array([s * math.cos(sweep) * math.cos(elev), -math.sin(sweep), math.sin(elev)])
+        parts[f"{side}TP"] = {"a": tuple(base), "b": tuple(tip), "up": (0, 0, 1), "half_up": j(4.5),
+                              "half_side": j(2.8), "round": 2.2, "taper": 0.65}
+        sap_h, sap_tilt = j(14.0), angle(8.0, 5.0)
+        sap_a = np.array([s * (px + 1.0), back, 1.0])
+        parts[f"{side}SAP"] = {"a": tuple(sap_a), "b": tuple(sap_a + sap_h * np.array(
+            [s * math.sin(sap_tilt), -math.sin(sap_tilt), math.cos(sap_tilt)])), "up": (1, 0, 0),
+            "half_up": j(3.0), "half_side": j(5.0), "round": 2.5}
+        iap_h, iap_tilt = j(14.0), angle(8.0, 5.0)
+        iap_a = np.array([s * (px - 1.0), back - 2.5, 1.0])
+        parts[f"{side}IAP"] = {"a": tuple(iap_a), "b": tuple(iap_a + iap_h * np.array(
+            [-s * math.sin(iap_tilt), -0.5 * math.sin(iap_tilt), -math.cos(iap_tilt)])), "up": (1, 0, 0),
+            "half_up": j(3.0), "half_side": j(4.5), "round": 2.5}
+    sp_len, sp_down = j(29.0), angle(15.0, 6.0)
+    sp_a = np.array([0.0, lam_mid[1], lam_mid[2]])
+    sp_b = sp_a + sp_len * np.array([0.0, -math.cos(sp_down), -math.sin(sp_down)])
+    parts["SP"] = {"a": tuple(sp_a), "b": tuple(sp_b),
+                   "up": (0, 0, 1), "half_up": j(9.5), "half_side": j(4.0), "round": 2.5, "taper": 1.05}
+    return _plain(parts)
+
+
+def _plain(obj):
+    """Recursively convert numpy scalars / tuples to JSON-serialisable floats and lists."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (np.integer, int)) and not isinstance(obj, bool):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        return float(obj)
+    return obj
+
+
+#: the parts making up each sub-region, in :data:`gnnreg.SUBREGIONS` order
+_REGION_PARTS = {"SP": ("SP",), "RL": ("RL",), "LL": ("LL",), "RTP": ("RTP",), "LTP": ("LTP",),
+                 "RAP": ("RSAP", "RIAP"), "LAP": ("LSAP", "LIAP"), "RP": ("RP",), "LP": ("LP",), "VB": ("body",)}
+
+
+def _vertebra(q: np.ndarray, shape: dict, *, regions: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Signed distance (mm, < 0 inside) of one vertebra at local points ``q``, and, when
+    ``regions``, the sub-region id (1..10) of the most-inside part at each point."""
+    region_d, union = [], None
+    for name in SUBREGIONS:
+        region = None
+        for part in _REGION_PARTS[name]:
+            d = _body(q, shape["body"]) if part == "body" else _segment_box(q, shape[part])
+            union = d if union is None else _smin(union, d, BLEND_MM)  # blend every part, facets too
+            region = d if region is None else np.minimum(region, d)
+        region_d.append(region)
+    solid = _smax(union, -_canal(q, shape["canal"]), 1.0)
+    region = (np.argmin(np.stack(region_d), axis=0) + 1).astype(np.uint8) if regions else None
+    return solid, region
+
+
+def _local_bounds(shape: dict, pad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned local-frame box containing the vertebra, padded by ``pad`` mm."""
+    pts = [np.array(shape[k][e]) for k in shape if "a" in shape[k] for e in ("a", "b")]
+    b = shape["body"]
+    pts += [np.array([sx * b["width"] / 2, y, sz * b["height"] / 2])
+            for sx in (-1, 1) for y in (0.0, b["depth"]) for sz in (-1, 1)]
+    pts = np.stack(pts)
+    reach = 10.0 + pad
+    return pts.min(0) - reach, pts.max(0) + reach
+
+
+# ----------------------------------------------------------------------------------------------
+# pose and non-rigid warp
+
+
+def _rotation(deg: tuple[float, float, float]) -> np.ndarray:
+    """Rotation ``Rz @ Ry @ Rx`` from angles (degrees) about the x, y and z axes."""
+    ax, ay, az = np.radians(deg)
+    rx = np.array([[1, 0, 0], [0, math.cos(ax), -math.sin(ax)], [0, math.sin(ax), math.cos(ax)]])
+    ry = np.array([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
+    rz = np.array([[math.cos(az), -math.sin(az), 0], [math.sin(az), math.cos(az), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _sample_warp(rng: np.random.Generator, amplitude: float, modes: int = 4) -> list[dict]:
+    """Random low-frequency displacement modes (wavelength 60-120 mm, per-component amplitude
+    ``amplitude`` mm): RMS displacement about ``amplitude * sqrt(1.5 * modes)``/sqrt(2)."""
+    out = []
+    for _ in range(modes):
+        direction = rng.normal(size=3)
+        out.append({"k": (2 * math.pi / rng.uniform(60.0, 120.0) * direction / np.linalg.norm(direction)),
+                    "phase": rng.uniform(0, 2 * math.pi), "amp": rng.normal(0.0, amplitude, 3)})
+    return _plain(out)
+
+
+def _warp(q: np.ndarray, modes: list[dict]) -> np.ndarray:
+    """Smooth non-rigid warp ``q + sum_m amp_m sin(k_m . q + phase_m)`` of local points."""
+    out = q.copy()
+    for m in modes:
+        out += np.sin(q @ np.asarray(m["k"], np.float32) + np.float32(m["phase"]))[:, None] * np.asarray(
+            m["amp"], np.float32)
+    return out
+
+
+def _warp_bound(modes: list[dict]) -> float:
+    return float(sum(np.linalg.norm(m["amp"]) for m in modes))
+
+
+# ----------------------------------------------------------------------------------------------
+# the scene: three vertebrae, two discs, soft tissue
+
+
+def _sample_scene(rng: np.random.Generator) -> dict:
+    """Sample shapes, poses (in the L3 frame), discs and tissue/intensity parameters."""
+    l3 = _sample_vertebra(rng, 0.08, 1.0)
+    scene = {"L3": {"shape": l3, "warp": _sample_warp(rng, 1.0), "rotation_deg": [0.0, 0.0, 0.0],
+                    "offset": [0.0, 0.0, 0.0]}}
+    discs = {}
+    for name, sign, scale in (("L2", 1.0, 0.97), ("L4", -1.0, 1.03)):
+        shape = _sample_vertebra(rng, 0.04, scale * _jitter(rng, 0.03))
+        gap = rng.uniform(9.0, 13.0)
+        dz = l3["body"]["height"] / 2 + gap + shape["body"]["height"] / 2
+        lordosis = sign * rng.uniform(2.0, 7.0)  # lumbar lordosis: neighbours tilt towards the back
+        rel_rot = [float(lordosis + rng.normal(0, 2)), float(rng.normal(0, 2)), float(rng.normal(0, 2))]
+        offset = [float(rng.normal(0, 1.0)), float(rng.normal(0, 1.5)), float(sign * dz)]
+        scene[name] = {"shape": shape, "warp": _sample_warp(rng, 0.6), "rotation_deg": rel_rot, "offset": offset}
+        width = (l3["body"]["width"] + shape["body"]["width"]) / 2 + 2.0
+        depth = (l3["body"]["depth"] + shape["body"]["depth"]) / 2 + 2.0
+        neighbour_centre = np.asarray(offset) + _rotation(rel_rot) @ np.array([0.0, shape["body"]["y"], 0.0])
+        mid = (np.array([0.0, l3["body"]["y"], 0.0]) + neighbour_centre) / 2
+        discs[name] = {"center": mid, "rotation_deg": [r / 2 for r in rel_rot], "width": width, "depth": depth,
+                       "height": gap + 2.0, "exponent": 2.4}
+    scene["discs"] = discs
+    scene["tissue"] = {"center": [rng.normal(0, 3), rng.uniform(0, 10)], "half_width": rng.uniform(50, 60),
+                       "half_depth": rng.uniform(45, 55)}
+    scene["hu"] = {"cortical": rng.uniform(800, 1500), "cancellous": rng.uniform(150, 300),
+                   "disc": rng.uniform(80, 100), "tissue": rng.uniform(30, 50), "fat": rng.uniform(-120, -80),
+                   "csf": rng.uniform(5, 25), "cortical_mm": rng.uniform(0.8, 1.2), "blur_mm": rng.uniform(0.5, 0.8),
+                   "noise": rng.uniform(20, 40)}
+    return _plain(scene)
+
+
+def _frames(scene: dict, pose: np.ndarray, origin: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """World -> local maps ``q = (p - c) @ R`` (R local -> world rotation, c local origin in world)
+    of each vertebra and disc."""
+    frames = {"L3": (pose, origin)}
+    for name in ("L2", "L4"):
+        rel = _rotation(scene[name]["rotation_deg"])
+        frames[name] = (pose @ rel, origin + pose @ np.asarray(scene[name]["offset"]))
+        disc = scene["discs"][name]
+        frames[f"disc_{name}"] = (pose @ _rotation(disc["rotation_deg"]), origin + pose @ np.asarray(disc["center"]))
+    return frames
+
+
+def _local(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    rot, c = frame
+    return ((points - c) @ rot).astype(np.float32)
+
+
+def _vertebra_world(points: np.ndarray, vert: dict, frame, *, regions: bool):
+    """Distance (far value outside its bounding box) and regions of one vertebra at world points."""
+    d = np.full(len(points), _FAR, np.float32)
+    reg = np.zeros(len(points), np.uint8) if regions else None
+    q = _local(points, frame)
+    lo, hi = _local_bounds(vert["shape"], _warp_bound(vert["warp"]) + 4.0)
+    inside = np.flatnonzero(np.all((q >= lo) & (q <= hi), axis=1))
+    if inside.size:
+        dv, rv = _vertebra(_warp(q[inside], vert["warp"]), vert["shape"], regions=regions)
+        d[inside] = dv
+        if regions:
+            reg[inside] = rv
+    return d, reg
+
+
+def _render(points: np.ndarray, scene: dict, frames: dict, sigma: float):
+    """HU (float32, noise-free), vertebra labels and central sub-regions at world ``points``."""
+    hu = scene["hu"]
+    tissue = scene["tissue"]
+    q3 = _local(points, frames["L3"])
+    d_env = _superellipse(q3[:, 0] - tissue["center"][0], q3[:, 1] - tissue["center"][1],
+                          tissue["half_width"], tissue["half_depth"], 2.0)
+    image = hu["fat"] + (hu["tissue"] - hu["fat"]) * ndtr(-d_env / sigma)
+    d_canal = _canal(q3, scene["L3"]["shape"]["canal"])
+    image += (hu["csf"] - image) * ndtr(-d_canal / sigma)
+    for name in ("L2", "L4"):
+        d_disc = _disc(_local(points, frames[f"disc_{name}"]), scene["discs"][name])
+        image += (hu["disc"] - image) * ndtr(-d_disc / sigma)
+    dists, regions = [], None
+    for name in ("L2", "L3", "L4"):
+        d, reg = _vertebra_world(points, scene[name], frames[name], regions=name == "L3")
+        dists.append(d)
+        regions = reg if reg is not None else regions
+    dists = np.stack(dists)
+    owner = np.argmin(dists, axis=0)
+    d_bone = dists[owner, np.arange(len(points))]
+    image += (hu["cortical"] - image) * ndtr(-d_bone / sigma)
+    image += (hu["cancellous"] - hu["cortical"]) * ndtr((-d_bone - hu["cortical_mm"]) / sigma)
+    labels = np.where(d_bone < 0, owner + 21, 0).astype(np.uint8)
+    subregions = np.where(labels == CENTRAL_LABEL, regions, 0).astype(np.uint8)
+    return image.astype(np.float32), labels, subregions
+
+
+def _central_bounds(scene: dict, frames: dict, step: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """World bounding box of the central vertebra, from its distance on a ``step`` mm grid
+    (padded by ``step``)."""
+    rot, c = frames["L3"]
+    lo, hi = _local_bounds(scene["L3"]["shape"], _warp_bound(scene["L3"]["warp"]))
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = corners @ rot.T + c
+    axes = [np.arange(a, b + step, step) for a, b in zip(corners.min(0), corners.max(0), strict=True)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    d, _ = _vertebra_world(grid, scene["L3"], frames["L3"], regions=False)
+    inside = grid[d < 0]
+    return inside.min(0) - step, inside.max(0) + step
+
+
+# ----------------------------------------------------------------------------------------------
+# public API
+
+
+def _tilt(deg: float) -> np.ndarray:
+    """Rotation by ``deg`` about the fixed axis (1, 1, 0)/sqrt(2): the oblique direction cosines."""
+    axis = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    t = math.radians(deg)
+    return np.eye(3) + math.sin(t) * k + (1 - math.cos(t)) * k @ k
+
+
+def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", oblique_deg: float = 0.0,
+                 name: str | None = None) -> PhantomCase:
+    """Generate one lumbar CT phantom (see the module docstring).
+
+    The anatomy depends on ``seed`` only; ``spacing`` (isotropic, mm), ``orientation`` (three axis
+    codes, e.g. ``"RAS"``, ``"PIR"``, ``"LPS"``) and ``oblique_deg`` (tilt of the grid about the
+    world axis (1, 1, 0)) change only how it is sampled and stored. Same arguments -> identical
+    arrays."""
+    if not (isinstance(spacing, (int, float)) and 0.2 <= spacing <= 5.0):
+        raise ValueError(f"make_phantom: spacing must be a number of mm in [0.2, 5], got {spacing!r}")
+    codes = tuple(str(orientation).upper())
+    try:
+        target = nib.orientations.axcodes2ornt(codes)
+        if len(codes) != 3 or np.isnan(target).any():
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"make_phantom: orientation must be three axis codes like 'RAS' or 'PIR' "
+                         f"(one of R/L, A/P, S/I each), got {orientation!r}") from None
+    if not -45.0 <= oblique_deg <= 45.0:
+        raise ValueError(f"make_phantom: oblique_deg must lie in [-45, 45], got {oblique_deg!r}")
+
+    rng = np.random.default_rng(seed)
+    scene = _sample_scene(rng)
+    origin = rng.uniform([-60.0, -60.0, -400.0], [60.0, 60.0, 100.0])  # arbitrary scanner coordinates
+    fov = np.asarray(FOV_MM)
+    # pose: resample until L3 fits inside the field of view with the margin
+    for attempts in range(1, 101):  # noqa: B007 -- the count is reported in params
+        rotation_deg = [rng.uniform(-12, 12), rng.uniform(-12, 12), rng.uniform(-15, 15)]
+        frames = _frames(scene, _rotation(rotation_deg), origin)
+        lo, hi = _central_bounds(scene, frames)
+        slack = (fov - (hi - lo)) / 2 - MARGIN_MM
+        if np.all(slack >= 0):
+            break
+    else:
+        raise RuntimeError(f"make_phantom(seed={seed}): could not fit L3 in the field of view")
+    centre = (lo + hi) / 2 + rng.uniform(-1, 1, 3) * np.minimum(slack, 4.0)
+    noise_seed = int(rng.integers(2**31))
+
+    shape = np.maximum(np.round(fov / spacing).astype(int), 1)
+    direction = _tilt(oblique_deg) * spacing
+    affine = np.eye(4)
+    affine[:3, :3] = direction
+    affine[:3, 3] = centre - direction @ ((shape - 1) / 2.0)
+
+    hu = scene["hu"]
+    sigma = math.sqrt(hu["blur_mm"] ** 2 + spacing**2 / 12.0)
+    n = int(np.prod(shape))
+    image = np.empty(n, np.float32)
+    labels = np.empty(n, np.uint8)
+    subregions = np.empty(n, np.uint8)
+    ii, jj, kk = np.indices(tuple(shape), dtype=np.float32).reshape(3, -1)
+    for start in range(0, n, _CHUNK):
+        sl = slice(start, start + _CHUNK)
+        ijk = np.stack([ii[sl], jj[sl], kk[sl]], 1)
+        points = (ijk @ affine[:3, :3].T.astype(np.float32) + affine[:3, 3].astype(np.float32))
+        image[sl], labels[sl], subregions[sl] = _render(points, scene, frames, sigma)
+    image = image.reshape(shape)
+    noise = np.random.default_rng(noise_seed).standard_normal(tuple(shape), dtype=np.float32)
+    noise = ndimage.gaussian_filter(noise, 0.5 * hu["blur_mm"] / spacing)
+    image += noise * np.float32(hu["noise"] / max(float(noise.std()), 1e-6))
+    image = np.clip(np.rint(image), -1024, 3071).astype(np.int16)
+    arrays = [image, labels.reshape(shape), subregions.reshape(shape)]
+
+    ornt = nib.orientations.ornt_transform(nib.orientations.io_orientation(affine), target)
+    arrays = [np.ascontiguousarray(nib.orientations.apply_orientation(a, ornt)) for a in arrays]
+    affine = affine @ nib.orientations.inv_ornt_aff(ornt, tuple(shape))
+
+    params = _plain({"seed": seed, "spacing": spacing, "orientation": "".join(codes), "oblique_deg": oblique_deg,
+                     "version": GENERATOR_VERSION, "pose": {"rotation_deg": rotation_deg, "attempts": attempts,
+                     "l3_rotation": _rotation(rotation_deg), "l3_origin": origin, "fov_centre": centre},
+                     **scene})
+    return PhantomCase(name=name or f"phantom_{seed:03d}", image=arrays[0], labels=arrays[1],
+                       subregions=arrays[2], affine=affine, params=params)
+
+
+def dataset_metadata(seed: int, spacing: float, orientation: str, cases: list[str]) -> dict:
+    """The ``dataset.json`` of a phantom dataset."""
+    return {"name": "gnnreg-phantoms", "labels": {str(k): v for k, v in VERTEBRA_LABELS.items()},
+            "subregions": {str(i + 1): s for i, s in enumerate(SUBREGIONS)},
+            "cases": cases,
+            "generator": {"module": __name__, "version": GENERATOR_VERSION, "seed": seed, "spacing": spacing,
+                          "orientation": orientation,
+                          "case_seeds": {c: case_seed(seed, i) for i, c in enumerate(cases)}}}
+
+
+def case_seed(seed: int, index: int) -> int:
+    """Seed of case ``index`` of a dataset generated with ``seed``."""
+    return seed * 1000 + index
+
+
+def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float = 2.0, *,
+                          orientation: str = "RAS", progress: bool = False) -> list[str]:
+    """Write ``cases`` phantoms as a folder dataset (``dataset.json``, ``images/``, ``labels/``,
+    ``subregions/``; see :mod:`data_modules.datasets.folder`) atomically: everything is built in
+    a temporary sibling folder renamed to ``out`` at the end. Case i uses seed
+    :func:`case_seed` (seed, i). Returns the case names. Refuses an existing non-empty ``out``."""
+    out = Path(out)
+    if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
+        raise ValueError(f"write_phantom_dataset: cases must be a positive integer, got {cases!r}")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FileExistsError(f"{out}: output folder exists and is not empty; choose a new folder")
+    names = [f"phantom_{i:03d}" for i in range(cases)]
+    iterator = range(cases)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="phantoms", unit="case")
+    with atomic_dir(out) as tmp:
+        for sub in ("images", "labels", "subregions"):
+            (tmp / sub).mkdir()
+        all_params = {}
+        for i in iterator:
+            case = make_phantom(case_seed(seed, i), spacing, orientation=orientation, name=names[i])
+            save_nifti(case.image, case.affine, tmp / "images" / f"{case.name}.nii.gz")
+            save_nifti(case.labels, case.affine, tmp / "labels" / f"{case.name}.nii.gz")
+            save_nifti(case.subregions, case.affine, tmp / "subregions" / f"{case.name}.nii.gz")
+            all_params[case.name] = case.params
+        meta = dataset_metadata(seed, spacing, orientation, names)
+        (tmp / "dataset.json").write_text(json.dumps(meta, indent=1) + "\n")
+        (tmp / "params.json").write_text(json.dumps(all_params) + "\n")
+    return names
