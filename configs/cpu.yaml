@@ -1,5 +1,42 @@
-# CPU profile: 2 mm, 48x48x32 crops (the paper's 96x96x64 mm field of view), small networks.
+# CPU profile: 2 mm, 48x48x32 crops (the paper's 96 x 96 x 64 mm field of view), small networks and
+# the paper's schedules compressed in time (same arctan shapes, step constants /25), so a 2-core run
+# of a few minutes trains. Differs from configs/paper.yaml only in values.
 seed_everything: 0
+run_dir: runs/cpu
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_steps: 600
+  check_val_every_n_epoch: 10
+  log_every_n_steps: 10
+  num_sanity_val_steps: 0
+  enable_model_summary: false
+  deterministic: true
+model:
+  class_path: gnnreg.lightning_module.GNNRegModule
+  init_args:
+    encoder_channels: [8, 16, 32]
+    gnn_hidden: 32
+    gnn_layers_per_step: 2
+    steps: 3
+    alphas: [-4.0, -2.0, 0.0, 2.0, 4.0]   # mm along the vertex normal (Eq. 3)
+    feature_levels: null
+    global_pose: none
+    lambda_seg: 1.0
+    lambda_chamfer: 1.0
+    lambda_norm_inter: 0.01
+    lambda_norm_intra: 0.001
+    lambda_edge: 5.0
+    lambda_disp: 0.1
+    delay_schedule: {kind: delay, center: 60, scale: 1}      # paper: 3000, 1
+    seg_schedule: {kind: decay, center: 400, scale: 40}      # paper: 10000, 1000
+    edge_schedule: {kind: decay, center: 400, scale: 40}     # paper: 10000, 1000
+    use_curvature: true
+    kappa_max: 5.0
+    displacement_weighting: inverse_length
+    disp_reg: true
+    lr_cnn: 0.001
+    lr_gnn: 0.0005
 data:
   class_path: data_modules.VertebraDataModule
   init_args:
@@ -12,3 +49,5 @@ data:
     reference_smoothing: 30
     split: {train: 0.7, val: 0.1, test: 0.2}
     seed: 0
+    batch_size: 1
+    num_workers: 0

@@ -15,7 +15,7 @@ import torch
 from tqdm.auto import tqdm
 
 from data_modules.cache import SampleCache, case_key, digest, load_sample
-from data_modules.dataset import VertebraDataset, collate
+from data_modules.dataset import VertebraDataset, collate, crop_item
 from data_modules.errors import DataError
 from data_modules.preprocess import PreprocessConfig, prepare_case
 from data_modules.records import CaseRecord
@@ -98,6 +98,7 @@ class VertebraDataModule(L.LightningDataModule):
         self.samples: dict[str, list[Path]] = {}
         self.splits: dict[str, list[str]] = {}
         self.reference_mesh: ReferenceMesh | None = None
+        self.reference_source: Path | None = None
         self.reference_pool: list[ReferenceMesh] = []
         self._prepared_paths: dict[str, list[Path]] | None = None
 
@@ -137,7 +138,8 @@ class VertebraDataModule(L.LightningDataModule):
                                   if self._records[c].subject in keep for p in ps]
         if not self.samples.get("train"):
             raise DataError(self.root, f"no training vertebrae after the split {self.split}")
-        self.reference_mesh = self._reference()
+        self.reference_source = self._reference_source()
+        self.reference_mesh = self._reference(self.reference_source)
         if self.reference_pool_enabled:
             self.reference_pool = [self._reference(path) for path in self.samples["train"]]
 
@@ -164,6 +166,11 @@ class VertebraDataModule(L.LightningDataModule):
         path.parent.mkdir(parents=True, exist_ok=True)
         ref.save(path)
         return ref
+
+    def reference_item(self) -> dict:
+        """The reference vertebra's centred crop (image, mask, ...): the fixed "moving" image
+        of the registration baselines, the image the reference mesh came from."""
+        return crop_item(load_sample(self.reference_source), self.preprocess.crop_size, self.preprocess.spacing)
 
     @property
     def reference_path(self) -> Path | None:

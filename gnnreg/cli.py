@@ -11,8 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+
+# scipy.spatial (Delaunay transforms in the interpolator) oversubscribes OpenBLAS threads on small
+# machines: 23 s instead of 0.5 s for 10k points measured here. Set before numpy is imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 TOOLS = {

@@ -166,7 +166,8 @@ class GNNRegModule(L.LightningModule):
         return self.reference
 
     def compute_loss(self, batch: dict, ref: ReferenceState, out: dict):
-        gt_weights = [torch.clamp(1.0 + k, max=self.hparams.kappa_max) for k in batch["curvature"]]
+        # kappa(u | kappa_max) = min(1 + |mean curvature|, kappa_max), as gnnreg.mesh.curvature.curvature_weights
+        gt_weights = [torch.clamp(1.0 + k.abs(), max=self.hparams.kappa_max) for k in batch["curvature"]]
         meshes = out["meshes"]
         # D_p regularised on the local (GNN) part: the global affine stage, when on, is smooth by
         # construction and would otherwise be penalised by the graph Laplacian

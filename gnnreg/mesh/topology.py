@@ -31,7 +31,9 @@ def unique_edges(faces: torch.Tensor) -> torch.Tensor:
     """Undirected edges (E, 2) with ``e[:, 0] < e[:, 1]``, each once."""
     e = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], dim=0)
     e = torch.sort(e, dim=1).values
-    return torch.unique(e, dim=0)
+    n = int(faces.max()) + 1 if faces.numel() else 0
+    key = torch.unique(e[:, 0] * n + e[:, 1])  # 1-D keys: much faster than unique(dim=0)
+    return torch.stack([key // n, key % n], dim=1)
 
 
 def edge_index(faces: torch.Tensor) -> torch.Tensor:

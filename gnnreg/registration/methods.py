@@ -1,0 +1,59 @@
+"""The one interface every registration method of the evaluation implements.
+
+A method registers the fixed reference (the reference vertebra's crop and its mesh) to a target
+vertebra, and one target vertebra to another. Evaluation (:mod:`gnnreg.evaluation.runner`) only
+talks to this interface, so "Ours", NiftyReg, VoxelMorph and WeaklySup are measured by the same
+code.
+
+Items are the dicts :func:`data_modules.dataset.crop_item` makes (one vertebra, unbatched):
+``image``/``mask`` (1, X, Y, Z) tensors on the crop grid, ``model_to_world`` (4, 4), ground-truth
+``verts`` (model frame), ``targets`` (world mm) and ``subregion`` labels. Every coordinate a
+method returns is in world millimetres.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from gnnreg.registration.interpolator import TransferResult
+
+#: carries points (N, 3) from one image's world frame into another's
+PointTransfer = Callable[[np.ndarray], TransferResult]
+
+
+@dataclass
+class ReferenceToTarget:
+    """A method's registration of the reference onto one target vertebra."""
+
+    #: predicted vertebra mask on the target item's crop grid (the warped reference mask, or
+    #: for "Ours" the voxelised deformed reference mesh)
+    mask: np.ndarray
+    #: the reference mesh's vertices carried into the target, world mm (V_ref, 3); with the
+    #: reference's labels these are the predicted sub-region vertex sets (Table 2) and surface
+    reference_vertices: np.ndarray
+    #: carries reference-world points into the target's world frame
+    transfer: PointTransfer
+    #: optional extra per-vertebra figures (e.g. the CNN's own Dice for "Ours")
+    extras: dict | None = None
+
+
+class RegistrationMethod(ABC):
+    """A registration method under evaluation; ``name`` is its row label in the tables."""
+
+    name: str = "method"
+
+    @abstractmethod
+    def reference_to_target(self, target: dict) -> ReferenceToTarget:
+        """Register the reference to ``target``."""
+
+    @abstractmethod
+    def pairwise(self, source: dict, target: dict) -> PointTransfer:
+        """Register ``source`` to ``target``: a map from source-world to target-world points."""
+
+    def version(self) -> str:
+        """A version string for the run log (e.g. the NiftyReg binaries')."""
+        return ""
