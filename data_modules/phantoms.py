@@ -342,7 +342,7 @@ def _frames(scene: dict, pose: np.ndarray, origin: np.ndarray) -> dict[str, tupl
 
 def _local(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     rot, c = frame
-    return ((points - c) @ rot).astype(np.float32)
+    return (points.astype(np.float32, copy=False) - c.astype(np.float32)) @ rot.astype(np.float32)
 
 
 def _vertebra_world(points: np.ndarray, vert: dict, frame, *, regions: bool):
@@ -427,7 +427,7 @@ def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", o
     codes = tuple(str(orientation).upper())
     try:
         target = nib.orientations.axcodes2ornt(codes)
-        if len(codes) != 3 or np.isnan(target).any():
+        if len(codes) != 3 or np.isnan(target).any() or sorted(target[:, 0]) != [0, 1, 2]:
             raise ValueError
     except ValueError:
         raise ValueError(f"make_phantom: orientation must be three axis codes like 'RAS' or 'PIR' "
