@@ -61,17 +61,27 @@ def centred_crop_to_world(sample: VertebraSample) -> np.ndarray:
     return sample.crop_to_world @ shift
 
 
-def build_reference(sample: VertebraSample, n_vertices: int, smoothing_iterations: int) -> ReferenceMesh:
-    mesh = mask_to_mesh(sample.mask, sample.crop_to_world, smoothing_iterations=0,
-                        name=f"reference {sample.case} {sample.vertebra}")
+def reference_from_mask(mask: np.ndarray, crop_to_world: np.ndarray, gt_verts: np.ndarray,
+                        gt_labels: np.ndarray | None, n_vertices: int, smoothing_iterations: int,
+                        name: str) -> tuple[trimesh.Trimesh, np.ndarray | None]:
+    """A reference-style surface of a vertebra mask: marching cubes, strong smoothing, decimation
+    to ``n_vertices`` (0: none); sub-region labels from the nearest ground-truth vertex."""
+    mesh = mask_to_mesh(mask, crop_to_world, smoothing_iterations=0, name=name)
     mesh = smooth_reference(mesh, smoothing_iterations)
-    mesh = decimate(mesh, n_vertices)
-    check_closed_manifold(mesh, f"reference {sample.case} {sample.vertebra}")
+    if 0 < n_vertices < len(mesh.vertices):  # 0 = keep the marching-cubes resolution
+        mesh = decimate(mesh, n_vertices)
+    check_closed_manifold(mesh, name)
+    labels = None
+    if gt_labels is not None:
+        labels = np.asarray(gt_labels)[cKDTree(gt_verts).query(np.asarray(mesh.vertices))[1]]
+    return mesh, labels
+
+
+def build_reference(sample: VertebraSample, n_vertices: int, smoothing_iterations: int) -> ReferenceMesh:
+    mesh, labels = reference_from_mask(sample.mask, sample.crop_to_world, sample.verts, sample.subregion,
+                                       n_vertices, smoothing_iterations,
+                                       name=f"reference {sample.case} {sample.vertebra}")
     verts = np.asarray(mesh.vertices, dtype=np.float32)
-    labels = targets = None
-    if sample.subregion is not None:
-        nearest = cKDTree(sample.verts).query(verts)[1]
-        labels = np.asarray(sample.subregion)[nearest]
-        targets = available_targets(verts, labels)
+    targets = available_targets(verts, labels) if labels is not None else {}
     return ReferenceMesh(verts, np.asarray(mesh.faces, np.int64), labels, centred_crop_to_world(sample),
-                         sample.case, sample.vertebra, targets or {})
+                         sample.case, sample.vertebra, targets)

@@ -23,6 +23,8 @@ LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 TOOLS = {
     "phantom": "write a folder dataset of synthetic lumbar vertebra CT phantoms",
     "prepare": "prepare (and cache) every vertebra of a dataset: crops, meshes, labels, reference",
+    "evaluate": "evaluate trained models (and NiftyReg) as the paper does: TRE, Dice/HD/ASSD, tables, figures",
+    "subregions": "propose the 9 cutting planes (sub-region labels) of a vertebra mask, or re-label from planes",
 }
 
 
@@ -65,22 +67,31 @@ def build_datamodule(argv: list[str], prog: str, description: str):
     import yaml
 
     parser = _data_parser(prog, description)
-    config = None
-    if "--config" in argv:
-        i = argv.index("--config")
-        if i + 1 >= len(argv):
-            parser.error("--config needs a file")
-        config = Path(argv[i + 1])
-        argv = argv[:i] + argv[i + 2:]
-    section = {"class_path": "data_modules.VertebraDataModule"}
-    if config is not None:
+    configs, rest = [], []
+    it = iter(argv)
+    for arg in it:
+        if arg == "--config":
+            path = next(it, None)
+            if path is None:
+                parser.error("--config needs a file")
+            configs.append(Path(path))
+        else:
+            rest.append(arg)
+    # the data sections of several --config files apply in order, as in LightningCLI
+    sections = []
+    for config in configs:
         if not config.is_file():
             raise FileNotFoundError(f"{config}: config file not found")
         loaded = yaml.safe_load(config.read_text()) or {}
-        section = loaded.get("data", section)
-        if "class_path" not in section:
-            section = {"class_path": "data_modules.VertebraDataModule", "init_args": section}
-    cfg = parser.parse_args(["--data", json.dumps(section), *argv])
+        section = loaded.get("data")
+        if section is not None:
+            if "class_path" not in section:
+                section = {"class_path": "data_modules.VertebraDataModule", "init_args": section}
+            sections.append(section)
+    if not sections:
+        sections = [{"class_path": "data_modules.VertebraDataModule"}]
+    data_args = [a for s in sections for a in ("--data", json.dumps(s))]
+    cfg = parser.parse_args([*data_args, *rest])
     return parser.instantiate_classes(cfg).data
 
 
@@ -116,7 +127,11 @@ def main(argv: list[str] | None = None) -> int:
 
         run_lightning_cli([command, *rest])
         return 0
-    handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare}
+    from gnnreg.cli_evaluate import cmd_evaluate
+    from gnnreg.cli_subregions import cmd_subregions
+
+    handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare, "evaluate": cmd_evaluate,
+                "subregions": cmd_subregions}
     if command not in handlers:
         print(_usage(), file=sys.stderr)
         print(f"\nerror: unknown command {command!r}", file=sys.stderr)

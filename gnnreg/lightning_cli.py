@@ -66,6 +66,8 @@ class GNNRegCLI(LightningCLI):
         parser.add_argument("--run_dir", type=str, default="runs/default", help="the run folder")
         parser.add_argument("--wandb", type=bool, default=True, help="also log to wandb (offline by default)")
         parser.add_argument("--wandb_project", type=str, default="gnnreg")
+        parser.add_argument("--checkpoint_every_n_steps", type=int, default=50,
+                            help="write checkpoints/last.ckpt every this many training steps (resume point)")
         parser.link_arguments("data.init_args.spacing", "model.init_args.spacing_mm")
 
     def instantiate_trainer(self, **kwargs):
@@ -73,8 +75,12 @@ class GNNRegCLI(LightningCLI):
         run_dir = Path(cfg["run_dir"])
         monitor = "val/tre_reference"
         callbacks = [
+            # the resume point: last.ckpt every n steps and at the end
+            ModelCheckpoint(dirpath=run_dir / "checkpoints", save_last=True, save_top_k=0,
+                            every_n_train_steps=max(1, int(cfg["checkpoint_every_n_steps"]))),
+            # the best model on the validation split
             ModelCheckpoint(dirpath=run_dir / "checkpoints", filename="best-{step}", monitor=monitor,
-                            mode="min", save_last=True, save_top_k=1),
+                            mode="min", save_top_k=1),
             RunInfo(run_dir, cfg.get("seed_everything")),
         ]
         loggers = [CSVLogger(save_dir=str(run_dir), name="", version="")]

@@ -48,9 +48,13 @@ class ReferenceState:
                    np.stack([ref.targets[n] for n in names]) if names else None)
 
     def state(self) -> dict:
-        return {"verts_model": self.verts_model.numpy(), "faces": self.faces.numpy(),
-                "verts_world": self.verts_world, "subregion": self.subregion,
-                "target_names": self.target_names, "targets_world": self.targets_world}
+        """Plain tensors and lists only, so checkpoints load with ``weights_only=True``."""
+        def t(x):
+            return None if x is None else torch.as_tensor(np.asarray(x))
+
+        return {"verts_model": self.verts_model.cpu(), "faces": self.faces.cpu(),
+                "verts_world": t(self.verts_world), "subregion": t(self.subregion),
+                "target_names": list(self.target_names), "targets_world": t(self.targets_world)}
 
     def to(self, device) -> ReferenceState:
         for k in ("verts_model", "faces", "edge_index", "edges", "face_pairs"):
@@ -143,15 +147,29 @@ class GNNRegModule(L.LightningModule):
         for r in self.reference_pool:
             r.to(self.device)
 
+    def registration_method(self, datamodule, name: str = "Ours"):
+        """This model as an evaluation method (:mod:`gnnreg.registration.ours`). A model trained
+        with a variable reference is tested without the fixed reference in pairwise registration
+        (the paper's protocol for that ablation)."""
+        from gnnreg.registration.ours import DirectPairwiseMethod, GNNRegMethod
+
+        crop, spacing = datamodule.preprocess.crop_size, datamodule.preprocess.spacing
+        if self.hparams.variable_reference:
+            return DirectPairwiseMethod(self, crop, spacing, datamodule.reference_vertices,
+                                        datamodule.reference_smoothing, name=name)
+        return GNNRegMethod(self, crop, spacing, name=name)
+
     def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["module_class"] = f"{type(self).__module__}.{type(self).__qualname__}"
         checkpoint["reference_mesh"] = self.reference.state() if self.reference is not None else None
-        checkpoint["crop_size"] = self.crop_size
+        checkpoint["crop_size"] = None if self.crop_size is None else list(self.crop_size)
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         state = checkpoint.get("reference_mesh")
         if state is not None:
             self.reference = ReferenceState(**state)
-        self.crop_size = checkpoint.get("crop_size")
+        crop = checkpoint.get("crop_size")
+        self.crop_size = None if crop is None else tuple(crop)
 
     # ----------------------------------------------------------------- forward / loss
     def forward(self, image: torch.Tensor, reference: ReferenceState | None = None) -> dict:

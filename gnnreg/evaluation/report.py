@@ -1,0 +1,104 @@
+"""Writes an evaluation's run folder: every per-vertebra and per-pair figure as CSV, the paper's
+tables (Markdown, LaTeX, CSV), the figures (PNG) and the deformed meshes (PLY); optionally logs the
+tables and images to wandb."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+
+from gnnreg.atomic import atomic_write
+from gnnreg.evaluation import figures
+from gnnreg.evaluation.runner import EvaluationResults, Reference, item_world
+from gnnreg.evaluation.tables import table_subregion_hd, table_tre, table_vertebra_segmentation, write_table
+from gnnreg.mesh.io import labels_to_colors, write_ply
+
+
+def _csv(df: pd.DataFrame, path: Path) -> None:
+    with atomic_write(path) as tmp:
+        df.to_csv(tmp, index=False)
+
+
+def build_tables(results: EvaluationResults, methods: list[str]) -> dict:
+    tables = {}
+    vert = results.vertebra
+    if not vert.empty:
+        tables["table1_vertebra_segmentation"] = table_vertebra_segmentation(vert, methods=methods)
+    if not results.subregion_hd.empty:
+        tables["table2_subregion_hd"] = table_subregion_hd(results.subregion_hd, methods=methods)
+    if not results.tre_reference.empty:
+        tables["appendix_tre_reference"] = table_tre(results.tre_reference, methods=methods,
+                                                     caption="TRE results in Reference to target registration.")
+    if not results.tre_pair.empty:
+        tables["appendix_tre_pair"] = table_tre(results.tre_pair, methods=methods, pair_key="case",
+                                                caption="TRE results in Pairwise image registration.")
+    return tables
+
+
+def summary(results: EvaluationResults) -> pd.DataFrame:
+    """One row per method: mean±std of TRE-reference, TRE-pair (pooled over sub-regions), Dice, HD, ASSD."""
+    rows = []
+    for method in pd.unique(results.vertebra["method"]):
+        row = {"method": method}
+        for name, df in (("tre_reference", results.tre_reference), ("tre_pair", results.tre_pair)):
+            v = df[df["method"] == method]["value"]
+            row[name], row[f"{name}_std"] = (v.mean(), v.std()) if len(v) else (np.nan, np.nan)
+        v = results.vertebra[results.vertebra["method"] == method]
+        for metric in ("Dice", "HD", "HD95", "ASSD", "dice_cnn"):
+            vals = v[v["metric"] == metric]["value"]
+            if len(vals):
+                row[metric], row[f"{metric}_std"] = vals.mean(), vals.std()
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def write_report(results: EvaluationResults, out_dir: str | Path, items: list[dict], reference: Reference,
+                 faces: np.ndarray, methods: list[str], info: dict | None = None,
+                 wandb_run=None) -> dict:
+    out = Path(out_dir)
+    for name in ("vertebra", "subregion_hd", "tre_reference", "tre_pair", "timings"):
+        _csv(getattr(results, name), out / "metrics" / f"{name}.csv")
+    summ = summary(results)
+    _csv(summ, out / "metrics" / "summary.csv")
+    tables = build_tables(results, methods)
+    for stem, table in tables.items():
+        write_table(table, out / "tables", stem)
+    figs = []
+    if not results.tre_reference.empty:
+        figs.append(figures.tre_boxplot(results.tre_reference, out / "figures" / "tre_reference_boxplot.png",
+                                        "Reference to target registration"))
+    if not results.tre_pair.empty:
+        figs.append(figures.tre_boxplot(results.tre_pair, out / "figures" / "tre_pair_boxplot.png",
+                                        "Arbitrary image pair registration"))
+    by_key = {f"{it['case']}:{it['vertebra']}": it for it in items}
+    (out / "meshes").mkdir(parents=True, exist_ok=True)
+    for (method, key), verts in results.meshes.items():
+        stem = f"{method}_{key}".replace(" ", "_").replace(":", "_").replace("/", "_")
+        labels = reference.subregion
+        write_ply(out / "meshes" / f"{stem}.ply", verts, faces, labels=labels,
+                  colors=labels_to_colors(labels) if labels is not None else None)
+    first = methods[0]
+    example = next((k for (m, k) in results.meshes if m == first), None)
+    if example is not None:
+        verts = results.meshes[(first, example)]
+        if reference.subregion is not None:
+            figs.append(figures.mesh_subregions(verts, faces, reference.subregion,
+                                                out / "figures" / "mesh_subregions.png",
+                                                f"{first}: deformed reference mesh on {example}"))
+        err = cKDTree(item_world(by_key[example])).query(verts)[0]
+        figs.append(figures.mesh_error(verts, faces, err, out / "figures" / "mesh_surface_error.png",
+                                       f"{first}: surface distance to the ground truth, {example}"))
+    if info is not None:
+        with atomic_write(out / "evaluation_info.json") as tmp:
+            tmp.write_text(json.dumps(info, indent=2, default=str))
+    if wandb_run is not None:
+        import wandb
+
+        wandb_run.log({f"eval/{stem}": wandb.Table(dataframe=t.cells().reset_index()) for stem, t in tables.items()}
+                      | {"eval/summary": wandb.Table(dataframe=summ)}
+                      | {f"eval/{p.stem}": wandb.Image(str(p)) for p in figs})
+    return {"tables": tables, "summary": summ, "figures": figs}

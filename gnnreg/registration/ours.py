@@ -1,0 +1,97 @@
+""""Ours": registration through the GNN-deformed reference mesh (Sec. 2).
+
+Reference -> target: the pairs (v_ref, v_ref + d_p) carried by Phi. Pairwise t1 -> t2 through
+the reference: (v_t1, v_t1 - d_t1 + d_t2) = (v_ref + d_t1, v_ref + d_t2), i.e. the two deformed
+meshes' vertices, so N images need N network passes and then one interpolator per pair.
+:class:`DirectPairwiseMethod` is the paper's "without the intermediate reference" experiment
+(and the test protocol of the "Variable ref." ablation): t1's own surface is the network's input
+mesh for t2's image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from data_modules.reference import reference_from_mask
+from gnnreg.evaluation.metrics import dice
+from gnnreg.mesh import frames
+from gnnreg.mesh.voxelize import mesh_to_mask
+from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
+from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
+
+
+def _world(item: dict, verts_model: np.ndarray) -> np.ndarray:
+    return frames.apply_affine(item["model_to_world"].double().numpy(), verts_model)
+
+
+def _crop_voxel(item: dict, verts_world: np.ndarray, crop_size, spacing) -> np.ndarray:
+    crop_to_world = item["model_to_world"].double().numpy() @ frames.model_frame(crop_size, spacing)
+    to_vox = np.linalg.inv(crop_to_world)
+    return frames.apply_affine(to_vox, verts_world)
+
+
+class GNNRegMethod(RegistrationMethod):
+    """Wraps a trained :class:`gnnreg.lightning_module.GNNRegModule` (its reference travels in the
+    checkpoint)."""
+
+    def __init__(self, module, crop_size, spacing: float, name: str = "Ours"):
+        self.module = module.eval()
+        self.reference = module.reference
+        self.crop_size = tuple(int(c) for c in crop_size)
+        self.spacing = float(spacing)
+        self.name = name
+        self._cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+
+    @torch.no_grad()
+    def deform(self, item: dict, verts_model=None, faces=None) -> tuple[np.ndarray, np.ndarray]:
+        """(deformed vertices in world mm, segmentation logits) for one item."""
+        image = item["image"][None].to(self.module.device)
+        if verts_model is None:
+            out = self.module(image)
+        else:
+            from gnnreg.lightning_module import ReferenceState
+
+            out = self.module(image, ReferenceState(verts_model, faces).to(self.module.device))
+        verts = out["meshes"][-1][0].double().cpu().numpy()
+        return _world(item, verts), out["seg_logits"][0, 0].cpu().numpy()
+
+    def _predict(self, item: dict) -> tuple[np.ndarray, np.ndarray]:
+        key = (item["case"], item["vertebra"])
+        if key not in self._cache:
+            self._cache[key] = self.deform(item)
+        return self._cache[key]
+
+    def reference_to_target(self, target: dict) -> ReferenceToTarget:
+        pred_world, logits = self._predict(target)
+        phi = PiecewiseLinearInterpolator(self.reference.verts_world, pred_world)
+        vox = _crop_voxel(target, pred_world, self.crop_size, self.spacing)
+        mask = mesh_to_mask(vox, self.reference.faces.cpu().numpy(), self.crop_size)
+        gt = target["mask"][0].numpy() > 0.5
+        return ReferenceToTarget(mask, pred_world, phi, {"dice_cnn": dice(logits > 0, gt)})
+
+    def pairwise(self, source: dict, target: dict) -> PointTransfer:
+        return PiecewiseLinearInterpolator(self._predict(source)[0], self._predict(target)[0])
+
+
+class DirectPairwiseMethod(GNNRegMethod):
+    """Pairwise registration without the fixed reference: the source's own (smoothed, decimated)
+    surface is deformed onto the target image."""
+
+    def __init__(self, module, crop_size, spacing: float, n_vertices: int, smoothing: int,
+                 name: str = "Ours (direct pairwise)"):
+        super().__init__(module, crop_size, spacing, name)
+        self.n_vertices, self.smoothing = int(n_vertices), int(smoothing)
+
+    def pairwise(self, source: dict, target: dict) -> PointTransfer:
+        crop_to_world = source["model_to_world"].double().numpy() @ frames.model_frame(self.crop_size, self.spacing)
+        gt_world = _world(source, source["verts"].double().numpy())
+        mesh, _ = reference_from_mask(source["mask"][0].numpy() > 0.5, crop_to_world, gt_world, None,
+                                      self.n_vertices, self.smoothing, name=f"{source['case']} surface")
+        src_world = np.asarray(mesh.vertices)
+        # the source mesh enters the target's crop at the same model-frame position (both crops are
+        # centred on their vertebra), exactly as the fixed reference does
+        src_model = frames.apply_affine(np.linalg.inv(source["model_to_world"].double().numpy()), src_world)
+        moved, _ = self.deform(target, torch.as_tensor(src_model, dtype=torch.float32),
+                               torch.as_tensor(np.asarray(mesh.faces), dtype=torch.long))
+        return PiecewiseLinearInterpolator(src_world, moved)

@@ -1,0 +1,171 @@
+"""Training through the real CLI on phantoms: a smoke fit + evaluate, resume after SIGKILL at the
+same step and schedule position, seeded reproducibility, DDP on two CPU processes, and the clear
+errors for bad configs and checkpoints."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from gnnreg.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = str(ROOT / "configs" / "smoke.yaml")
+
+
+def fit_args(phantom_root, tmp_path, run="run", *extra):
+    return ["fit", "--config", SMOKE, "--data.root", str(phantom_root), "--data.cache_dir",
+            str(tmp_path / "cache"), "--run_dir", str(tmp_path / run), "--wandb", "false",
+            "--trainer.enable_progress_bar", "false", *extra]
+
+
+def gnnreg_cmd(*args) -> list[str]:
+    return [sys.executable, "-c", "import sys; from gnnreg.cli import main; sys.exit(main(sys.argv[1:]))", *args]
+
+
+@pytest.fixture(scope="module")
+def trained(phantom_root, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fit")
+    assert main(fit_args(phantom_root, tmp, "run", "--trainer.max_steps", "6")) == 0
+    return tmp, tmp / "run"
+
+
+def test_fit_writes_run_folder(trained):
+    _, run = trained
+    for name in ("config.yaml", "run_info.json", "metrics.csv", "checkpoints/last.ckpt"):
+        assert (run / name).is_file(), name
+    metrics = pd.read_csv(run / "metrics.csv")
+    assert {"train/loss", "train/chamfer", "weight/delay", "val/tre_reference", "val/dice"} <= set(metrics.columns)
+    ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 6
+    assert ckpt["reference_mesh"]["verts_model"].shape[1] == 3
+    assert ckpt["module_class"] == "gnnreg.lightning_module.GNNRegModule"
+
+
+def test_evaluate_from_checkpoint_alone(phantom_root, trained, capsys):
+    tmp, run = trained
+    out = tmp / "eval"
+    rc = main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--config", SMOKE,
+               "--data.root", str(phantom_root), "--data.cache_dir", str(tmp / "cache"), "--out", str(out),
+               "--n-pairs", "2"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "appendix_tre_reference" in printed and "| Ours" in printed
+    for rel in ("tables/table1_vertebra_segmentation.md", "tables/appendix_tre_pair.tex", "metrics/tre_reference.csv",
+                "figures/tre_reference_boxplot.png", "figures/mesh_subregions.png", "evaluation_info.json"):
+        assert (out / rel).is_file(), rel
+    tre = pd.read_csv(out / "metrics" / "tre_reference.csv")
+    assert set(tre["metric"]) == {"SP", "RL", "LL", "RTP", "LTP", "RAP", "LAP", "RP", "LP", "VB"}
+    assert (tre["value"] >= 0).all() and tre["value"].notna().all()
+
+
+def test_resume_after_sigkill_continues_step_and_schedule(phantom_root, tmp_path):
+    args = fit_args(phantom_root, tmp_path, "run", "--trainer.max_steps", "400",
+                    "--checkpoint_every_n_steps", "3", "--trainer.check_val_every_n_epoch", "1000")
+    # prepare the cache first so the killed run spends its time training
+    assert main(["prepare", "--config", SMOKE, "--data.root", str(phantom_root), "--data.cache_dir",
+                 str(tmp_path / "cache")]) == 0
+    proc = subprocess.Popen(gnnreg_cmd(*args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=os.environ | {"WANDB_MODE": "offline"})
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 240
+    step = 0
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(1.0)
+        if last.is_file():
+            try:
+                step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+            except Exception:  # noqa: BLE001 -- the file may be mid-rename
+                continue
+            if step >= 6:
+                break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert step >= 6, "the run never wrote a checkpoint"
+    killed_at = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    final = killed_at + 3
+    assert main([*fit_args(phantom_root, tmp_path, "run", "--trainer.max_steps", str(final),
+                           "--checkpoint_every_n_steps", "3", "--trainer.check_val_every_n_epoch", "1000"),
+                 "--ckpt_path", "last"]) == 0
+    assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == final
+    metrics = pd.read_csv(tmp_path / "run" / "metrics.csv")
+    rows = metrics.dropna(subset=["weight/delay"])
+    assert rows["step"].min() >= killed_at  # the resumed run did not start again from step 0
+    # the schedule continues from the restored step: lambda_delay(t) = 0.5 + arctan(t - 1) / pi
+    for _, row in rows.iterrows():
+        assert math.isclose(row["weight/delay"], 0.5 + math.atan(row["step"] - 1) / math.pi, rel_tol=1e-5)
+
+
+def test_seeded_runs_are_reproducible(phantom_root, tmp_path):
+    states = []
+    for run in ("a", "b"):
+        assert main(fit_args(phantom_root, tmp_path, run, "--trainer.max_steps", "3")) == 0
+        states.append(torch.load(tmp_path / run / "checkpoints" / "last.ckpt", map_location="cpu",
+                                 weights_only=False)["state_dict"])
+    assert states[0].keys() == states[1].keys()
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    assert any(not torch.equal(states[0][k], torch.zeros_like(states[0][k])) for k in states[0] if "head" in k)
+
+
+def test_ddp_two_cpu_processes(phantom_root, tmp_path):
+    assert main(["prepare", "--config", SMOKE, "--data.root", str(phantom_root), "--data.cache_dir",
+                 str(tmp_path / "cache")]) == 0
+    args = fit_args(phantom_root, tmp_path, "ddp", "--trainer.max_steps", "3", "--trainer.accelerator", "cpu",
+                    "--trainer.devices", "2", "--trainer.strategy", "ddp", "--trainer.deterministic", "false")
+    res = subprocess.run(gnnreg_cmd(*args), capture_output=True, text=True, timeout=600,
+                         env=os.environ | {"WANDB_MODE": "offline"})
+    assert res.returncode == 0, res.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "ddp" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 3
+    assert "distributed_backend=gloo" in res.stderr or "gloo" in res.stdout + res.stderr
+
+
+# ------------------------------------------------------------------------------------ bad input
+def test_unknown_config_key_is_rejected(phantom_root, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  init_args:\n    no_such_key: 1\n")
+    res = subprocess.run(gnnreg_cmd(*fit_args(phantom_root, tmp_path, "x", "--config", str(bad))),
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode != 0 and "no_such_key" in res.stderr
+
+
+def test_missing_and_incompatible_checkpoints(phantom_root, trained, tmp_path, capsys):
+    tmp, run = trained
+    common = ["--config", SMOKE, "--data.root", str(phantom_root), "--data.cache_dir", str(tmp / "cache"),
+              "--out", str(tmp_path / "e")]
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "nope.ckpt"), *common]) == 2
+    assert "nope.ckpt: checkpoint not found" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), *common,
+                 "--data.spacing", "4.0", "--data.cache_dir", str(tmp_path / "c3")]) == 2
+    assert "incompatible config" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
+
+
+def test_nan_loss_names_term_and_step(phantom_root, trained):
+    from gnnreg.cli_evaluate import load_module
+    from gnnreg.losses import LossNaNError
+    from gnnreg.registration.ours import GNNRegMethod  # noqa: F401 -- the module imports cleanly
+
+    _, run = trained
+    module = load_module(run / "checkpoints" / "last.ckpt")
+    from data_modules import VertebraDataModule
+
+    dm = VertebraDataModule(root=str(phantom_root), cache_dir=str(run.parent / "cache"), spacing=3.0,
+                            crop_size=[32, 32, 22], margin=1, reference_vertices=0)
+    dm.setup()
+    from data_modules.dataset import collate
+
+    batch = collate([dm.dataset_for("train")[0]])
+    batch["image"][..., 3] = float("nan")
+    with pytest.raises(LossNaNError, match=r"seg.*(step|t)") as err:
+        module.compute_loss(batch, module.reference, module(batch["image"]))
+    assert "seg" in str(err.value)
