@@ -109,6 +109,10 @@ def _plain(cfg) -> dict:
 
 
 def run_lightning_cli(args: list[str]) -> GNNRegCLI:
+    import sys
+
+    if list(args) == sys.argv[1:]:
+        args = None  # LightningCLI reads sys.argv itself (and warns when given both)
     return GNNRegCLI(
         L.LightningModule, L.LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
         args=args, save_config_kwargs={"overwrite": True}, auto_configure_optimizers=False,

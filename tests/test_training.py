@@ -29,7 +29,8 @@ def fit_args(phantom_root, tmp_path, run="run", *extra):
 
 
 def gnnreg_cmd(*args) -> list[str]:
-    return [sys.executable, "-c", "import sys; from gnnreg.cli import main; sys.exit(main(sys.argv[1:]))", *args]
+    # ``-m`` so Lightning's DDP launcher can re-run the same command in the child processes
+    return [sys.executable, "-m", "gnnreg.cli", *args]
 
 
 @pytest.fixture(scope="module")
