@@ -1,0 +1,17 @@
+# VoxelMorph-BCE-SSD (the paper's main VoxelMorph row) baseline on the cpu profile: gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_bce_ssd.yaml
+# moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
+run_dir: runs/cpu/voxelmorph_bce_ssd
+model:
+  class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
+  init_args:
+    channels: [8, 16, 16, 16, 16, 16]    # cpu widths; paper (official): [16, 32, 32, 32, 32, 32]
+    unet_out_channels: 16                # official: 32
+    final_conv_channels: [8, 8]          # official: [16, 16]
+    integration_steps: 7
+    smoothness: gradient
+    lambda_smooth: 0.01
+    lr: 0.001
+    label_loss: bce
+    image_loss: ssd
+    lambda_label: 1.0
+    lambda_image: 1.0

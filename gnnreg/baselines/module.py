@@ -1,0 +1,293 @@
+"""The LightningModule shared by the learning-based baselines (VoxelMorph, WeaklySup).
+
+Training follows the paper's protocol (Sec. 3): "trained in a weakly-supervised algorithm, with
+the same supervising labels, training set, and reference case" as ours. The moving image is the
+reference vertebra's centred crop (``datamodule.reference_item()``, the image the reference mesh
+came from) and the fixed image is each training crop; the network predicts a displacement on the
+fixed grid (:mod:`gnnreg.baselines.dense`) and the loss is
+
+    L = lambda_label * L_label(warp(mask_ref), mask_fixed)
+      + lambda_image * L_image(warp(image_ref), image_fixed)
+      + lambda_smooth * R(u)
+
+with ``label_loss`` in {bce, dice, none} (multi-scale over ``label_scales``), ``image_loss`` in
+{ssd, ncc, none} and ``smoothness`` in {gradient, bending} (:mod:`gnnreg.baselines.losses`), so
+each variant of the paper's appendix tables is a config value.
+
+The reference crop and the reference mesh's world vertices, sub-region labels and target points
+travel inside the checkpoint, so :func:`load_dense_module` rebuilds a method from a checkpoint alone.
+Validation logs ``val/tre_reference`` (reference targets carried to the target vs the target's
+true targets, mean over sub-regions, mm) and ``val/dice`` (warped reference mask vs target mask),
+the keys "Ours" logs.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from functools import partial
+
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from gnnreg.baselines import losses
+from gnnreg.baselines.dense import DenseField, crop_to_world, warp
+from gnnreg.evaluation.metrics import dice
+
+__all__ = ["DenseRegistrationModule", "ReferenceImage", "load_dense_module", "mean_target_error"]
+
+
+@dataclass
+class ReferenceImage:
+    """The fixed moving image of the baselines: the reference crop and its mesh's evaluation data."""
+
+    image: torch.Tensor                  # (1, X, Y, Z)
+    mask: torch.Tensor                   # (1, X, Y, Z)
+    crop_to_world: np.ndarray            # (4, 4) crop voxel -> world mm
+    target_names: list[str] = field(default_factory=list)
+    targets_world: np.ndarray | None = None   # (T, 3)
+    verts_world: np.ndarray | None = None     # (V, 3) the reference mesh
+    faces: np.ndarray | None = None
+    subregion: np.ndarray | None = None
+
+    @classmethod
+    def from_datamodule(cls, dm) -> ReferenceImage:
+        item = dm.reference_item()
+        ref = dm.reference_mesh
+        names = list(ref.targets) if ref is not None else []
+        return cls(item["image"], item["mask"], crop_to_world(item), names,
+                   np.stack([ref.targets[n] for n in names]) if names else None,
+                   None if ref is None else ref.verts, None if ref is None else ref.faces,
+                   None if ref is None else ref.subregion)
+
+    def item(self) -> dict:
+        """A crop dict of the reference for :meth:`DenseRegistrationModule.register`."""
+        return {"image": self.image, "mask": self.mask, "crop_to_world": self.crop_to_world}
+
+    def __post_init__(self):
+        self.image, self.mask = (torch.as_tensor(v).float().cpu() for v in (self.image, self.mask))
+        self.target_names = [str(n) for n in self.target_names]
+        self.crop_to_world = _array(self.crop_to_world, np.float64)
+        self.targets_world, self.verts_world = (_array(v, np.float64) for v in (self.targets_world, self.verts_world))
+        self.faces, self.subregion = (_array(v, np.int64) for v in (self.faces, self.subregion))
+
+    def state(self) -> dict:
+        """Tensors, strings and None only, so ``torch.load(weights_only=True)`` reads it."""
+        def tensor(v):
+            return None if v is None else torch.from_numpy(np.asarray(v))
+
+        return {"image": self.image, "mask": self.mask, "crop_to_world": tensor(self.crop_to_world),
+                "target_names": list(self.target_names), "targets_world": tensor(self.targets_world),
+                "verts_world": tensor(self.verts_world), "faces": tensor(self.faces),
+                "subregion": tensor(self.subregion)}
+
+
+def _array(value, dtype) -> np.ndarray | None:
+    if value is None:
+        return None
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value, dtype=dtype)
+
+
+def item_crop_to_world(item: dict) -> np.ndarray:
+    return np.asarray(item["crop_to_world"], np.float64) if "crop_to_world" in item else crop_to_world(item)
+
+
+def mean_target_error(moved: np.ndarray, names: list[str], truth_names: list[str], truth: np.ndarray) -> float:
+    """Mean Euclidean distance (mm) between carried reference targets and the true targets of the
+    sub-regions both sides have (the paper's TRE-reference, averaged over sub-regions)."""
+    errors = [np.linalg.norm(moved[names.index(n)] - truth[i]) for i, n in enumerate(truth_names) if n in names]
+    return float(np.mean(errors)) if errors else float("nan")
+
+
+class DenseRegistrationModule(L.LightningModule):
+    """Base class: subclasses build ``self.network`` (2 channels in, 3 out, on a grid whose sides
+    are multiples of :attr:`size_multiple`) and may override :meth:`to_displacement`; they take
+    their network arguments, the loss defaults that differ, and pass ``**kwargs`` on (LightningCLI
+    resolves them to these parameters).
+
+    Loss arguments: ``label_loss`` (bce | dice | none), ``image_loss`` (ssd | ncc | none),
+    ``smoothness`` (gradient | bending), their weights ``lambda_label``, ``lambda_image``,
+    ``lambda_smooth``, ``label_scales`` (Gaussian sigmas, voxels, of the multi-scale label loss),
+    ``ncc_window``; optimiser: Adam with ``lr``, ``weight_decay``. ``spacing_mm`` is linked from
+    the data config.
+
+    Inputs are padded (replicating the border, on the high side of each axis so voxel indices are
+    unchanged) to the next multiple of :attr:`size_multiple` and the field is cropped back: the
+    cpu crop 48x48x32 thus fits a U-Net of any depth, the paper's 192x192x128 needs no padding up
+    to five poolings.
+    """
+
+    size_multiple: int = 1
+
+    def __init__(
+        self,
+        spacing_mm: float = 0.5,
+        label_loss: str = "bce",
+        image_loss: str = "none",
+        smoothness: str = "gradient",
+        lambda_label: float = 1.0,
+        lambda_image: float = 1.0,
+        lambda_smooth: float = 0.01,
+        label_scales: list[float] = (0.0,),
+        ncc_window: int = 9,
+        lr: float = 1e-4,
+        weight_decay: float = 0.0,
+    ):
+        super().__init__()
+        # collects the subclass's constructor arguments too (Lightning walks the __init__ frames)
+        self.save_hyperparameters()
+        for arg, value, choices in (("label_loss", label_loss, losses.LABEL_LOSSES),
+                                    ("image_loss", image_loss, losses.IMAGE_LOSSES),
+                                    ("smoothness", smoothness, losses.SMOOTHNESS)):
+            if value not in choices and not (arg != "smoothness" and value == "none"):
+                options = sorted(choices) + ([] if arg == "smoothness" else ["none"])
+                raise ValueError(f"{type(self).__name__}: {arg}={value!r}; choose one of {options}")
+        if label_loss == "none" and image_loss == "none":
+            raise ValueError(f"{type(self).__name__}: label_loss and image_loss are both 'none'")
+        if ncc_window < 1 or ncc_window % 2 == 0:
+            raise ValueError(f"{type(self).__name__}: ncc_window must be a positive odd integer, got {ncc_window}")
+        self.reference: ReferenceImage | None = None
+        self._label = (None if label_loss == "none"
+                       else losses.multiscale(losses.LABEL_LOSSES[label_loss], list(label_scales)))
+        self._image = {"none": None, "ssd": losses.ssd_loss,
+                       "ncc": partial(losses.ncc_loss, window=ncc_window)}[image_loss]
+        self._smooth = losses.SMOOTHNESS[smoothness]
+
+    network: nn.Module
+
+    # ----------------------------------------------------------------- reference image
+    def setup(self, stage: str) -> None:
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if dm is None or getattr(dm, "reference_mesh", None) is None:
+            if self.reference is None:
+                raise RuntimeError(f"{type(self).__name__} needs a DataModule with a reference "
+                                   "(reference_item / reference_mesh) or a checkpoint")
+            return
+        self.set_data(dm)
+
+    def set_data(self, dm) -> None:
+        """Take the reference crop and mesh from a set-up DataModule (a checkpoint's reference wins)."""
+        spacing = float(dm.preprocess.spacing)
+        if abs(spacing - self.hparams.spacing_mm) > 1e-9:
+            raise ValueError(f"model spacing_mm={self.hparams.spacing_mm} differs from the data's spacing "
+                             f"{spacing}: a checkpoint from an incompatible config")
+        if self.reference is None:
+            self.reference = ReferenceImage.from_datamodule(dm)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["reference_image"] = None if self.reference is None else self.reference.state()
+        checkpoint["module_class"] = f"{type(self).__module__}.{type(self).__qualname__}"
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        state = checkpoint.get("reference_image")
+        if state is not None:
+            self.reference = ReferenceImage(**state)
+
+    # ----------------------------------------------------------------- network
+    def to_displacement(self, output: torch.Tensor) -> torch.Tensor:
+        """Network output -> displacement (voxels); identity unless a subclass integrates."""
+        return output
+
+    def forward(self, moving: torch.Tensor, fixed: torch.Tensor) -> torch.Tensor:
+        """Displacement (B, 3, X, Y, Z) on the fixed grid for images (B, 1, X, Y, Z)."""
+        if moving.shape != fixed.shape or moving.ndim != 5:
+            raise ValueError(f"{type(self).__name__}: moving {tuple(moving.shape)} and fixed "
+                             f"{tuple(fixed.shape)} must be (B, 1, X, Y, Z) of one shape")
+        x = torch.cat([moving, fixed], dim=1)
+        shape = x.shape[2:]
+        m = self.size_multiple
+        pad = [(-n) % m for n in shape]
+        if any(pad):
+            x = F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0]), mode="replicate")
+        u = self.to_displacement(self.network(x))
+        return u[:, :, : shape[0], : shape[1], : shape[2]]
+
+    def loss_terms(self, moving_image, moving_mask, fixed_image, fixed_mask) -> tuple[torch.Tensor, dict]:
+        u = self(moving_image, fixed_image)
+        hp = self.hparams
+        terms = {"smooth": self._smooth(u)}
+        total = hp.lambda_smooth * terms["smooth"]
+        if self._label is not None:
+            terms["label"] = self._label(warp(moving_mask, u), fixed_mask)
+            total = total + hp.lambda_label * terms["label"]
+        if self._image is not None:
+            terms["image"] = self._image(warp(moving_image, u), fixed_image)
+            total = total + hp.lambda_image * terms["image"]
+        return total, terms
+
+    def _reference_batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.reference is None:
+            raise RuntimeError(f"{type(self).__name__} has no reference image (set up with a DataModule)")
+        image = self.reference.image.to(self.device)[None].expand(n, -1, -1, -1, -1)
+        mask = self.reference.mask.to(self.device)[None].expand(n, -1, -1, -1, -1)
+        return image, mask
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        n = batch["image"].shape[0]
+        image, mask = self._reference_batch(n)
+        total, terms = self.loss_terms(image, mask, batch["image"], batch["mask"])
+        self.log("train/loss", total, prog_bar=True, batch_size=n)
+        for name, value in terms.items():
+            self.log(f"train/{name}", value, batch_size=n)
+        return total
+
+    # ----------------------------------------------------------------- registration
+    @torch.no_grad()
+    def register(self, moving: dict, fixed: dict) -> DenseField:
+        """Register two crop dicts (``image`` (1, X, Y, Z) and ``model_to_world`` or
+        ``crop_to_world``): the field on ``fixed``'s grid, mapping it into ``moving``."""
+        m = moving["image"].float().to(self.device)[None]
+        f = fixed["image"].float().to(self.device)[None]
+        u = self(m, f)[0]
+        return DenseField(u, item_crop_to_world(fixed), item_crop_to_world(moving))
+
+    def evaluate_item(self, item: dict) -> dict:
+        """Dice of the warped reference mask and the mean TRE-reference for one target crop."""
+        ref = self.reference
+        fld = self.register(ref.item(), item)
+        warped = fld.warp(ref.mask, mode="bilinear")[0].numpy() > 0.5
+        row = {"dice": dice(warped, item["mask"][0].cpu().numpy() > 0.5)}
+        if ref.targets_world is not None and "targets" in item:
+            moved = fld.moving_to_fixed(ref.targets_world).points
+            row["tre_reference"] = mean_target_error(moved, ref.target_names, list(item["target_names"]),
+                                                     np.asarray(item["targets"], np.float64))
+        return row
+
+    def _eval_step(self, batch: dict, prefix: str) -> None:
+        for b in range(batch["image"].shape[0]):
+            item = {"image": batch["image"][b], "mask": batch["mask"][b],
+                    "model_to_world": batch["model_to_world"][b]}
+            if "targets" in batch:
+                item["targets"], item["target_names"] = batch["targets"][b], batch["target_names"][b]
+            for key, value in self.evaluate_item(item).items():
+                self.log(f"{prefix}/{key}", float(value), batch_size=1, prog_bar=True)
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        image, _ = self._reference_batch(batch["image"].shape[0])
+        return {"case": batch["case"], "vertebra": batch["vertebra"],
+                "displacement": self(image, batch["image"]).detach().cpu()}
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+
+
+def load_dense_module(path, map_location="cpu") -> DenseRegistrationModule:
+    """Rebuild a trained baseline from its checkpoint alone (its class is recorded in it)."""
+    checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    qualname = checkpoint.get("module_class")
+    if not qualname:
+        raise ValueError(f"{path}: not a gnnreg baseline checkpoint (no 'module_class' entry)")
+    module_name, _, cls_name = qualname.rpartition(".")
+    cls = getattr(importlib.import_module(module_name), cls_name)
+    return cls.load_from_checkpoint(path, map_location=map_location).eval()

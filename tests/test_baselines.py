@@ -1,0 +1,381 @@
+"""Learning-based baselines and the method adapters: losses against numpy/scipy, dense-field point
+transfer on known world-space maps, a few training steps of VoxelMorph and WeaklySup, the
+DataModule/checkpoint wiring, and NiftyReg behind the evaluation interface (skipped without its
+binaries)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy import ndimage
+from scipy.spatial.transform import Rotation
+from scipy.special import erf
+
+from gnnreg.baselines import losses
+from gnnreg.baselines.dense import DenseField, crop_to_world, identity_grid, warp
+from gnnreg.baselines.methods import DenseFieldMethod, NiftyRegMethod
+from gnnreg.baselines.module import ReferenceImage, load_dense_module
+from gnnreg.baselines.voxelmorph import VoxelMorphModule
+from gnnreg.baselines.weaklysup import WeaklySupModule
+from gnnreg.evaluation.metrics import dice
+from gnnreg.mesh import frames
+
+pytestmark = pytest.mark.filterwarnings("ignore:monai.networks.blocks.Warp")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Tiny convolutions: two OpenMP threads on a shared 2-core machine ran them 40x slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def affine(axes, origin) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = axes, origin
+    return m
+
+
+def item(image: np.ndarray, crop2world: np.ndarray, mask: np.ndarray | None = None) -> dict:
+    """A crop_item-like dict: the crop's model_to_world is crop_to_world @ model_frame^-1."""
+    shape = image.shape
+    out = {"image": torch.as_tensor(image, dtype=torch.float32)[None],
+           "model_to_world": torch.as_tensor(crop2world @ np.linalg.inv(frames.model_frame(shape, 2.0)))}
+    if mask is not None:
+        out["mask"] = torch.as_tensor(mask, dtype=torch.float32)[None]
+    return out
+
+
+def grid_world(crop2world: np.ndarray, shape) -> np.ndarray:
+    return frames.voxel_to_world(crop2world, identity_grid(shape, dtype=torch.float64).permute(1, 2, 3, 0).numpy())
+
+
+def field_for(world_map, fixed: np.ndarray, moving: np.ndarray, shape) -> torch.Tensor:
+    """The voxel displacement u with M_m (x + u(x)) = world_map(M_f x)."""
+    x = identity_grid(shape, dtype=torch.float64).permute(1, 2, 3, 0).numpy()
+    target = frames.world_to_voxel(moving, world_map(frames.voxel_to_world(fixed, x)))
+    return torch.from_numpy(target - x).permute(3, 0, 1, 2)
+
+
+# --------------------------------------------------------------------------- frames
+
+
+@pytest.mark.parametrize("spacing", [0.5, 2.0])
+def test_crop_to_world_inverts_the_model_frame_at_any_spacing(spacing):
+    shape = (12, 10, 8)
+    c2w = affine(np.diag([spacing] * 3) @ Rotation.from_euler("z", 20, degrees=True).as_matrix(), [3.0, -4.0, 7.0])
+    crop = {"image": torch.zeros(1, *shape),
+            "model_to_world": torch.as_tensor(c2w @ np.linalg.inv(frames.model_frame(shape, spacing)))}
+    np.testing.assert_allclose(crop_to_world(crop), c2w, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def test_dice_bce_ssd_match_numpy():
+    rng = np.random.default_rng(0)
+    p, t = rng.uniform(0.05, 0.95, (2, 1, 4, 5, 6)), (rng.uniform(size=(2, 1, 4, 5, 6)) > 0.5).astype(float)
+    P, T = torch.from_numpy(p), torch.from_numpy(t)
+    per_sample = [1 - 2 * (p[b] * t[b]).sum() / (p[b].sum() + t[b].sum()) for b in range(2)]
+    assert float(losses.dice_loss(P, T, eps=0.0)) == pytest.approx(np.mean(per_sample), rel=1e-12)
+    bce = -np.mean(t * np.log(p) + (1 - t) * np.log(1 - p))
+    assert float(losses.bce_loss(P, T)) == pytest.approx(bce, rel=1e-9)
+    assert float(losses.ssd_loss(P, T)) == pytest.approx(np.mean((p - t) ** 2), rel=1e-12)
+    # identical hard masks: Dice loss 0
+    assert float(losses.dice_loss(T, T)) == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="dice_loss"):
+        losses.dice_loss(P, T[:, :, :3])
+
+
+def _ncc_numpy(a: np.ndarray, b: np.ndarray, win: int, eps: float) -> float:
+    """Brute force over zero-padded windows: cc = cov^2 / (var_a var_b + eps) with n = win^3."""
+    r = win // 2
+    wa = sliding_window_view(np.pad(a, r), (win,) * 3)
+    wb = sliding_window_view(np.pad(b, r), (win,) * 3)
+    n = win**3
+    sa, sb = wa.sum(axis=(-3, -2, -1)), wb.sum(axis=(-3, -2, -1))
+    cross = (wa * wb).sum(axis=(-3, -2, -1)) - sa * sb / n
+    va = (wa * wa).sum(axis=(-3, -2, -1)) - sa**2 / n
+    vb = (wb * wb).sum(axis=(-3, -2, -1)) - sb**2 / n
+    return 1.0 - float(np.mean(cross**2 / (va * vb + eps)))
+
+
+def test_local_ncc_matches_brute_force_and_is_safe_on_flat_images():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(7, 6, 5)), rng.normal(size=(7, 6, 5))
+    A, B = (torch.from_numpy(x)[None, None] for x in (a, b))
+    assert float(losses.ncc_loss(A, B, window=3, eps=1e-5)) == pytest.approx(_ncc_numpy(a, b, 3, 1e-5), rel=1e-9)
+    # a scaled image is perfectly correlated, cc ~ 1 in every window (zero padding scales too)
+    assert float(losses.ncc_loss(A, 3 * A, window=3, eps=1e-9)) == pytest.approx(0.0, abs=1e-6)
+    # flat images: windows inside the volume have zero variance (cc = 0 / eps = 0, not NaN);
+    # only windows reaching the zero padding see structure
+    flat = torch.full((1, 1, 10, 10, 10), 0.3, dtype=torch.float64, requires_grad=True)
+    loss = losses.ncc_loss(flat, torch.full_like(flat, 0.7), window=3)
+    loss.backward()
+    expected = _ncc_numpy(np.full((10,) * 3, 0.3), np.full((10,) * 3, 0.7), 3, 1e-5)
+    assert torch.isfinite(loss) and float(loss.detach()) == pytest.approx(expected, rel=1e-9)
+    assert expected == pytest.approx(8**3 / 10**3, abs=1e-4)  # cc: 0 in the 8^3 flat windows, ~1 elsewhere
+    assert torch.isfinite(flat.grad).all()
+    assert float(flat.grad[0, 0, 2:-2, 2:-2, 2:-2].abs().max()) < 1e-20  # all their windows are flat
+    with pytest.raises(ValueError, match="odd"):
+        losses.ncc_loss(A, B, window=4)
+
+
+def test_bending_energy_and_gradient_smoothness_of_polynomial_fields():
+    a, b, c = 0.3, -0.7, 0.4
+    i, j, k = identity_grid((9, 8, 7), dtype=torch.float64)
+    u = torch.stack([a * i**2, b * i * j, c * k])[None]
+    # u0_ii = 2a, u1_ij = b, u2 linear: (4a^2 + 2 b^2) / 3 components
+    assert float(losses.bending_energy(u)) == pytest.approx((4 * a**2 + 2 * b**2) / 3, rel=1e-12)
+    lin = torch.stack([c * i, torch.zeros_like(i), torch.zeros_like(i)])[None]
+    assert float(losses.gradient_smoothness(lin)) == pytest.approx(c**2 / 9, rel=1e-12)
+    r = np.random.default_rng(2).normal(size=(1, 3, 5, 6, 7))
+    expected = np.mean([np.mean(np.diff(r, axis=d) ** 2) for d in (2, 3, 4)])
+    assert float(losses.gradient_smoothness(torch.from_numpy(r))) == pytest.approx(expected, rel=1e-12)
+
+
+def test_multiscale_labels_smooth_like_scipy():
+    rng = np.random.default_rng(3)
+    p, t = rng.uniform(size=(12, 11, 10)), (rng.uniform(size=(12, 11, 10)) > 0.6).astype(float)
+    for sigma in (1.0, 2.0):
+        ours = losses.gaussian_smooth(torch.from_numpy(p)[None, None], sigma)[0, 0].numpy()
+        np.testing.assert_allclose(ours, ndimage.gaussian_filter(p, sigma, mode="constant", truncate=3.0), atol=1e-12)
+
+    def dice_np(x, y):
+        return 1 - 2 * (x * y).sum() / (x.sum() + y.sum())
+
+    expected = np.mean([dice_np(p, t)] + [dice_np(*(ndimage.gaussian_filter(v, s, mode="constant", truncate=3.0)
+                                                     for v in (p, t))) for s in (1.0, 2.0)])
+    fn = losses.multiscale(losses.dice_loss, [0, 1, 2])
+    ours = fn(torch.from_numpy(p)[None, None], torch.from_numpy(t)[None, None])
+    assert float(ours) == pytest.approx(expected, rel=1e-6)
+
+
+# --------------------------------------------------------------------------- dense fields
+
+SHAPE = (14, 12, 10)
+FIXED = affine(np.eye(3) * 2.0, [-40.0, 10.0, 100.0])
+
+
+def test_warp_samples_the_moving_volume_at_x_plus_u():
+    vol = torch.from_numpy(np.random.default_rng(4).normal(size=(1, 1, *SHAPE)))
+    u = torch.zeros(1, 3, *SHAPE, dtype=torch.float64)
+    u[:, 0], u[:, 2] = 1.0, -2.0
+    out = warp(vol, u)
+    np.testing.assert_allclose(out[0, 0, :-1, :, 2:].numpy(), vol[0, 0, 1:, :, :-2].numpy(), atol=1e-12)
+
+
+def test_dense_field_carries_points_by_a_known_world_translation():
+    t = np.array([3.0, -5.0, 2.5])
+    moving = affine(np.eye(3) * 2.0, [-37.0, 6.0, 98.0])  # another crop position
+    field = DenseField(field_for(lambda y: y + t, FIXED, moving, SHAPE), FIXED, moving)
+    points = FIXED[:3, 3] + np.random.default_rng(5).uniform(4, 16, size=(20, 3))
+    fwd = field.fixed_to_moving(points)
+    np.testing.assert_allclose(fwd.points, points + t, atol=1e-9)
+    back = field.moving_to_fixed(points + t)
+    np.testing.assert_allclose(back.points, points, atol=1e-3)
+    assert not fwd.outside_hull.any() and not back.outside_hull.any()
+    assert field.fixed_to_moving(np.array([500.0, 0.0, 0.0])).outside_hull.all()
+
+
+def test_dense_field_inverts_a_known_affine_map_and_warps_on_the_fixed_grid():
+    A = 1.03 * Rotation.from_euler("xyz", [3, -2, 4], degrees=True).as_matrix()
+    centre = grid_world(FIXED, SHAPE).reshape(-1, 3).mean(0)
+    world_map = lambda y: (y - centre) @ A.T + centre + np.array([1.5, 2.0, -1.0])  # noqa: E731
+    moving = affine(np.eye(3) * 2.0, FIXED[:3, 3] + np.array([2.0, -1.0, 3.0]))
+    field = DenseField(field_for(world_map, FIXED, moving, SHAPE), FIXED, moving)
+    points = centre + np.random.default_rng(6).uniform(-5, 5, size=(30, 3))
+    np.testing.assert_allclose(field.fixed_to_moving(points).points, world_map(points), atol=1e-9)
+    back = field.moving_to_fixed(world_map(points))
+    np.testing.assert_allclose(back.points, points, atol=1e-3)
+    assert not back.outside_hull.any()
+    # a linear intensity in moving world coordinates is warped exactly (trilinear is exact)
+    g = np.array([0.3, -0.2, 0.1])
+    image = torch.from_numpy(grid_world(moving, SHAPE) @ g)[None]
+    warped = field.warp(image)[0].numpy()
+    expected = world_map(grid_world(FIXED, SHAPE)) @ g
+    inner = (slice(3, -3),) * 3
+    np.testing.assert_allclose(warped[inner], expected[inner], atol=1e-9)
+
+
+# --------------------------------------------------------------------------- training
+
+
+def blob_pair(shape=(12, 12, 12), shift=(2.0, -1.5, 1.0)):
+    x = identity_grid(shape, dtype=torch.float32)
+    c = torch.tensor([(n - 1) / 2 for n in shape]).reshape(3, 1, 1, 1)
+
+    def blob(centre):
+        r = ((x - centre) ** 2).sum(0).sqrt()
+        return torch.sigmoid(4.0 - r)[None, None]
+
+    moving = blob(c)
+    fixed = blob(c + torch.tensor(shift).reshape(3, 1, 1, 1))
+    return moving, (moving > 0.5).float(), fixed, (fixed > 0.5).float()
+
+
+@pytest.mark.parametrize("make", [
+    lambda: VoxelMorphModule(channels=[4, 8, 8, 8], unet_out_channels=8, final_conv_channels=[8],
+                             spacing_mm=2.0, label_loss="bce", image_loss="ssd", lr=3e-3),
+    lambda: WeaklySupModule(num_channel_initial=4, extract_levels=[0, 1], spacing_mm=2.0,
+                            label_loss="dice", label_scales=[0, 1, 2], lambda_smooth=0.01, lr=3e-3),
+], ids=["voxelmorph", "weaklysup"])
+def test_modules_reduce_their_loss_on_a_shifted_pair(make):
+    torch.manual_seed(0)
+    module = make()
+    moving, moving_mask, fixed, fixed_mask = blob_pair()
+    opt = module.configure_optimizers()
+    history = []
+    for _ in range(20):
+        loss, terms = module.loss_terms(moving, moving_mask, fixed, fixed_mask)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(float(terms["label"].detach()))
+    assert history[-1] < 0.7 * history[0], history
+
+
+def test_module_rejects_unknown_losses():
+    with pytest.raises(ValueError, match="label_loss='mse'"):
+        VoxelMorphModule(label_loss="mse")
+    with pytest.raises(ValueError, match="both 'none'"):
+        WeaklySupModule(label_loss="none", image_loss="none")
+
+
+# --------------------------------------------------------------------------- adapters
+
+
+def constant_field_module(u) -> VoxelMorphModule:
+    """A VoxelMorph whose output convolution is zeroed and biased: the field is ``u`` everywhere."""
+    module = VoxelMorphModule(channels=[2, 2], unet_out_channels=2, final_conv_channels=[2],
+                              integration_steps=0, spacing_mm=2.0)
+    out = module.network.net[-1].final_conv_out.conv
+    with torch.no_grad():
+        out.weight.zero_()
+        out.bias.copy_(torch.tensor(u))
+    return module
+
+
+def test_dense_field_method_with_a_hand_set_field():
+    u = np.array([1.0, -2.0, 0.5])  # voxels on the target grid: target x <-> reference x + u
+    rng = np.random.default_rng(7)
+    ref_c2w = affine(np.eye(3) * 2.0, [10.0, 20.0, 30.0])
+    tgt_c2w = affine(np.eye(3) * 2.0, [-6.0, 4.0, 12.0])
+    ref_mask = np.zeros(SHAPE)
+    ref_mask[4:9, 3:8, 2:7] = 1
+    ref_item = item(rng.uniform(size=SHAPE), ref_c2w, ref_mask)
+    points = frames.voxel_to_world(ref_c2w, rng.uniform(3, 8, size=(5, 3)))
+    module = constant_field_module(u)
+    module.reference = ReferenceImage(ref_item["image"], ref_item["mask"], ref_c2w, ["SP", "VB"], points[:2],
+                                      points, np.zeros((0, 3), int), None)
+    target = item(rng.uniform(size=SHAPE), tgt_c2w, np.zeros(SHAPE))
+    out = DenseFieldMethod(module).reference_to_target(target)
+    # reference point p -> target voxel M_r^-1 p - u
+    expected = frames.voxel_to_world(tgt_c2w, frames.world_to_voxel(ref_c2w, points) - u)
+    np.testing.assert_allclose(out.reference_vertices, expected, atol=1e-4)
+    np.testing.assert_allclose(out.transfer(points[:2]).points, expected[:2], atol=1e-4)
+    assert out.mask.shape == SHAPE and out.mask.dtype == bool
+    # target voxel x shows reference voxel x + u: the box moves by -u = (-1, +2, -0.5) -> (3:8, 5:10, ~1.5:6.5)
+    box = np.zeros(SHAPE, bool)
+    box[3:8, 5:10, 2:6] = True
+    assert dice(out.mask, box) > 0.85
+    # pairwise source -> target: fixed = source, so p -> M_t (M_s^-1 p + u), no inversion
+    pair = DenseFieldMethod(module).pairwise(ref_item, target)
+    np.testing.assert_allclose(pair(points).points,
+                               frames.voxel_to_world(tgt_c2w, frames.world_to_voxel(ref_c2w, points) + u), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def datamodule(phantom_root, tmp_path_factory):
+    from data_modules import VertebraDataModule
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        dm = VertebraDataModule(root=str(phantom_root), cache_dir=str(tmp_path_factory.mktemp("cache")),
+                                reference_vertices=300)
+        dm.setup("fit")
+    return dm
+
+
+def test_module_trains_on_the_datamodule_and_its_checkpoint_rebuilds_the_method(datamodule, tmp_path):
+    import lightning as L
+
+    torch.manual_seed(0)
+    module = VoxelMorphModule(channels=[4, 8, 8, 8], unet_out_channels=8, final_conv_channels=[8],
+                              spacing_mm=datamodule.preprocess.spacing, lr=1e-3)
+    trainer = L.Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=1,
+                        accelerator="cpu", default_root_dir=str(tmp_path))
+    # the untrained field is ~0 (output weights ~1e-5): the reference voxel grid maps onto the
+    # target's, so TRE and Dice are those of the crops' voxel correspondence
+    metrics = trainer.validate(module, datamodule=datamodule, verbose=False)[0]
+    ref, tgt = datamodule.reference_mesh, datamodule.val_dataloader().dataset[0]
+    ref_item = datamodule.reference_item()
+    moved = frames.apply_affine(crop_to_world(tgt) @ np.linalg.inv(crop_to_world(ref_item)),
+                                np.stack([ref.targets[n] for n in tgt["target_names"]]))
+    tre = np.linalg.norm(moved - tgt["targets"].numpy(), axis=1).mean()
+    assert metrics["val/tre_reference"] == pytest.approx(tre, abs=0.02)
+    assert metrics["val/dice"] == pytest.approx(dice(ref_item["mask"][0] > 0.5, tgt["mask"][0] > 0.5), abs=0.01)
+    trainer.fit(module, datamodule=datamodule)
+    assert trainer.global_step == 2
+    path = tmp_path / "vm.ckpt"
+    trainer.save_checkpoint(path)
+    loaded = load_dense_module(path)
+    assert isinstance(loaded, VoxelMorphModule) and loaded.hparams.channels == [4, 8, 8, 8]
+    torch.testing.assert_close(loaded.reference.image, ref_item["image"])
+    np.testing.assert_allclose(loaded.reference.verts_world, ref.verts)
+    out = DenseFieldMethod(loaded).reference_to_target(tgt)
+    assert out.mask.shape == tuple(tgt["mask"].shape[1:]) and out.reference_vertices.shape == ref.verts.shape
+    assert np.isfinite(out.reference_vertices).all()
+
+
+# --------------------------------------------------------------------------- NiftyReg
+
+
+def phantom_crop(c2w: np.ndarray, shape, shift) -> tuple[np.ndarray, np.ndarray]:
+    """A blurred box with off-centre blobs in world mm, its content moved by ``shift``."""
+    x = grid_world(c2w, shape) - shift
+    lo, hi = np.array([-12.0, -9.0, -10.0]), np.array([10.0, 11.0, 8.0])
+    box = np.prod([0.5 * (erf((x[..., a] - lo[a]) / 2) - erf((x[..., a] - hi[a]) / 2)) for a in range(3)], axis=0)
+    value = box + sum(np.exp(-0.5 * (((x - m) / 4.0) ** 2).sum(-1)) for m in ([6, -4, 3], [-5, 5, -4], [2, 7, 6]))
+    return value, box > 0.5
+
+
+@pytest.fixture(scope="module")
+def niftyreg_binaries():
+    from gnnreg.baselines import niftyreg as nr
+
+    try:
+        return nr.find_binaries()
+    except nr.NiftyRegNotFound as err:
+        pytest.skip(f"NiftyReg binaries not installed: {err}")
+
+
+def test_niftyreg_method_carries_reference_targets_on_a_shifted_pair(niftyreg_binaries, tmp_path):
+    shape, t = (32, 32, 32), np.array([4.0, -2.0, 2.0])
+    ref_c2w = affine(np.eye(3) * 2.0, [-31.0, -31.0, -31.0])
+    # the target crop sits elsewhere, a whole number of voxels from the shifted reference grid so
+    # that a nearest-neighbour resample of the reference mask can reproduce the target's exactly
+    tgt_c2w = affine(np.eye(3) * 2.0, [-29.0, -35.0, -27.0])
+    ref_img, ref_mask = phantom_crop(ref_c2w, shape, np.zeros(3))
+    tgt_img, tgt_mask = phantom_crop(tgt_c2w, shape, t)
+    points = np.random.default_rng(8).uniform([-8, -5, -6], [6, 7, 4], size=(12, 3))
+    ref_item = item(ref_img, ref_c2w, ref_mask)
+    reference = ReferenceImage(ref_item["image"], ref_item["mask"], ref_c2w, [], None, points)
+    method = NiftyRegMethod(reference, workdir=tmp_path, extra_args=("-ln", "2", "-maxit", "100"))
+    assert method.version() and method.name == "NiftyReg-SSD"
+    out = method.reference_to_target(item(tgt_img, tgt_c2w, tgt_mask))
+    error = np.linalg.norm(out.reference_vertices - (points + t), axis=1)
+    assert error.max() < 1.5, error
+    assert out.mask.shape == shape and dice(out.mask, tgt_mask) > 0.9
+    assert dice(ref_mask, tgt_mask) < 0.85  # the registration did the work
+    back = method.pairwise(item(tgt_img, tgt_c2w), ref_item)(points + t)
+    assert np.linalg.norm(back.points - points, axis=1).max() < 1.5
+    assert not back.outside_hull.any()
+    assert not any(tmp_path.iterdir())  # the temporary folders are gone
