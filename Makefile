@@ -32,9 +32,9 @@ $(BASELINES_STAMP): $(STAMP)
 
 install-baselines: $(BASELINES_STAMP)
 
-demo: $(STAMP)
-	@test -f $(DEMO_DATA)/dataset.json || $(BIN)/gnnreg phantom --out $(DEMO_DATA) --cases $(DEMO_CASES) --seed 0 --spacing 1.0
-	$(BIN)/gnnreg prepare --config configs/$(PROFILE).yaml --data.root $(DEMO_DATA)
+# phantoms -> prepare -> train Ours and VoxelMorph -> evaluate with NiftyReg-SSD -> tables (runs/demo)
+demo: $(BASELINES_STAMP)
+	$(BIN)/gnnreg demo --profile $(PROFILE) --data $(DEMO_DATA) --cases $(DEMO_CASES) --out $(DEMO_DIR)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

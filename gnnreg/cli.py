@@ -24,6 +24,7 @@ TOOLS = {
     "phantom": "write a folder dataset of synthetic lumbar vertebra CT phantoms",
     "prepare": "prepare (and cache) every vertebra of a dataset: crops, meshes, labels, reference",
     "evaluate": "evaluate trained models (and NiftyReg) as the paper does: TRE, Dice/HD/ASSD, tables, figures",
+    "demo": "the main job on embedded data: phantoms -> prepare -> train -> evaluate -> tables",
     "subregions": "propose the 9 cutting planes (sub-region labels) of a vertebra mask, or re-label from planes",
 }
 
@@ -127,11 +128,12 @@ def main(argv: list[str] | None = None) -> int:
 
         run_lightning_cli([command, *rest])
         return 0
+    from gnnreg.cli_demo import cmd_demo
     from gnnreg.cli_evaluate import cmd_evaluate
     from gnnreg.cli_subregions import cmd_subregions
 
     handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare, "evaluate": cmd_evaluate,
-                "subregions": cmd_subregions}
+                "subregions": cmd_subregions, "demo": cmd_demo}
     if command not in handlers:
         print(_usage(), file=sys.stderr)
         print(f"\nerror: unknown command {command!r}", file=sys.stderr)

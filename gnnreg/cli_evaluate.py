@@ -53,6 +53,8 @@ def parser() -> argparse.ArgumentParser:
                    help="also run NiftyReg reg_f3d with these similarities (NiftyReg-SSD, NiftyReg-NMI)")
     p.add_argument("--niftyreg-threads", type=int, default=1)
     p.add_argument("--niftyreg-affine-init", action="store_true", help="reg_aladin affine initialisation first")
+    p.add_argument("--centre-alignment", action="store_true",
+                   help="also report the no-registration floor: the reference placed at each vertebra centre")
     p.add_argument("--split", default="test", help="which split to evaluate (default: test)")
     p.add_argument("--n-pairs", type=int, default=100, help="random ordered test pairs for TRE-pair (paper: 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random pairs")
@@ -74,8 +76,8 @@ def cmd_evaluate(argv: list[str]) -> int:
                       (i > 0 and argv[i - 1].startswith("--data."))]
     rest = [a for a in argv if a not in data_overrides]
     args = parser().parse_args(rest)
-    if not args.checkpoint and not args.niftyreg:
-        parser().error("give at least one --checkpoint or --niftyreg")
+    if not args.checkpoint and not args.niftyreg and not args.centre_alignment:
+        parser().error("give at least one --checkpoint, --niftyreg or --centre-alignment")
     if args.name and len(args.name) != len(args.checkpoint):
         parser().error("--name must be given once per --checkpoint")
     dm = build_datamodule(["--config", args.config, *data_overrides], "gnnreg evaluate", DESCRIPTION)
@@ -100,6 +102,11 @@ def cmd_evaluate(argv: list[str]) -> int:
             versions[m.name] = m.version()
             methods.append(m)
     ref = dm.reference_mesh
+    if args.centre_alignment:
+        from gnnreg.registration.identity import CentreAlignment
+
+        methods.append(CentreAlignment(ref.verts, ref.faces, ref.crop_to_world, dm.preprocess.crop_size,
+                                       dm.preprocess.spacing))
     reference = Reference(np.asarray(ref.verts, np.float64), ref.subregion, ref.targets)
     results = evaluate(methods, items, reference, n_pairs=args.n_pairs, seed=args.seed)
     run = None

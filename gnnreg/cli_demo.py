@@ -1,0 +1,86 @@
+"""``gnnreg demo``: the main job on embedded data, end to end.
+
+generate phantom CTs -> prepare -> train "Ours" (the chosen profile) -> train one learning baseline
+-> evaluate Ours, the baseline, NiftyReg-SSD (when its binaries are installed) and the
+centre-alignment floor on the held-out phantoms -> print the paper's tables. Re-running resumes:
+finished trainings are not repeated (``--ckpt_path last``) and existing phantoms are reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DESCRIPTION = "the main job on embedded data: phantoms -> prepare -> train -> evaluate -> tables"
+
+
+def _step(msg: str) -> float:
+    print(f"\n==> {msg}", flush=True)
+    return time.perf_counter()
+
+
+def _fit(config_args: list[str], data: list[str], run_dir: Path, extra: list[str]) -> Path:
+    from gnnreg.cli import main
+
+    args = ["fit", *config_args, *data, "--run_dir", str(run_dir), *extra]
+    if (run_dir / "checkpoints" / "last.ckpt").is_file():
+        args += ["--ckpt_path", "last"]  # resume, or return at once when it had finished
+    main(args)
+    return run_dir / "checkpoints" / "last.ckpt"
+
+
+def cmd_demo(argv: list[str]) -> int:
+    from data_modules.phantoms import write_phantom_dataset
+    from gnnreg.cli import main
+
+    p = argparse.ArgumentParser(prog="gnnreg demo", description=DESCRIPTION)
+    p.add_argument("--profile", default="cpu", help="configs/<profile>.yaml (cpu, paper, smoke)")
+    p.add_argument("--data", type=Path, default=Path("data/phantoms"), help="phantom folder (made if missing)")
+    p.add_argument("--cases", type=int, default=24)
+    p.add_argument("--spacing", type=float, default=1.0, help="phantom voxel size (mm)")
+    p.add_argument("--out", type=Path, default=Path("runs/demo"))
+    p.add_argument("--baseline", default="voxelmorph_bce_ssd", help="configs/baselines/<name>.yaml, or 'none'")
+    p.add_argument("--baseline-steps", type=int, default=None, help="override the baseline's max_steps")
+    p.add_argument("--n-pairs", type=int, default=100)
+    args, extra = p.parse_known_args(argv)
+    t0 = time.perf_counter()
+    config = ROOT / "configs" / f"{args.profile}.yaml"
+    if not config.is_file():
+        raise FileNotFoundError(f"{config}: no such profile")
+    data = ["--data.root", str(args.data)]
+    if not (args.data / "dataset.json").is_file():
+        t = _step(f"generating {args.cases} phantom CTs at {args.spacing} mm in {args.data}")
+        write_phantom_dataset(args.data, args.cases, seed=0, spacing=args.spacing, progress=True)
+        print(f"    {time.perf_counter() - t:.0f} s")
+    t = _step("preparing vertebrae (crops, meshes, sub-regions, reference mesh)")
+    main(["prepare", "--config", str(config), *data])
+    print(f"    {time.perf_counter() - t:.0f} s")
+    t = _step(f"training Ours ({args.profile} profile)")
+    ours = _fit(["--config", str(config)], data, args.out / "ours", ["--trainer.enable_progress_bar", "true", *extra])
+    print(f"    {time.perf_counter() - t:.0f} s")
+    checkpoints = ["--checkpoint", str(ours), "--name", "Ours"]
+    if args.baseline != "none":
+        from gnnreg.experiments_names import baseline_label
+
+        t = _step(f"training the {baseline_label(args.baseline)} baseline")
+        steps = ["--trainer.max_steps", str(args.baseline_steps)] if args.baseline_steps else []
+        ckpt = _fit(["--config", str(config), "--config", str(ROOT / "configs" / "baselines" / f"{args.baseline}.yaml")],
+                    data, args.out / args.baseline, steps)
+        checkpoints += ["--checkpoint", str(ckpt), "--name", baseline_label(args.baseline)]
+        print(f"    {time.perf_counter() - t:.0f} s")
+    niftyreg = []
+    try:
+        from gnnreg.baselines.niftyreg import find_binaries
+
+        find_binaries()
+        niftyreg = ["--niftyreg", "ssd"]
+    except Exception as exc:  # noqa: BLE001 -- NiftyReg is optional: say why it is skipped
+        print(f"    NiftyReg skipped: {str(exc).splitlines()[0]}")
+    t = _step("evaluating on the held-out phantoms (reference->target and pairwise TRE, Dice/HD/ASSD)")
+    main(["evaluate", *checkpoints, *niftyreg, "--centre-alignment", "--config", str(config), *data,
+          "--out", str(args.out / "evaluation"), "--n-pairs", str(args.n_pairs)])
+    print(f"    {time.perf_counter() - t:.0f} s")
+    print(f"\ndemo finished in {(time.perf_counter() - t0) / 60:.1f} min; results in {args.out}/evaluation/")
+    return 0

@@ -1,0 +1,50 @@
+"""The "no registration" floor: the reference placed at the target's vertebra centre.
+
+Every crop is centred on its vertebra's centroid, so the undeformed reference mesh in the model
+frame lands on the target's centre: this is the reference -> target map before any learning (the
+network at initialisation, whose displacement head is zero), and pairwise it is the alignment of the
+two vertebra centres alone. Any method worth reporting must beat it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gnnreg.mesh import frames
+from gnnreg.mesh.voxelize import mesh_to_mask
+from gnnreg.registration.interpolator import TransferResult
+from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
+
+
+def _translation(delta: np.ndarray) -> PointTransfer:
+    def transfer(points: np.ndarray) -> TransferResult:
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return TransferResult(pts + delta, np.zeros(len(pts), dtype=bool))
+
+    return transfer
+
+
+def crop_centre_world(item: dict) -> np.ndarray:
+    return frames.apply_affine(item["model_to_world"].double().numpy(), np.zeros(3))
+
+
+class CentreAlignment(RegistrationMethod):
+    """Translation that maps one crop centre (vertebral centroid) onto the other."""
+
+    def __init__(self, reference_verts_world, reference_faces, reference_crop_to_world, crop_size, spacing: float,
+                 name: str = "Centre alignment"):
+        self.verts = np.asarray(reference_verts_world, dtype=np.float64)
+        self.faces = np.asarray(reference_faces)
+        self.crop_size = tuple(int(c) for c in crop_size)
+        self.spacing = float(spacing)
+        self.ref_centre = frames.apply_affine(np.asarray(reference_crop_to_world), (np.asarray(self.crop_size) - 1) / 2)
+        self.name = name
+
+    def reference_to_target(self, target: dict) -> ReferenceToTarget:
+        delta = crop_centre_world(target) - self.ref_centre
+        moved = self.verts + delta
+        crop_to_world = target["model_to_world"].double().numpy() @ frames.model_frame(self.crop_size, self.spacing)
+        mask = mesh_to_mask(frames.world_to_voxel(crop_to_world, moved), self.faces, self.crop_size)
+        return ReferenceToTarget(mask, moved, _translation(delta))
+
+    def pairwise(self, source: dict, target: dict) -> PointTransfer:
+        return _translation(crop_centre_world(target) - crop_centre_world(source))
