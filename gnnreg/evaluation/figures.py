@@ -56,9 +56,10 @@ def render_mesh(verts: np.ndarray, faces: np.ndarray, face_colors: np.ndarray, p
     r = np.abs(verts - c).max()
     for k, (elev, azim) in enumerate(((35, -90), (10, 0))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        ax.add_collection3d(Poly3DCollection(verts[faces], facecolors=face_colors, edgecolor="none"))
+        ax.add_collection3d(Poly3DCollection(verts[faces], facecolors=face_colors, edgecolor="none", shade=True))
         for set_lim, i in ((ax.set_xlim, 0), (ax.set_ylim, 1), (ax.set_zlim, 2)):
             set_lim(c[i] - r, c[i] + r)
+        ax.set_box_aspect((1, 1, 1))
         ax.view_init(elev=elev, azim=azim)
         ax.set_axis_off()
     fig.suptitle(title)
