@@ -275,7 +275,9 @@ def test_dense_field_method_with_a_hand_set_field():
     module.reference = ReferenceImage(ref_item["image"], ref_item["mask"], ref_c2w, ["SP", "VB"], points[:2],
                                       points, np.zeros((0, 3), int), None)
     target = item(rng.uniform(size=SHAPE), tgt_c2w, np.zeros(SHAPE))
-    out = DenseFieldMethod(module).reference_to_target(target)
+    method = DenseFieldMethod(module)
+    assert method.name == "VoxelMorph-BCE-SSD"
+    out = method.reference_to_target(target)
     # reference point p -> target voxel M_r^-1 p - u
     expected = frames.voxel_to_world(tgt_c2w, frames.world_to_voxel(ref_c2w, points) - u)
     np.testing.assert_allclose(out.reference_vertices, expected, atol=1e-4)
@@ -328,6 +330,7 @@ def test_module_trains_on_the_datamodule_and_its_checkpoint_rebuilds_the_method(
     trainer.save_checkpoint(path)
     loaded = load_dense_module(path)
     assert isinstance(loaded, VoxelMorphModule) and loaded.hparams.channels == [4, 8, 8, 8]
+    torch.testing.assert_close(loaded.state_dict(), module.state_dict())
     torch.testing.assert_close(loaded.reference.image, ref_item["image"])
     np.testing.assert_allclose(loaded.reference.verts_world, ref.verts)
     out = DenseFieldMethod(loaded).reference_to_target(tgt)

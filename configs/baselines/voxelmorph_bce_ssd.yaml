@@ -1,4 +1,5 @@
-# VoxelMorph-BCE-SSD (the paper's main VoxelMorph row) baseline on the cpu profile: gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_bce_ssd.yaml
+# VoxelMorph-BCE-SSD (the paper's main VoxelMorph row) baseline, cpu profile:
+#   gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_bce_ssd.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
 run_dir: runs/cpu/voxelmorph_bce_ssd
 model:

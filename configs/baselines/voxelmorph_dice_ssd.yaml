@@ -1,4 +1,5 @@
-# VoxelMorph-Dice-SSD baseline on the cpu profile: gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_dice_ssd.yaml
+# VoxelMorph-Dice-SSD baseline, cpu profile:
+#   gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_dice_ssd.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
 run_dir: runs/cpu/voxelmorph_dice_ssd
 model:

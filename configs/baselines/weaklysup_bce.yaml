@@ -1,4 +1,5 @@
-# WeaklySup-BCE (the paper's main WeaklySup row) baseline on the cpu profile: gnnreg fit --config configs/cpu.yaml --config configs/baselines/weaklysup_bce.yaml
+# WeaklySup-BCE (the paper's main WeaklySup row) baseline, cpu profile:
+#   gnnreg fit --config configs/cpu.yaml --config configs/baselines/weaklysup_bce.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
 run_dir: runs/cpu/weaklysup_bce
 model:

@@ -1,4 +1,5 @@
-# WeaklySup-BCE-SSD baseline on the cpu profile: gnnreg fit --config configs/cpu.yaml --config configs/baselines/weaklysup_bce_ssd.yaml
+# WeaklySup-BCE-SSD baseline, cpu profile:
+#   gnnreg fit --config configs/cpu.yaml --config configs/baselines/weaklysup_bce_ssd.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
 run_dir: runs/cpu/weaklysup_bce_ssd
 model:

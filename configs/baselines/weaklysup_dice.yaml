@@ -1,4 +1,5 @@
-# WeaklySup-Dice baseline on the cpu profile: gnnreg fit --config configs/cpu.yaml --config configs/baselines/weaklysup_dice.yaml
+# WeaklySup-Dice baseline, cpu profile:
+#   gnnreg fit --config configs/cpu.yaml --config configs/baselines/weaklysup_dice.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
 run_dir: runs/cpu/weaklysup_dice
 model:

@@ -37,7 +37,8 @@ __all__ = ["DenseFieldMethod", "NiftyRegMethod"]
 
 class DenseFieldMethod(RegistrationMethod):
     """A trained :class:`~gnnreg.baselines.module.DenseRegistrationModule` (VoxelMorph or WeaklySup;
-    its reference crop and mesh come from its checkpoint)."""
+    its reference crop and mesh come from its checkpoint). ``name`` defaults to the loss variant's
+    label, e.g. ``"VoxelMorph-BCE-SSD"``."""
 
     def __init__(self, module: DenseRegistrationModule, name: str | None = None):
         if module.reference is None:
@@ -47,7 +48,7 @@ class DenseFieldMethod(RegistrationMethod):
             raise ValueError("DenseFieldMethod: the module's reference has no mesh vertices")
         self.module = module.eval()
         self.reference = module.reference
-        self.name = name or getattr(module, "method_name", type(module).__name__)
+        self.name = name or module.variant_name
 
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         start = time.perf_counter()

@@ -159,6 +159,15 @@ class DenseRegistrationModule(L.LightningModule):
         self._smooth = losses.SMOOTHNESS[smoothness]
 
     network: nn.Module
+    #: the method's row label in the paper's tables
+    method_name: str = "Dense"
+
+    @property
+    def variant_name(self) -> str:
+        """The appendix tables' label of this loss variant, e.g. ``VoxelMorph-BCE-SSD``."""
+        labels = {"bce": "BCE", "dice": "Dice", "ssd": "SSD", "ncc": "NCC"}
+        parts = [labels[v] for v in (self.hparams.label_loss, self.hparams.image_loss) if v != "none"]
+        return "-".join([self.method_name, *parts])
 
     # ----------------------------------------------------------------- reference image
     def setup(self, stage: str) -> None:
