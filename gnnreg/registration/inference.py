@@ -1,0 +1,298 @@
+"""A trained model on an arbitrary CT: the crop preprocessing makes, the network, and the results
+in world millimetres of the user's ORIGINAL image (the DESIGN's rule for everything that leaves
+the project).
+
+Crop. Exactly what :func:`data_modules.preprocess.prepare_case` plus the evaluation crop of
+:func:`data_modules.dataset.crop_item` give a network: a RAS-aligned isotropic grid of the
+checkpoint's ``spacing_mm`` and ``crop_size`` centred on the vertebra (the centroid of its label
+voxels, or a world point the user gives), sampled from the source in one interpolation (any
+orientation, spacing or oblique direction cosines), padded by ``margin`` voxels and cut back as the
+dataset does (so a cubic ``image_order`` prefilters the same block), HU clipped to ``hu_window``
+and scaled to [0, 1]. The checkpoint stores spacing and crop size; the HU window, interpolation
+order and margin belong to the data config, so they are read from the run folder's
+``config.yaml`` next to the checkpoint (``<run>/checkpoints/x.ckpt`` -> ``<run>/config.yaml``)
+when it is there, else :class:`~data_modules.preprocess.PreprocessConfig`'s defaults; explicit
+arguments override both.
+
+Mask. The predicted vertebra mask is the deformed reference mesh voxelised DIRECTLY on the
+original image grid (:func:`mesh_mask`: a voxel is in the mask when its centre lies inside the
+closed surface, ray parity along the grid's last axis, which an affine map preserves). No mask is
+resampled, so there is no second interpolation and no choice between nearest and linear: each
+original voxel gets the exact inside/outside answer of the predicted surface.
+
+Points. Phi (:class:`~gnnreg.registration.interpolator.PiecewiseLinearInterpolator`) over the
+paper's correspondences (Sec. 2, :mod:`gnnreg.registration.correspondence`):
+reference -> image ``(v_ref, v_ref + d)``, image 1 -> image 2 through the reference
+``(v_t1, v_t1 - d_t1 + d_t2)``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from data_modules.datasets.totalseg import TOTALSEG_V1_SPINE, TOTALSEG_V2_SPINE
+from data_modules.errors import DataError
+from data_modules.io import Volume
+from data_modules.preprocess import PreprocessConfig, crop_grid, normalise_hu, resample_to_grid, touches_border
+from data_modules.records import VERSE_LABELS
+from gnnreg.mesh import frames
+from gnnreg.mesh.voxelize import mesh_to_mask
+from gnnreg.registration.correspondence import pairwise_through_reference, reference_to_target
+from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, TransferResult
+
+__all__ = ["LABEL_NAMES", "InferenceConfig", "Segmentation", "TrainedModel", "carry_points", "inside_image",
+           "load_model", "mesh_mask", "prepare_crop", "segment", "single_threaded_blas",
+           "vertebra_centre",
+           "vertebra_label"]
+
+#: vertebra numbering schemes of label maps: VerSe/TPTBox (the project's default) and
+#: TotalSegmentator's "total" class map (v2; v1)
+LABEL_NAMES: dict[str, dict[int, str]] = {"verse": VERSE_LABELS, "totalseg": TOTALSEG_V2_SPINE,
+                                          "totalseg-v1": TOTALSEG_V1_SPINE}
+_DEFAULTS = PreprocessConfig()
+#: (prefix, suffix) of OpenBLAS's thread-count functions: numpy's and scipy's wheels, plain builds
+_OPENBLAS_APIS = (("scipy_openblas", "64_"), ("scipy_openblas", ""), ("openblas", "64_"), ("openblas", ""))
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    """How an image is turned into the network's input (see the module docstring)."""
+
+    spacing: float
+    crop_size: tuple[int, int, int]
+    hu_window: tuple[float, float] = _DEFAULTS.hu_window
+    image_order: int = _DEFAULTS.image_order
+    margin: int = _DEFAULTS.margin
+    #: added to the stored intensities to obtain HU (0: the CT is in HU)
+    hu_offset: float = 0.0
+    #: where hu_window/image_order/margin came from ("run config <path>" or "defaults")
+    source: str = "defaults"
+
+
+@dataclass
+class TrainedModel:
+    """A checkpoint's module (eval mode) and the preprocessing its data used."""
+
+    module: torch.nn.Module
+    config: InferenceConfig
+    checkpoint: Path
+
+    @property
+    def reference(self):
+        return self.module.reference
+
+
+def _run_data_settings(checkpoint: Path, spacing: float) -> tuple[dict, str]:
+    """hu_window / image_order / margin from the run folder's config.yaml, if it is there and
+    describes data at the checkpoint's spacing."""
+    import yaml
+
+    for config in (checkpoint.parent / "config.yaml", checkpoint.parent.parent / "config.yaml"):
+        if not config.is_file():
+            continue
+        try:
+            data = (yaml.safe_load(config.read_text()) or {}).get("data") or {}
+        except (yaml.YAMLError, OSError, AttributeError):
+            continue
+        data = data.get("init_args", data) if isinstance(data, dict) else {}
+        if not isinstance(data, dict) or abs(float(data.get("spacing", spacing)) - spacing) > 1e-9:
+            continue
+        keys = {k: data[k] for k in ("hu_window", "image_order", "margin") if data.get(k) is not None}
+        return keys, f"run config {config}"
+    return {}, "defaults"
+
+
+def load_model(checkpoint: str | Path, *, hu_window=None, image_order: int | None = None, margin: int | None = None,
+               hu_offset: float = 0.0, device: str = "cpu") -> TrainedModel:
+    """Rebuild a trained model from its checkpoint (:func:`gnnreg.cli_evaluate.load_module`) and
+    settle its preprocessing; raises ``ValueError``/``FileNotFoundError`` naming the file."""
+    from gnnreg.cli_evaluate import load_module
+
+    checkpoint = Path(checkpoint)
+    module = load_module(checkpoint)
+    ref = getattr(module, "reference", None)
+    if ref is None or ref.verts_world is None:
+        raise ValueError(f"{checkpoint}: checkpoint holds no reference mesh in world mm (not a gnnreg GNN model)")
+    if getattr(module, "crop_size", None) is None or getattr(module.hparams, "spacing_mm", None) is None:
+        raise ValueError(f"{checkpoint}: checkpoint records no crop size / spacing (not a trained gnnreg model)")
+    spacing = float(module.hparams.spacing_mm)
+    found, source = _run_data_settings(checkpoint, spacing)
+    chosen = {"hu_window": hu_window, "image_order": image_order, "margin": margin}
+    settings = {k: found.get(k, getattr(_DEFAULTS, k)) if v is None else v for k, v in chosen.items()}
+    lo, hi = (float(h) for h in settings["hu_window"])
+    if not hi > lo:
+        raise ValueError(f"hu_window: the upper bound must exceed the lower one, got ({lo}, {hi})")
+    if int(settings["image_order"]) not in range(6) or int(settings["margin"]) < 0:
+        raise ValueError(f"image_order must be 0..5 and margin >= 0, got {settings['image_order']}, "
+                         f"{settings['margin']}")
+    if any(v is not None for v in chosen.values()):
+        source = f"{source} + overrides"
+    config = InferenceConfig(spacing, tuple(int(c) for c in module.crop_size), (lo, hi),
+                             int(settings["image_order"]), int(settings["margin"]), float(hu_offset), source)
+    module = module.to(device).eval()
+    module.reference.to(device)
+    return TrainedModel(module, config, checkpoint)
+
+
+# ----------------------------------------------------------------------------------- the crop
+def vertebra_label(vertebra: str, label_names: str = "verse") -> int:
+    """The label value of a vertebra name in a numbering scheme of :data:`LABEL_NAMES`;
+    ``ValueError`` for an unknown scheme or name."""
+    try:
+        names = LABEL_NAMES[label_names]
+    except KeyError:
+        raise ValueError(f"label names {label_names!r}: unknown scheme (known: {sorted(LABEL_NAMES)})") from None
+    for value, name in names.items():
+        if name == vertebra:
+            return value
+    raise ValueError(f"vertebra {vertebra!r}: not a vertebra name of the {label_names} labels "
+                     f"(known: {', '.join(names.values())})")
+
+
+def vertebra_centre(labels: Volume, vertebra: str, label_names: str = "verse") -> np.ndarray:
+    """World centre (mm RAS) of ``vertebra`` in a label map: the centroid of its voxels, as
+    preprocessing centres its crops. Raises ``ValueError`` for an unknown name and
+    :class:`DataError` (naming the label file) for an absent or cut-off vertebra."""
+    value = vertebra_label(vertebra, label_names)
+    mask = labels.array == value
+    if not mask.any():
+        raise DataError(labels.path, f"vertebra {vertebra} (label {value}) is absent from the label map")
+    if touches_border(mask):
+        raise DataError(labels.path, f"vertebra {vertebra} is cut off by the image border (its centre is unknown)")
+    return frames.apply_affine(labels.affine, np.argwhere(mask).mean(axis=0))
+
+
+def inside_image(points: np.ndarray, volume: Volume, margin_mm: float = 0.0) -> np.ndarray:
+    """(N,) True where a world point lies inside the image's field of view (the union of its voxel
+    boxes, i.e. voxel coordinates in [-0.5, n - 0.5]) grown by ``margin_mm``."""
+    vox = frames.world_to_voxel(volume.affine, np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    slack = 0.5 + margin_mm / frames.voxel_spacing(volume.affine)
+    shape = np.asarray(volume.array.shape)
+    return np.all((vox >= -slack) & (vox <= shape - 1 + slack), axis=1)
+
+
+def prepare_crop(image: Volume, centre: np.ndarray, config: InferenceConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The network's input crop (X, Y, Z) float32 in [0, 1] centred on ``centre`` (world mm) and
+    its crop-voxel -> world affine, made as preprocessing + the evaluation crop make it."""
+    m = config.margin
+    padded = tuple(int(c) + 2 * m for c in config.crop_size)
+    padded_to_world = crop_grid(np.asarray(centre, np.float64), padded, config.spacing)
+    source = image if not config.hu_offset else Volume(image.array + np.float32(config.hu_offset), image.affine,
+                                                      image.path)
+    hu = resample_to_grid(source, padded_to_world, padded, config.image_order, cval=config.hu_window[0])
+    crop = normalise_hu(hu, config.hu_window)[tuple(slice(m, m + int(c)) for c in config.crop_size)]
+    shift = np.eye(4)
+    shift[:3, 3] = m
+    return np.ascontiguousarray(crop), padded_to_world @ shift
+
+
+# ------------------------------------------------------------------------------ segmentation
+@dataclass
+class Segmentation:
+    """The reference mesh deformed onto one image, in that image's world mm."""
+
+    verts_world: np.ndarray      # (V, 3)
+    faces: np.ndarray            # (F, 3)
+    subregion: np.ndarray | None  # (V,) ids 1..10 of the reference
+    centre: np.ndarray           # crop centre, world mm
+    crop_to_world: np.ndarray    # 4x4 of the network's crop
+    seg_logits: np.ndarray = field(repr=False)  # the U-Net's vertebra logits on the crop grid
+
+    def mask(self, volume: Volume) -> np.ndarray:
+        """The predicted vertebra mask (uint8) on ``volume``'s grid: see :func:`mesh_mask`."""
+        return mesh_mask(self.verts_world, self.faces, volume.affine, volume.array.shape).astype(np.uint8)
+
+
+@torch.no_grad()
+def segment(model: TrainedModel, image: Volume, centre: np.ndarray) -> Segmentation:
+    """Deform the reference onto ``image`` around ``centre`` (world mm RAS)."""
+    cfg = model.config
+    if not inside_image(centre, image)[0]:
+        raise DataError(image.path, f"vertebra centre {np.round(centre, 2).tolist()} mm lies outside the image")
+    crop, crop_to_world = prepare_crop(image, centre, cfg)
+    device = model.module.device
+    out = model.module(torch.from_numpy(crop)[None, None].to(device))
+    model_to_world = crop_to_world @ np.linalg.inv(frames.model_frame(cfg.crop_size, cfg.spacing))
+    verts = frames.apply_affine(model_to_world, out["meshes"][-1][0].double().cpu().numpy())
+    ref = model.reference
+    return Segmentation(verts, ref.faces.cpu().numpy(), ref.subregion, np.asarray(centre, np.float64),
+                        crop_to_world, out["seg_logits"][0, 0].float().cpu().numpy())
+
+
+def mesh_mask(verts_world: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape) -> np.ndarray:
+    """Boolean mask on the grid (``affine``, ``shape``) of the voxels whose centres lie inside the
+    closed mesh (world mm). Only the mesh's bounding block is voxelised."""
+    shape = tuple(int(s) for s in shape)
+    vox = frames.world_to_voxel(affine, verts_world)
+    lo = np.clip(np.floor(vox.min(axis=0)).astype(int) - 1, 0, shape)
+    hi = np.clip(np.ceil(vox.max(axis=0)).astype(int) + 2, 0, shape)
+    out = np.zeros(shape, dtype=bool)
+    if np.any(hi <= lo):
+        return out
+    out[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = mesh_to_mask(vox - lo, faces, tuple(hi - lo))
+    return out
+
+
+@contextlib.contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Run the block with every loaded OpenBLAS on one thread, then restore the counts.
+
+    Phi's first query makes scipy compute one small LAPACK solve per tetrahedron; with
+    multithreaded OpenBLAS on a busy 2-core machine that took 25 s instead of 0.06 s for a
+    1.6k-vertex mesh here (see :mod:`gnnreg.registration.interpolator`). ``OPENBLAS_NUM_THREADS``
+    only acts before numpy is imported, which a library cannot ensure, so the thread count is set
+    on the loaded libraries (threadpoolctl when installed, else OpenBLAS's own setter found in
+    ``/proc/self/maps``; elsewhere this is a no-op)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        threadpool_limits = None
+    if threadpool_limits is not None:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+        return
+    saved = []
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.rsplit("/", 1)[-1].lower()})
+    except OSError:
+        paths = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for prefix, suffix in _OPENBLAS_APIS:
+            getter = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+            setter = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+            if getter is not None and setter is not None:
+                saved.append((setter, int(getter())))
+                setter(1)
+                break
+    try:
+        yield
+    finally:
+        for setter, count in saved:
+            setter(count)
+
+
+def carry_points(points: np.ndarray, reference_world: np.ndarray, target: Segmentation,
+                 source: Segmentation | None = None) -> TransferResult:
+    """Carry world points into ``target``'s image with Phi: from the reference's world frame when
+    ``source`` is None (``R = (v_ref, v_ref + d)``), else from ``source``'s image through the
+    reference (``R = (v_t1, v_t1 - d_t1 + d_t2)``, Sec. 2). Points outside the source hull are
+    extrapolated and flagged (``outside_hull``)."""
+    d_t2 = target.verts_world - reference_world
+    if source is None:
+        src, dst = reference_to_target(reference_world, d_t2)
+    else:
+        src, dst = pairwise_through_reference(reference_world, source.verts_world - reference_world, d_t2)
+    with single_threaded_blas():
+        return PiecewiseLinearInterpolator(src, dst)(points)
