@@ -1,0 +1,183 @@
+"""Collect every finished run of a profile (``<results>/<profile>/<name>/seed<k>/DONE``) into the
+paper's tables, under ``<results>/<profile>/tables/`` as Markdown, LaTeX and CSV:
+
+* ``table3_ablation``: Table 3 (TRE-reference, TRE-pair, HD, ASSD, Dice) in the paper's row order,
+  each cell mean±std pooled over all seeds' test values (TRE: every (case, sub-region) value, as the
+  paper's "average TRE on all sub-regions"), best bold;
+* ``table3_ablation_seed_spread``: the same columns as mean±std over seeds of each seed's mean, i.e.
+  the seed-to-seed spread (a bare mean where there is one seed);
+* ``appendix_tre_reference`` / ``appendix_tre_pair``: the appendix TRE tables per sub-region over
+  "Ours" and the baselines, pooled over seeds, best bold.
+
+``runs_used.json`` lists every run folder used (experiment, label, seed, git commits) and every
+planned run that had no ``DONE``. The tables are also logged to a wandb run (``aggregate-<profile>``,
+offline unless ``WANDB_MODE`` says otherwise) as ``wandb.Table``s, formatted and numeric.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from gnnreg.atomic import atomic_write
+from gnnreg.evaluation.tables import Table, build_table, table_ablation, table_tre, write_table
+from gnnreg.experiments.registry import ABLATIONS, BASELINES, EXPERIMENTS
+from gnnreg.experiments.runner import DONE
+
+__all__ = ["FinishedRun", "aggregate", "build_tables", "finished_runs", "load_metrics"]
+
+_TABLE3_KEYS = ("tre_reference", "tre_pair", "HD", "ASSD", "Dice")
+_COLUMNS = {"tre_reference": "TRE-reference", "tre_pair": "TRE-pair", "HD": "HD", "ASSD": "ASSD", "Dice": "Dice"}
+
+
+@dataclass(frozen=True)
+class FinishedRun:
+    name: str
+    label: str
+    seed: int
+    folder: Path
+    done: dict
+
+
+def finished_runs(profile_dir: Path) -> list[FinishedRun]:
+    """Every ``<name>/seed<k>/`` with a ``DONE`` marker under ``profile_dir``, for known experiments,
+    in registry order then seed."""
+    runs = []
+    for name, exp in EXPERIMENTS.items():
+        for done in sorted((profile_dir / name).glob(f"seed*/{DONE}")):
+            seed = done.parent.name.removeprefix("seed")
+            if not seed.isdigit():
+                continue
+            try:
+                info = json.loads(done.read_text())
+            except ValueError as exc:
+                raise ValueError(f"{done}: unreadable DONE marker ({exc})") from None
+            runs.append(FinishedRun(name, exp.label, int(seed), done.parent, info))
+    return sorted(runs, key=lambda r: (list(EXPERIMENTS).index(r.name), r.seed))
+
+
+def load_metrics(runs: list[FinishedRun]) -> dict[str, pd.DataFrame]:
+    """The runs' ``metrics/{vertebra,tre_reference,tre_pair}.csv`` concatenated, rows of each run's own
+    method only (named by its label), with a ``seed`` column."""
+    frames: dict[str, list[pd.DataFrame]] = {"vertebra": [], "tre_reference": [], "tre_pair": []}
+    for run in runs:
+        for kind in frames:
+            path = run.folder / "metrics" / f"{kind}.csv"
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: missing, although {run.folder / DONE} exists")
+            df = pd.read_csv(path)
+            df = df[df["method"] == run.label]
+            if df.empty and kind != "tre_pair":
+                raise ValueError(f"{path}: no rows for method {run.label!r}")
+            frames[kind].append(df.assign(seed=run.seed))
+    cols = ["method", "case", "metric", "value", "seed"]
+    return {k: pd.concat(v, ignore_index=True) if v else pd.DataFrame(columns=cols) for k, v in frames.items()}
+
+
+def _table3_rows(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    """Long rows with Table 3's metric keys: every sub-region TRE value becomes ``tre_reference`` /
+    ``tre_pair`` (the pooled average), HD / ASSD / Dice come per vertebra."""
+    vert = metrics["vertebra"]
+    parts = [vert[vert["metric"].isin(["HD", "ASSD", "Dice"])]]
+    parts += [metrics[k].assign(metric=k) for k in ("tre_reference", "tre_pair") if not metrics[k].empty]
+    return pd.concat(parts, ignore_index=True)
+
+
+def _seed_means(rows: pd.DataFrame) -> pd.DataFrame:
+    """One row per (method, seed, metric): that seed's mean, with the seed as the ``case``."""
+    means = rows.groupby(["method", "seed", "metric"], as_index=False)["value"].mean()
+    return means.assign(case=[f"seed{s}" for s in means["seed"]])
+
+
+def build_tables(metrics: dict[str, pd.DataFrame]) -> dict[str, Table]:
+    """The four tables (module docstring) from :func:`load_metrics`' frames; tables whose methods
+    have no rows are left out."""
+    tables: dict[str, Table] = {}
+    ablation_labels = {e.label for e in ABLATIONS}
+    rows = _table3_rows(metrics)
+    rows3 = rows[rows["method"].isin(ablation_labels)]
+    present = set(rows3["metric"])
+    keys = {k: v for k, v in _COLUMNS.items() if k in present}
+    if not rows3.empty:
+        tables["table3_ablation"] = table_ablation(rows3)
+        order = list(tables["table3_ablation"].mean.index)
+        tables["table3_ablation_seed_spread"] = build_table(
+            _seed_means(rows3), keys, methods=order, bold=None,
+            caption="Ablation study: mean±std over seeds of each seed's mean (the seed-to-seed spread).")
+    appendix = [e.label for e in (ABLATIONS[0], *BASELINES)]
+    for kind, caption in (("tre_reference", "TRE results in Reference to target registration."),
+                          ("tre_pair", "TRE results in Pairwise image registration.")):
+        df = metrics[kind]
+        df = df[df["method"].isin(appendix)]
+        if not df.empty:
+            methods = [m for m in appendix if m in set(df["method"])]
+            tables[f"appendix_{kind}"] = table_tre(df, methods=methods, caption=caption)
+    return tables
+
+
+def _planned_missing(profile_dir: Path, runs: list[FinishedRun], seeds: set[int]) -> list[str]:
+    have = {(r.name, r.seed) for r in runs}
+    missing = []
+    for name, exp in EXPERIMENTS.items():
+        for seed in sorted(seeds) if exp.seeded else sorted(seeds)[:1]:
+            if (name, seed) not in have:
+                missing.append(f"{name}/seed{seed}")
+    return missing
+
+
+def aggregate(profile: str, results: str | Path = "results", wandb: bool = True, log=print) -> dict[str, Table]:
+    """Write ``<results>/<profile>/tables/*`` and ``runs_used.json`` from every finished run (and log
+    the tables to wandb); returns the tables by file stem."""
+    profile_dir = Path(results) / profile
+    runs = finished_runs(profile_dir)
+    if not runs:
+        raise FileNotFoundError(f"{profile_dir}: no finished runs (no */seed*/{DONE}); run "
+                                f"'gnnreg experiment all --profile {profile}' first")
+    tables = build_tables(load_metrics(runs))
+    out = profile_dir / "tables"
+    for stem, table in tables.items():
+        write_table(table, out, stem)
+    seeds = {r.seed for r in runs}
+    used = {
+        "profile": profile,
+        "runs": [{"experiment": r.name, "label": r.label, "seed": r.seed,
+                  "folder": str(r.folder.relative_to(profile_dir)),
+                  "fit_git_commit": r.done.get("fit_git_commit"), "fit_git_dirty": r.done.get("fit_git_dirty"),
+                  "evaluate_git_commit": r.done.get("evaluate_git_commit"),
+                  "configs": r.done.get("configs")} for r in runs],
+        "missing": _planned_missing(profile_dir, runs, seeds),
+        "tables": sorted(tables),
+    }
+    with atomic_write(profile_dir / "runs_used.json") as tmp:
+        tmp.write_text(json.dumps(used, indent=2))
+    for stem, table in tables.items():
+        log(f"\n## {stem}\n\n{table.caption}\n\n{table.to_markdown()}")
+    if used["missing"]:
+        log(f"missing runs (not in the tables): {', '.join(used['missing'])}")
+    if wandb:
+        _log_wandb(profile, profile_dir, tables, used)
+    log(f"wrote {out}/ ({', '.join(sorted(tables))}) and {profile_dir / 'runs_used.json'}")
+    return tables
+
+
+def _log_wandb(profile: str, profile_dir: Path, tables: dict[str, Table], used: dict) -> None:
+    import wandb
+
+    os.environ.setdefault("WANDB_MODE", "offline")
+    os.environ.setdefault("WANDB_SILENT", "true")
+    run = wandb.init(project="gnnreg", name=f"aggregate-{profile}", job_type="aggregate", dir=str(profile_dir),
+                     config={"profile": profile, "runs": [f"{r['experiment']}/seed{r['seed']}" for r in used["runs"]]},
+                     reinit="finish_previous")
+    try:
+        payload = {}
+        for stem, table in tables.items():
+            cells = table.cells().rename(columns=dict(table.labels)).reset_index()
+            payload[f"tables/{stem}"] = wandb.Table(dataframe=cells.astype(str))
+            payload[f"numbers/{stem}"] = wandb.Table(dataframe=table.to_csv_frame())
+        run.log(payload)
+    finally:
+        run.finish()

@@ -1,0 +1,242 @@
+"""Run one named experiment (:mod:`gnnreg.experiments.registry`) for a profile and a seed: fit, then
+evaluate, into ``<results>/<profile>/<name>/seed<k>/``.
+
+The run folder is both the LightningCLI run folder (``config.yaml``, ``run_info.json``,
+``checkpoints/last.ckpt``, ``metrics.csv``, ``wandb/``) and the evaluation's output (``metrics/*.csv``,
+``tables/``, ``figures/``, ``meshes/``, ``evaluation_info.json``). Markers make a run restartable:
+
+* ``DONE`` (JSON, written atomically and last): the run is finished and is skipped from then on;
+* ``FIT_DONE``: training finished, only the evaluation is (re)done;
+* ``checkpoints/last.ckpt`` without ``FIT_DONE``: a killed fit, resumed with ``--ckpt_path last``
+  at the same step and schedule position.
+
+The fit is ``gnnreg fit --config configs/<profile>.yaml [--config configs/experiments/<profile>.yaml]
+--config <experiment overrides> --seed_everything <k> --run_dir <folder> --data.root <root>``; the
+evaluation is ``gnnreg evaluate --checkpoint <folder>/checkpoints/last.ckpt --config <folder>/config.yaml``
+(the resolved config the fit saved, so evaluation sees exactly the training's data settings), with the
+random test pairs drawn with seed 0 for every run so that all methods and seeds see the same pairs.
+The seed varies network initialisation and training order only; the data split and the reference
+(``data.seed``) stay fixed so seeds can be pooled on one test set. NiftyReg rows have no fit:
+``gnnreg evaluate --niftyreg ssd|nmi --config configs/<profile>.yaml``.
+
+Data: ``data_root`` (default ``data/phantoms``, or ``$GNNREG_DATA_ROOT``) is generated with
+:func:`data_modules.phantoms.write_phantom_dataset` when it does not exist, as the profile says
+(cpu: 24 cases at 1 mm, seed 0 -- what ``make demo`` writes; smoke: 6 cases at 2 mm; the paper
+profile expects real data and refuses). ``cache_dir`` (``$GNNREG_CACHE_DIR``) overrides the profile's
+``data.cache_dir``; ``results`` (``$GNNREG_RESULTS``, default ``results``) is the results root.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from gnnreg.atomic import atomic_dir, atomic_write
+from gnnreg.experiments.registry import ABLATIONS, BASELINES, Experiment, Profile, get, get_profile
+
+__all__ = ["RunSettings", "add_location_arguments", "ensure_data", "evaluate_args", "fit_args", "planned_runs",
+           "run_all", "run_experiment", "run_folder"]
+
+DONE, FIT_DONE = "DONE", "FIT_DONE"
+
+
+@dataclass
+class RunSettings:
+    """Where runs read data and write results, resolved from arguments, then the environment
+    (``GNNREG_DATA_ROOT``, ``GNNREG_CACHE_DIR``, ``GNNREG_RESULTS``), then the defaults."""
+
+    profile: str = "cpu"
+    data_root: Path | None = None
+    cache_dir: Path | None = None
+    results: Path | None = None
+    wandb: bool = True
+    n_pairs: int | None = None   #: default: the profile's (paper: 100)
+    log: Callable[[str], None] = field(default=lambda msg: print(msg, flush=True))
+
+    def __post_init__(self):
+        env = os.environ
+        self.data_root = Path(self.data_root or env.get("GNNREG_DATA_ROOT") or "data/phantoms")
+        cache = self.cache_dir or env.get("GNNREG_CACHE_DIR")
+        self.cache_dir = Path(cache) if cache else None
+        self.results = Path(self.results or env.get("GNNREG_RESULTS") or "results")
+        self.spec: Profile = get_profile(self.profile)
+        if self.n_pairs is None:
+            self.n_pairs = self.spec.n_pairs
+
+    def data_args(self) -> list[str]:
+        args = ["--data.root", str(self.data_root)]
+        return args + (["--data.cache_dir", str(self.cache_dir)] if self.cache_dir else [])
+
+
+def add_location_arguments(parser) -> None:
+    """``--data-root``, ``--cache-dir``, ``--results`` (each defaulting to its environment variable)."""
+    parser.add_argument("--data-root", type=Path, default=None,
+                        help="data root (default: $GNNREG_DATA_ROOT or data/phantoms; phantoms written if missing)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="sample cache (default: $GNNREG_CACHE_DIR or the profile's data.cache_dir)")
+    parser.add_argument("--results", type=Path, default=None,
+                        help="results root (default: $GNNREG_RESULTS or results)")
+
+
+def run_folder(settings: RunSettings, name: str, seed: int) -> Path:
+    return settings.results / settings.profile / name / f"seed{seed}"
+
+
+def ensure_data(settings: RunSettings) -> None:
+    """Generate the profile's phantom data set at ``settings.data_root`` if the folder is missing
+    (written into a temporary sibling and renamed, so a killed run leaves no half data set)."""
+    root = settings.data_root
+    if root.exists():
+        return
+    spec = settings.spec.phantoms
+    if spec is None:
+        raise FileNotFoundError(f"{root}: data root not found; the {settings.profile} profile expects real "
+                                "data (see configs/data/) and generates no phantoms")
+    from data_modules.phantoms import write_phantom_dataset
+
+    cases, spacing = spec
+    settings.log(f"[data] {root} missing: writing {cases} phantom cases at {spacing} mm (seed 0)")
+    try:
+        with atomic_dir(root) as tmp:
+            write_phantom_dataset(tmp, cases, 0, spacing)
+    except OSError:
+        if not (root / "dataset.json").is_file():  # another runner finished it first: fine
+            raise
+
+
+def fit_args(exp: Experiment, settings: RunSettings, seed: int, folder: Path, resume: bool) -> list[str]:
+    """The ``gnnreg fit`` argument list of one run (the configs in merge order, then overrides)."""
+    configs = [*settings.spec.base_configs(), *exp.config_paths()]
+    for path in configs:
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: config of experiment {exp.name!r} not found")
+    args = ["fit"] + [a for c in configs for a in ("--config", str(c))]
+    args += ["--seed_everything", str(seed), "--run_dir", str(folder), *settings.data_args(),
+             "--wandb", str(settings.wandb).lower(), "--trainer.enable_progress_bar", "false"]
+    return args + (["--ckpt_path", "last"] if resume else [])
+
+
+def evaluate_args(exp: Experiment, settings: RunSettings, folder: Path) -> list[str]:
+    """The ``gnnreg evaluate`` argument list of one run."""
+    common = ["--out", str(folder), "--n-pairs", str(settings.n_pairs), "--seed", "0"]
+    if exp.niftyreg is not None:
+        return ["evaluate", "--niftyreg", exp.niftyreg, "--config", str(settings.spec.config), *common,
+                *settings.data_args()]
+    # the fit's resolved config already holds the data root and cache; no reference pool at test time
+    return ["evaluate", "--checkpoint", str(folder / "checkpoints" / "last.ckpt"), "--name", exp.label,
+            "--config", str(folder / "config.yaml"), *common, "--data.reference_pool", "false"]
+
+
+def _cli(args: list[str]) -> None:
+    """Run a ``gnnreg`` command in this process; a non-zero status raises."""
+    from gnnreg.cli import main
+
+    # sys.argv as if `gnnreg <args>` had been typed: LightningCLI reads it, and Lightning's DDP
+    # launcher re-runs it in its child processes
+    saved, sys.argv = sys.argv, [sys.argv[0], *args]
+    try:
+        rc = main(args)
+    except SystemExit as exc:  # LightningCLI/argparse exit on bad arguments
+        rc = exc.code if isinstance(exc.code, int) else 2
+    finally:
+        sys.argv = saved
+    if rc:
+        raise RuntimeError(f"gnnreg {args[0]} exited with status {rc}: gnnreg {' '.join(args)}")
+
+
+def _json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _mark(path: Path, payload: dict) -> None:
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(payload, indent=2, default=str))
+
+
+def run_experiment(name: str, seed: int, settings: RunSettings) -> str:
+    """Fit and evaluate one experiment for one seed; returns ``"skipped"`` (DONE already there) or
+    ``"done"``. Raises on failure (the folder keeps what is needed to resume)."""
+    exp = get(name)
+    folder = run_folder(settings, name, seed)
+    tag = f"{settings.profile}/{name}/seed{seed}"
+    if (folder / DONE).is_file():
+        settings.log(f"[skip] {tag}: {DONE}")
+        return "skipped"
+    ensure_data(settings)
+    folder.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    if exp.trains and not (folder / FIT_DONE).is_file():
+        resume = (folder / "checkpoints" / "last.ckpt").is_file()
+        settings.log(f"[{'resume' if resume else 'fit'}] {tag}")
+        t0 = time.perf_counter()
+        _cli(fit_args(exp, settings, seed, folder, resume))
+        timings["fit_seconds"] = round(time.perf_counter() - t0, 1)
+        _mark(folder / FIT_DONE, {"seconds": timings["fit_seconds"], "resumed": resume})
+    if exp.niftyreg is not None:
+        from gnnreg.baselines.niftyreg import find_binaries
+
+        find_binaries()  # NiftyRegNotFound names what is missing
+    settings.log(f"[evaluate] {tag}")
+    t0 = time.perf_counter()
+    _cli(evaluate_args(exp, settings, folder))
+    timings["evaluate_seconds"] = round(time.perf_counter() - t0, 1)
+    fit_info, eval_info = _json(folder / "run_info.json"), _json(folder / "evaluation_info.json")
+    _mark(folder / DONE, {
+        "experiment": name, "label": exp.label, "group": exp.group, "profile": settings.profile, "seed": seed,
+        "configs": [str(p) for p in (settings.spec.base_configs() + exp.config_paths())] if exp.trains
+        else [str(settings.spec.config)],
+        "data_root": str(settings.data_root), "n_pairs": settings.n_pairs,
+        "fit_git_commit": fit_info.get("git_commit"), "fit_git_dirty": fit_info.get("git_dirty"),
+        "evaluate_git_commit": eval_info.get("git_commit"), "evaluate_git_dirty": eval_info.get("git_dirty"),
+        "packages": eval_info.get("packages"),
+        "fit_seconds": timings.get("fit_seconds", _json(folder / FIT_DONE).get("seconds")),
+        "evaluate_seconds": timings["evaluate_seconds"],
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    })
+    settings.log(f"[done] {tag}")
+    return "done"
+
+
+def planned_runs(seeds: Sequence[int], only: Sequence[str] | None = None) -> list[tuple[str, int]]:
+    """(name, seed) of ``all``: every ablation and baseline (or ``only`` these) for every seed;
+    seed-independent experiments (NiftyReg) for the first seed only."""
+    names = list(only) if only else [e.name for e in ABLATIONS + BASELINES]
+    runs = []
+    for name in names:
+        exp = get(name)
+        runs += [(name, s) for s in (seeds if exp.seeded else seeds[:1])]
+    return runs
+
+
+def run_all(settings: RunSettings, seeds: Sequence[int] = (0, 1), only: Sequence[str] | None = None) -> dict:
+    """Run every planned experiment in order, continuing past failures. Returns
+    ``{"<name>/seed<k>": "done" | "skipped" | "failed" | "unavailable"}`` ("unavailable": the NiftyReg
+    binaries are not installed -- ``make install-baselines``)."""
+    from gnnreg.baselines.niftyreg import NiftyRegNotFound
+
+    if not seeds:
+        raise ValueError("--seeds: give at least one seed")
+    status = {}
+    for name, seed in planned_runs(seeds, only):
+        key = f"{name}/seed{seed}"
+        try:
+            status[key] = run_experiment(name, seed, settings)
+        except NiftyRegNotFound as exc:
+            settings.log(f"[unavailable] {key}: {exc}")
+            status[key] = "unavailable"
+        except Exception:  # noqa: BLE001 -- one failed run must not stop the others
+            settings.log(f"[failed] {key}:\n{traceback.format_exc()}")
+            status[key] = "failed"
+    counts = {s: sum(v == s for v in status.values()) for s in ("done", "skipped", "failed", "unavailable")}
+    settings.log("[all] " + ", ".join(f"{k}: {v}" for k, v in counts.items()))
+    sys.stdout.flush()
+    return status

@@ -1,0 +1,291 @@
+"""Experiments: ablation overrides change exactly their keys, the sweep files are valid and their
+command runs, the runner fits/evaluates/skips/resumes, and aggregation rebuilds Table 3, its seed
+spread and the appendix TRE tables (numbers checked against pandas-free numpy on hand-made runs)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+import yaml
+
+from gnnreg import SUBREGIONS
+from gnnreg.cli_experiments import cmd_experiment
+from gnnreg.evaluation.tables import ABLATION_METHODS
+from gnnreg.experiments import registry
+from gnnreg.experiments.aggregate import aggregate
+from gnnreg.experiments.runner import planned_runs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: What each ablation must change relative to "ours" (dotted key -> resolved value), from Sec. 4.5.
+EXPECTED_CHANGES = {
+    "ours": {},
+    "variable_ref": {"model.init_args.variable_reference": True, "data.init_args.reference_pool": True},
+    "no_normal_features": {"model.init_args.alphas": [0.0]},
+    "constant_lambda_vox": {"model.init_args.seg_schedule": 1.0},
+    "classical_chamfer": {"model.init_args.use_curvature": False},
+    "laplacian": {"model.init_args.displacement_weighting": "uniform"},
+    "no_disp_reg": {"model.init_args.disp_reg": False},
+    "constant_lambda_edge": {"model.init_args.edge_schedule": 1.0},
+    "ours_global": {"model.init_args.global_pose": "similarity", "data.init_args.augment_rotation_deg": 10.0,
+                    "data.init_args.augment_scale": 0.05},
+}
+
+
+def resolved(configs: list[Path]) -> dict:
+    """The config LightningCLI resolves from ``--config`` files in order (``--print_config``)."""
+    from gnnreg.cli import main
+
+    out = io.StringIO()
+    args = ["fit"] + [a for c in configs for a in ("--config", str(c))] + ["--print_config"]
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as exit_, pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sys, "argv", ["gnnreg", *args])
+        main(args)
+    assert exit_.value.code in (0, None), out.getvalue()[-2000:]
+    return yaml.safe_load(out.getvalue())
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    """Dotted keys; the values under ``init_args`` are leaves (a schedule dict is one value)."""
+    flat = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        nested = isinstance(v, dict) and v and not prefix.endswith("init_args.")
+        flat |= flatten(v, key + ".") if nested else {key: v}
+    return flat
+
+
+# ------------------------------------------------------------------------------ registry / configs
+def test_registry_rows_match_the_tables_and_files_exist():
+    assert {e.label for e in registry.ABLATIONS} == set(ABLATION_METHODS)
+    assert [e.label for e in registry.ABLATIONS][:8] == [
+        "Ours", "Variable ref.", "w/o norm. feat.", "Constant λ_vox", "Classical chamfer", "Laplacian",
+        "w/o disp. reg.", "Constant λ_edge"]
+    assert set(EXPECTED_CHANGES) == {e.name for e in registry.ABLATIONS}
+    for exp in registry.ABLATIONS + registry.BASELINES:
+        for path in exp.config_paths():
+            assert path.is_file(), path
+    for exp in registry.ABLATIONS:
+        first = exp.config_paths()[0].read_text().splitlines()[0]
+        assert first.startswith("# ") and "Table 3 row" in first, exp.name
+    with pytest.raises(ValueError, match="unknown experiment 'nope'.*ours"):
+        registry.get("nope")
+
+
+@pytest.mark.parametrize("profile", ["cpu"])
+def test_each_ablation_changes_exactly_its_keys(profile):
+    spec = registry.get_profile(profile)
+    base = flatten(resolved(spec.base_configs() + registry.get("ours").config_paths()))
+    assert base == flatten(resolved(spec.base_configs()))  # "ours" is the profile itself
+    for exp in registry.ABLATIONS:
+        cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
+        assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}
+        differ = {k: cfg.get(k) for k in set(cfg) | set(base) if cfg.get(k) != base.get(k)}
+        assert differ == EXPECTED_CHANGES[exp.name], exp.name
+
+
+def test_planned_runs_seed_niftyreg_once():
+    runs = planned_runs([0, 1])
+    assert ("ours", 0) in runs and ("ours", 1) in runs and ("weaklysup_bce", 1) in runs
+    assert ("niftyreg_ssd", 0) in runs and ("niftyreg_ssd", 1) not in runs
+    assert len(runs) == 2 * 16 + 2
+
+
+# ------------------------------------------------------------------------------------------ sweeps
+def load_sweep(name: str) -> dict:
+    return yaml.safe_load((ROOT / "sweeps" / name).read_text())
+
+
+@pytest.mark.parametrize("name,group,seeds", [("ablations.yaml", registry.ABLATIONS, [0, 1]),
+                                              ("baselines.yaml", registry.BASELINES, [0])])
+def test_sweep_files_validate(name, group, seeds):
+    sweep = load_sweep(name)
+    assert {"program", "command", "method", "parameters"} <= set(sweep)
+    assert sweep["method"] == "grid"
+    assert (ROOT / sweep["program"]).is_file()
+    cmd = sweep["command"]
+    assert cmd[cmd.index("-m") + 1] == "gnnreg.cli_experiments" and "sweep-agent" in cmd and cmd[-1] == "${args}"
+    params = sweep["parameters"]
+    assert params["name"]["values"] == [e.name for e in group]
+    assert all(v in registry.EXPERIMENTS for v in params["name"]["values"])
+    assert params["seed"]["values"] == seeds
+
+
+def expand_agent_command(sweep: dict, params: dict) -> list[str]:
+    """The command ``wandb agent`` runs for one parameter set, expanded with wandb's own helpers as
+    its agent does (``${interpreter}`` is ``python`` there, i.e. the active venv's; here the same)."""
+    from wandb.sdk.launch.sweeps import utils as sweep_utils
+
+    variables = sweep_utils.create_sweep_command_args({"args": {k: {"value": v} for k, v in params.items()}})
+    variables |= {"interpreter": [sys.executable], "program": [sweep["program"]], "env": ["/usr/bin/env"]}
+    out = []
+    for c in sweep_utils.create_sweep_command(sweep["command"]):
+        out += variables.get(c[2:-1]) or [] if c.startswith("${") and c.endswith("}") else [c]
+    return out
+
+
+def test_sweep_agent_command_runs_one_experiment(phantom_root, tmp_path):
+    cmd = expand_agent_command(load_sweep("ablations.yaml"), {"name": "no_normal_features", "seed": 1})
+    assert cmd[-2:] == ["--name=no_normal_features", "--seed=1"]
+    env = os.environ | {"WANDB_MODE": "offline", "WANDB_DIR": str(tmp_path / "wandb"), "GNNREG_PROFILE": "smoke",
+                        "GNNREG_DATA_ROOT": str(phantom_root), "GNNREG_CACHE_DIR": str(tmp_path / "cache"),
+                        "GNNREG_RESULTS": str(tmp_path / "results")}
+    (tmp_path / "wandb").mkdir()
+    res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    folder = tmp_path / "results" / "smoke" / "no_normal_features" / "seed1"
+    done = json.loads((folder / "DONE").read_text())
+    assert done["experiment"] == "no_normal_features" and done["label"] == "w/o norm. feat." and done["seed"] == 1
+    assert json.loads((folder / "run_info.json").read_text())["seed"] == 1
+    ckpt = torch.load(folder / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 4 and list(ckpt["hyper_parameters"]["alphas"]) == [0.0]
+    assert set(pd.read_csv(folder / "metrics" / "tre_reference.csv")["method"]) == {"w/o norm. feat."}
+    assert list((folder / "wandb").glob("offline-run-*")), "the fit logged no offline wandb run"
+
+
+# ------------------------------------------------------------------------------- runner end to end
+def run_all(phantom_root, tmp_path, only, capsys) -> tuple[int, str]:
+    rc = cmd_experiment(["all", "--profile", "smoke", "--seeds", "0", "--only", *only, "--data-root",
+                         str(phantom_root), "--cache-dir", str(tmp_path / "cache"), "--results",
+                         str(tmp_path / "results"), "--no-wandb", "--n-pairs", "2"])
+    return rc, capsys.readouterr().out
+
+
+def check_rerun_redoes_only_deleted(phantom_root, tmp_path, only, capsys):
+    """Delete one run's DONE (-> re-evaluated) and another's DONE + FIT_DONE (-> fit resumed from
+    last.ckpt); every other run is skipped with its DONE untouched."""
+    res = tmp_path / "results" / "smoke"
+    before = {n: (res / n / "seed0" / "DONE").read_bytes() for n in only}
+    redo, resume = only[1], only[0]
+    (res / redo / "seed0" / "DONE").unlink()
+    (res / resume / "seed0" / "DONE").unlink()
+    (res / resume / "seed0" / "FIT_DONE").unlink()
+    rc, log = run_all(phantom_root, tmp_path, only, capsys)
+    assert rc == 0, log[-3000:]
+    actions = [line.split()[:2] for line in log.splitlines() if line.startswith("[")]
+    touched = {tag.split("/")[1] for act, tag in actions if act in ("[fit]", "[resume]", "[evaluate]")}
+    assert touched == {redo, resume}
+    assert ["[resume]", f"smoke/{resume}/seed0"] in actions and ["[fit]", f"smoke/{redo}/seed0"] not in actions
+    for n in only:
+        if n not in (redo, resume):
+            assert ["[skip]", f"smoke/{n}/seed0"] in actions
+            assert (res / n / "seed0" / "DONE").read_bytes() == before[n]
+        else:
+            assert (res / n / "seed0" / "DONE").is_file()
+
+
+def check_table3(tmp_path, labels):
+    tables = aggregate("smoke", tmp_path / "results", wandb=True, log=lambda *_: None)
+    t3 = tables["table3_ablation"]
+    assert list(t3.mean.index) == [m for m in ABLATION_METHODS if m in labels]
+    # independent recomputation of one cell: Ours' TRE-reference pooled over (case, sub-region)
+    tre = pd.read_csv(tmp_path / "results" / "smoke" / "ours" / "seed0" / "metrics" / "tre_reference.csv")
+    assert t3.mean.at["Ours", "tre_reference"] == pytest.approx(np.mean(tre["value"]))
+    out = tmp_path / "results" / "smoke" / "tables"
+    for stem in ("table3_ablation", "table3_ablation_seed_spread", "appendix_tre_reference", "appendix_tre_pair"):
+        for ext in ("md", "tex", "csv"):
+            assert (out / f"{stem}.{ext}").is_file(), f"{stem}.{ext}"
+    used = json.loads((tmp_path / "results" / "smoke" / "runs_used.json").read_text())
+    assert {r["label"] for r in used["runs"]} >= set(labels)
+    assert all(r["fit_git_commit"] or r["experiment"].startswith("niftyreg") for r in used["runs"])
+    wandb_tables = list((tmp_path / "results" / "smoke" / "wandb").glob(
+        "offline-run-*/files/media/table/tables/table3_ablation_*.table.json"))
+    assert wandb_tables, "aggregate logged no wandb table"
+    logged = json.loads(wandb_tables[0].read_text())
+    assert [row[0] for row in logged["data"]] == list(t3.mean.index)
+
+
+def test_all_skip_resume_and_aggregate_two_ablations(phantom_root, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    only = ["ours", "laplacian"]
+    rc, log = run_all(phantom_root, tmp_path, only, capsys)
+    assert rc == 0, log[-3000:]
+    check_table3(tmp_path, ["Ours", "Laplacian"])
+    check_rerun_redoes_only_deleted(phantom_root, tmp_path, only, capsys)
+
+
+@pytest.mark.slow
+def test_all_every_ablation_a_baseline_and_niftyreg(phantom_root, tmp_path, capsys, monkeypatch):
+    from gnnreg.baselines.niftyreg import NiftyRegNotFound, find_binaries
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    only = [e.name for e in registry.ABLATIONS] + ["weaklysup_bce"]
+    try:
+        find_binaries()
+        only.append("niftyreg_ssd")
+    except NiftyRegNotFound:
+        pass
+    rc, log = run_all(phantom_root, tmp_path, only, capsys)
+    assert rc == 0, log[-5000:]
+    check_table3(tmp_path, [e.label for e in registry.ABLATIONS])
+    appendix = aggregate("smoke", tmp_path / "results", wandb=False, log=lambda *_: None)["appendix_tre_reference"]
+    assert list(appendix.mean.index) == ["Ours", "WeaklySup-BCE"] + (["NiftyReg-SSD"] if "niftyreg_ssd" in only else [])
+    check_rerun_redoes_only_deleted(phantom_root, tmp_path, only, capsys)
+
+
+# ----------------------------------------------------------------------------- aggregation numbers
+def fake_run(profile_dir: Path, name: str, seed: int, rng) -> dict[str, pd.DataFrame]:
+    """A finished run folder with random metrics CSVs (two cases, all sub-regions)."""
+    label = registry.get(name).label
+    folder = profile_dir / name / f"seed{seed}"
+    cases = ["a:L3", "b:L3"]
+    frames = {
+        "vertebra": pd.DataFrame([{"method": label, "case": c, "metric": m, "value": rng.uniform(0.5, 1.0)}
+                                  for c in cases for m in ("Dice", "HD", "HD95", "ASSD")]),
+        "tre_reference": pd.DataFrame([{"method": label, "case": c, "metric": s, "value": rng.uniform(1, 5)}
+                                       for c in cases for s in SUBREGIONS]),
+        "tre_pair": pd.DataFrame([{"method": label, "case": "a:L3->b:L3", "metric": s, "value": rng.uniform(1, 5)}
+                                  for s in SUBREGIONS]),
+    }
+    for kind, df in frames.items():
+        (folder / "metrics").mkdir(parents=True, exist_ok=True)
+        df.to_csv(folder / "metrics" / f"{kind}.csv", index=False)
+    (folder / "DONE").write_text(json.dumps({"experiment": name, "seed": seed, "fit_git_commit": "abc"}))
+    return frames
+
+
+def test_aggregate_pools_seeds_and_reports_the_seed_spread(tmp_path):
+    rng = np.random.default_rng(5)
+    prof = tmp_path / "results" / "cpu"
+    data = {(n, s): fake_run(prof, n, s, rng) for n in ("ours", "no_disp_reg", "weaklysup_bce") for s in (0, 1)}
+    (prof / "laplacian" / "seed0").mkdir(parents=True)  # unfinished: no DONE, not used
+    tables = aggregate("cpu", tmp_path / "results", wandb=False, log=lambda *_: None)
+    t3, spread = tables["table3_ablation"], tables["table3_ablation_seed_spread"]
+    assert list(t3.mean.index) == ["Ours", "w/o disp. reg."]
+    tre = [data[("no_disp_reg", s)]["tre_reference"]["value"].to_numpy() for s in (0, 1)]
+    assert t3.mean.at["w/o disp. reg.", "tre_reference"] == pytest.approx(np.concatenate(tre).mean())
+    assert t3.std.at["w/o disp. reg.", "tre_reference"] == pytest.approx(np.concatenate(tre).std(ddof=1))
+    per_seed = [t.mean() for t in tre]
+    assert spread.std.at["w/o disp. reg.", "tre_reference"] == pytest.approx(np.std(per_seed, ddof=1))
+    dice = [data[("ours", s)]["vertebra"].query("metric == 'Dice'")["value"].mean() for s in (0, 1)]
+    assert spread.mean.at["Ours", "Dice"] == pytest.approx(100 * np.mean(dice))
+    assert spread.std.at["Ours", "Dice"] == pytest.approx(100 * np.std(dice, ddof=1))
+    better = min(("Ours", "w/o disp. reg."), key=lambda m: t3.mean.at[m, "HD"])
+    assert t3.bold.at[better, "HD"] and not spread.bold.to_numpy().any()
+    app = tables["appendix_tre_pair"]
+    assert list(app.mean.index) == ["Ours", "WeaklySup-BCE"] and list(app.mean.columns)[:1] == ["SP"]
+    used = json.loads((prof / "runs_used.json").read_text())
+    assert len(used["runs"]) == 6 and "laplacian/seed0" in used["missing"] and "niftyreg_nmi/seed0" in used["missing"]
+    assert "niftyreg_nmi/seed1" not in used["missing"]
+
+
+# ---------------------------------------------------------------------------------------- bad input
+def test_bad_input_is_reported(tmp_path, capsys):
+    assert cmd_experiment(["aggregate", "--profile", "smoke", "--results", str(tmp_path), "--no-wandb"]) == 2
+    assert "no finished runs" in capsys.readouterr().err
+    assert cmd_experiment(["run", "ours", "--profile", "paper", "--data-root", str(tmp_path / "none"),
+                           "--results", str(tmp_path / "r")]) == 2
+    assert "none: data root not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cmd_experiment(["run", "no_such_experiment"])
+    assert "invalid choice" in capsys.readouterr().err
