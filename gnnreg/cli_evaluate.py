@@ -46,7 +46,8 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gnnreg evaluate", description=DESCRIPTION,
                                 epilog="--data.KEY VALUE overrides the config's data section (as in gnnreg prepare)")
     p.add_argument("--checkpoint", action="append", default=[], help="a trained model (repeatable)")
-    p.add_argument("--name", action="append", default=[], help="row name of each --checkpoint (default: Ours, ...)")
+    p.add_argument("--name", action="append", default=[],
+                   help="row name of each --checkpoint (default: Ours, or the baseline's variant, e.g. VoxelMorph-BCE-SSD)")
     p.add_argument("--config", required=True, help="the config whose data (and test split) to evaluate on")
     p.add_argument("--out", required=True, type=Path, help="the run folder to write")
     p.add_argument("--niftyreg", nargs="*", default=[], choices=["ssd", "nmi"],
@@ -90,15 +91,13 @@ def cmd_evaluate(argv: list[str]) -> int:
     for k, ckpt in enumerate(args.checkpoint):
         module = load_module(ckpt)
         check_compatible(module, dm, ckpt)
-        name = args.name[k] if args.name else ("Ours" if k == 0 else f"model {k + 1}")
-        methods.append(module.registration_method(dm, name=name))
+        methods.append(module.registration_method(dm, name=args.name[k] if args.name else None))
     if args.niftyreg:
         from gnnreg.baselines.methods import NiftyRegMethod
 
         for sim in args.niftyreg:
-            m = NiftyRegMethod(dm.reference_item(), similarity=sim, threads=args.niftyreg_threads,
-                               affine_init=args.niftyreg_affine_init, crop_size=dm.preprocess.crop_size,
-                               spacing=dm.preprocess.spacing)
+            m = NiftyRegMethod.from_datamodule(dm, similarity=sim, threads=args.niftyreg_threads,
+                                               affine_init=args.niftyreg_affine_init)
             versions[m.name] = m.version()
             methods.append(m)
     ref = dm.reference_mesh

@@ -147,13 +147,14 @@ class GNNRegModule(L.LightningModule):
         for r in self.reference_pool:
             r.to(self.device)
 
-    def registration_method(self, datamodule, name: str = "Ours"):
+    def registration_method(self, datamodule, name: str | None = None):
         """This model as an evaluation method (:mod:`gnnreg.registration.ours`). A model trained
         with a variable reference is tested without the fixed reference in pairwise registration
         (the paper's protocol for that ablation)."""
         from gnnreg.registration.ours import DirectPairwiseMethod, GNNRegMethod
 
         crop, spacing = datamodule.preprocess.crop_size, datamodule.preprocess.spacing
+        name = name or "Ours"
         if self.hparams.variable_reference:
             return DirectPairwiseMethod(self, crop, spacing, datamodule.reference_vertices,
                                         datamodule.reference_smoothing, name=name)

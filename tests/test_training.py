@@ -52,13 +52,29 @@ def test_fit_writes_run_folder(trained):
     assert ckpt["module_class"] == "gnnreg.lightning_module.GNNRegModule"
 
 
+def _niftyreg_available() -> bool:
+    from gnnreg.baselines.niftyreg import NiftyRegNotFound, find_binaries
+
+    try:
+        find_binaries()
+        return True
+    except NiftyRegNotFound:
+        return False
+
+
 def test_evaluate_from_checkpoint_alone(phantom_root, trained, capsys):
     tmp, run = trained
     out = tmp / "eval"
+    niftyreg = ["--niftyreg", "ssd"] if _niftyreg_available() else []
     rc = main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--config", SMOKE,
                "--data.root", str(phantom_root), "--data.cache_dir", str(tmp / "cache"), "--out", str(out),
-               "--n-pairs", "2"])
+               "--n-pairs", "2", "--centre-alignment", *niftyreg])
     assert rc == 0
+    summary = pd.read_csv(out / "metrics" / "summary.csv").set_index("method")
+    if niftyreg:
+        # crops of different phantoms lie far apart in world space: NiftyReg must register them in
+        # their centred frames and so beat the centre alignment it starts from
+        assert summary.loc["NiftyReg-SSD", "Dice"] > summary.loc["Centre alignment", "Dice"] + 0.05
     printed = capsys.readouterr().out
     assert "appendix_tre_reference" in printed and "| Ours" in printed
     for rel in ("tables/table1_vertebra_segmentation.md", "tables/appendix_tre_pair.tex", "metrics/tre_reference.csv",

@@ -29,6 +29,7 @@ import numpy as np
 
 from gnnreg.baselines import niftyreg as nr
 from gnnreg.baselines.module import DenseRegistrationModule, ReferenceImage, item_crop_to_world
+from gnnreg.mesh.frames import voxel_to_world
 from gnnreg.registration.interpolator import TransferResult
 from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
 
@@ -118,26 +119,44 @@ class NiftyRegMethod(RegistrationMethod):
                                  threads=self.threads)
             mask = np.asarray(nib.load(warped).dataobj) > 0.5
             field = nr.DeformationField.load(result.deformation)
+        c_ref, c_tgt = _centre(ref.item()), _centre(target)
 
         def transfer(points) -> TransferResult:
-            return _moving_to_fixed(field, points)
+            moved = _moving_to_fixed(field, _as_points(points) - c_ref)
+            return TransferResult(moved.points + c_tgt, moved.outside_hull)
 
         return ReferenceToTarget(mask, transfer(ref.verts_world).points, transfer, {"seconds": result.seconds})
 
     def pairwise(self, source: dict, target: dict) -> PointTransfer:
         with self._tempdir() as name:
             field = nr.DeformationField.load(self._register(source, target, Path(name)).deformation)
+        c_src, c_tgt = _centre(source), _centre(target)
 
         def transfer(points) -> TransferResult:
-            return _fixed_to_moving(field, points)
+            moved = _fixed_to_moving(field, _as_points(points) - c_src)
+            return TransferResult(moved.points + c_tgt, moved.outside_hull)
 
         return transfer
 
 
+def _centre(item: dict) -> np.ndarray:
+    """World position of the crop's centre (the vertebral centroid the crop was cut around)."""
+    shape = np.asarray(item["image"].shape[1:], dtype=np.float64)
+    return voxel_to_world(item_crop_to_world(item), (shape - 1) / 2)
+
+
 def _write(item: dict, path: Path) -> Path:
+    """The crop as NIfTI in its *centred* frame: world mm translated so the crop centre is the origin.
+
+    Crops of different patients lie anywhere in their scanners' world frames; NiftyReg registers in
+    world space, so without this shared origin f3d would start from non-overlapping images. Every
+    crop is centred on its vertebra, so this is the same centre alignment the networks see; points
+    are moved into and out of the centred frames by :func:`_centre`."""
     from data_modules.io import save_nifti
 
-    return save_nifti(np.asarray(item["image"][0], dtype=np.float32), item_crop_to_world(item), path)
+    affine = item_crop_to_world(item).copy()
+    affine[:3, 3] -= _centre(item)
+    return save_nifti(np.asarray(item["image"][0], dtype=np.float32), affine, path)
 
 
 def _as_points(points) -> np.ndarray:

@@ -188,6 +188,12 @@ class DenseRegistrationModule(L.LightningModule):
         if self.reference is None:
             self.reference = ReferenceImage.from_datamodule(dm)
 
+    def registration_method(self, datamodule=None, name: str | None = None):
+        """This model as an evaluation method (its reference comes from the checkpoint)."""
+        from gnnreg.baselines.methods import DenseFieldMethod
+
+        return DenseFieldMethod(self, name=name)
+
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["reference_image"] = None if self.reference is None else self.reference.state()
         checkpoint["module_class"] = f"{type(self).__module__}.{type(self).__qualname__}"
