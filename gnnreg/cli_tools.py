@@ -85,7 +85,7 @@ def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str 
     ``prefix`` names the options ('' or 'source-'/'target-')."""
     from data_modules.io import load_volume
     from data_modules.preprocess import check_pair
-    from gnnreg.registration.inference import vertebra_centre, vertebra_label
+    from gnnreg.registration.inference import inside_image, vertebra_centre, vertebra_label
 
     by_label = labels is not None or vertebra is not None
     if by_label == (centre is not None):
@@ -101,7 +101,10 @@ def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str 
             raise ValueError(f"--{prefix}vertebra: {exc}") from None
     volume = load_volume(image)
     if not by_label:
-        return volume, _centre(centre, f"--{prefix}center"), "given centre"
+        xyz = _centre(centre, f"--{prefix}center")
+        if not inside_image(xyz, volume)[0]:
+            raise ValueError(f"--{prefix}center: {centre} lies outside the image {image} (world mm RAS expected)")
+        return volume, xyz, "given centre"
     label_map = load_volume(labels, labels=True)
     check_pair(volume, label_map)
     return volume, vertebra_centre(label_map, vertebra, label_names), f"{vertebra} of {labels.name}"

@@ -114,6 +114,31 @@ def test_segment_mask_on_original_grid_and_mesh_in_world(ckpt, two_grids, tmp_pa
     assert dice(again > 0, pred) > 0.99
 
 
+@pytest.mark.parametrize("order", [1, 3])
+def test_crop_is_the_one_preprocessing_makes(ckpt, two_grids, order):
+    """The network's input for a new CT equals the training pipeline's crop (prepare_case +
+    crop_item) at the checkpoint's settings, which come from the run's config.yaml (margin 1 there,
+    2 by default: a cubic prefilter would see another block)."""
+    from data_modules.dataset import crop_item
+    from data_modules.preprocess import PreprocessConfig, prepare_case
+    from data_modules.records import CaseRecord
+    from gnnreg.registration.inference import load_model, prepare_crop, vertebra_centre
+
+    model = load_model(ckpt, image_order=None if order == 1 else order)
+    cfg = model.config
+    assert (cfg.spacing, cfg.crop_size, cfg.hu_window, cfg.margin) == (3.0, (32, 32, 22), (-1000.0, 2000.0), 1)
+    assert cfg.image_order == order and "config.yaml" in cfg.source
+    case = two_grids["pir"]
+    record = CaseRecord("pir15", "pir15", case["image"], case["labels"])
+    pre = PreprocessConfig(spacing=3.0, crop_size=(32, 32, 22), margin=1, image_order=order)
+    item = crop_item(prepare_case(record, pre, ["L3"])[0], pre.crop_size, pre.spacing)
+    centre = vertebra_centre(load_volume(case["labels"], labels=True), "L3")
+    crop, crop_to_world = prepare_crop(load_volume(case["image"]), centre, cfg)
+    np.testing.assert_allclose(crop, item["image"][0].numpy(), atol=1e-6)
+    model_to_world = crop_to_world @ np.linalg.inv(frames.model_frame(cfg.crop_size, cfg.spacing))
+    np.testing.assert_allclose(model_to_world, item["model_to_world"].numpy(), atol=1e-9)
+
+
 def test_mesh_mask_is_exact_on_an_oblique_grid():
     """Voxelised on a rotated, anisotropic grid, a sphere mesh gives the analytic ball (up to the
     polyhedron's inscribed gap)."""
@@ -301,6 +326,9 @@ def test_bad_input_is_refused_before_anything_is_written(ckpt, two_grids, tmp_pa
     refuse(ValueError, "exactly one", [*seg, "--vertebra", "L3", "--center", "1,2,3"], cmd_segment)
     refuse(ValueError, "--center: expected three numbers",
            ["--checkpoint", ckpt, "--image", str(case["image"]), "--center", "1,2", "--out", str(tmp_path / "seg")],
+           cmd_segment)
+    refuse(ValueError, "--center: 1e4,0,0 lies outside the image",
+           ["--checkpoint", ckpt, "--image", str(case["image"]), "--center", "1e4,0,0", "--out", str(tmp_path / "seg")],
            cmd_segment)
     # points files: another markups type, not markups, invalid JSON, empty CSV and empty markups
     bad = tmp_path / "bad.mrk.json"
