@@ -66,8 +66,8 @@ def cmd_demo(argv: list[str]) -> int:
 
         t = _step(f"training the {baseline_label(args.baseline)} baseline")
         steps = ["--trainer.max_steps", str(args.baseline_steps)] if args.baseline_steps else []
-        ckpt = _fit(["--config", str(config), "--config", str(ROOT / "configs" / "baselines" / f"{args.baseline}.yaml")],
-                    data, args.out / args.baseline, steps)
+        baseline_config = ROOT / "configs" / "baselines" / f"{args.baseline}.yaml"
+        ckpt = _fit(["--config", str(config), "--config", str(baseline_config)], data, args.out / args.baseline, steps)
         checkpoints += ["--checkpoint", str(ckpt), "--name", baseline_label(args.baseline)]
         print(f"    {time.perf_counter() - t:.0f} s")
     niftyreg = []

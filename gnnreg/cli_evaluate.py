@@ -47,7 +47,7 @@ def parser() -> argparse.ArgumentParser:
                                 epilog="--data.KEY VALUE overrides the config's data section (as in gnnreg prepare)")
     p.add_argument("--checkpoint", action="append", default=[], help="a trained model (repeatable)")
     p.add_argument("--name", action="append", default=[],
-                   help="row name of each --checkpoint (default: Ours, or the baseline's variant, e.g. VoxelMorph-BCE-SSD)")
+                   help="row name of each --checkpoint (default: Ours, or the baseline's variant name)")
     p.add_argument("--config", required=True, help="the config whose data (and test split) to evaluate on")
     p.add_argument("--out", required=True, type=Path, help="the run folder to write")
     p.add_argument("--niftyreg", nargs="*", default=[], choices=["ssd", "nmi"],

@@ -52,8 +52,8 @@ def test_centre_alignment_is_the_crop_centre_translation():
     item = {"model_to_world": torch.as_tensor(target_crop @ np.linalg.inv(frames.model_frame(crop, spacing)))}
     box = trimesh.creation.box(extents=[6, 6, 4])
     method = CentreAlignment(box.vertices, box.faces, ref_crop, crop, spacing)
-    moved = method.pairwise({"model_to_world": torch.as_tensor(ref_crop @ np.linalg.inv(frames.model_frame(crop, spacing)))},
-                            item)(np.array([[1.0, 2.0, 3.0]]))
+    ref_item = {"model_to_world": torch.as_tensor(ref_crop @ np.linalg.inv(frames.model_frame(crop, spacing)))}
+    moved = method.pairwise(ref_item, item)(np.array([[1.0, 2.0, 3.0]]))
     assert np.allclose(moved.points, [[4.0, -2.0, 13.0]])
     r = method.reference_to_target(item)
     assert np.allclose(r.reference_vertices, box.vertices + [3.0, -4.0, 10.0])
