@@ -47,3 +47,31 @@ lint: $(STAMP)
 
 clean:
 	rm -rf .cache runs results wandb lightning_logs
+
+# ------------------------------------------------------------------ experiments (Table 3, appendix)
+# make ablation-all [PROFILE=cpu|smoke|paper] [SEEDS="0 1"] [ABLATION_SET="ours laplacian ..."]
+# Runs land in results/$(PROFILE)/<name>/seed<k>/ (a finished run has a DONE marker and is skipped;
+# a killed fit resumes from its last.ckpt), tables in results/$(PROFILE)/tables/. Data: data/phantoms
+# (written as `make demo` does when missing; GNNREG_DATA_ROOT moves it). The default set is Table 3's
+# rows for every seed plus NiftyReg-SSD/NMI: about 70-90 minutes on 2 cores with the cpu profile's
+# experiment budget (configs/experiments/cpu.yaml: 200 steps). The learning baselines of the appendix
+# tables are `make baselines-all` (several hours on 2 cores: about 4 s per VoxelMorph step and over
+# 10 s per WeaklySup step were measured here); `make ablation-aggregate` rebuilds the tables.
+SEEDS ?= 0 1
+ABLATION_SET ?= ours variable_ref no_normal_features constant_lambda_vox classical_chamfer laplacian \
+                no_disp_reg constant_lambda_edge ours_global niftyreg_ssd niftyreg_nmi
+LEARNING_BASELINES ?= weaklysup_bce weaklysup_dice weaklysup_bce_ssd voxelmorph_bce_ssd voxelmorph_dice \
+                      voxelmorph_dice_ssd voxelmorph_dice_ncc
+
+.PHONY: ablation-all baselines-all ablation-aggregate
+
+ablation-all: $(STAMP) $(BASELINES_STAMP)
+	$(BIN)/gnnreg experiment all --profile $(PROFILE) --seeds $(SEEDS) --only $(ABLATION_SET); \
+	  status=$$?; $(BIN)/gnnreg experiment aggregate --profile $(PROFILE) || status=1; exit $$status
+
+baselines-all: $(STAMP)
+	$(BIN)/gnnreg experiment all --profile $(PROFILE) --seeds $(SEEDS) --only $(LEARNING_BASELINES); \
+	  status=$$?; $(BIN)/gnnreg experiment aggregate --profile $(PROFILE) || status=1; exit $$status
+
+ablation-aggregate: $(STAMP)
+	$(BIN)/gnnreg experiment aggregate --profile $(PROFILE)

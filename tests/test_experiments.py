@@ -99,6 +99,9 @@ def test_planned_runs_seed_niftyreg_once():
     assert ("ours", 0) in runs and ("ours", 1) in runs and ("weaklysup_bce", 1) in runs
     assert ("niftyreg_ssd", 0) in runs and ("niftyreg_ssd", 1) not in runs
     assert len(runs) == 2 * 16 + 2
+    cpu = planned_runs([0, 1], baseline_seeds=registry.get_profile("cpu").baseline_seeds)
+    assert ("ours", 1) in cpu and ("weaklysup_bce", 0) in cpu and ("weaklysup_bce", 1) not in cpu
+    assert len(cpu) == 2 * 9 + 7 + 2
 
 
 # ------------------------------------------------------------------------------------------ sweeps
@@ -276,7 +279,7 @@ def test_aggregate_pools_seeds_and_reports_the_seed_spread(tmp_path):
     assert list(app.mean.index) == ["Ours", "WeaklySup-BCE"] and list(app.mean.columns)[:1] == ["SP"]
     used = json.loads((prof / "runs_used.json").read_text())
     assert len(used["runs"]) == 6 and "laplacian/seed0" in used["missing"] and "niftyreg_nmi/seed0" in used["missing"]
-    assert "niftyreg_nmi/seed1" not in used["missing"]
+    assert "niftyreg_nmi/seed1" not in used["missing"] and "weaklysup_dice/seed1" not in used["missing"]
 
 
 # ---------------------------------------------------------------------------------------- bad input

@@ -25,8 +25,8 @@ import pandas as pd
 
 from gnnreg.atomic import atomic_write
 from gnnreg.evaluation.tables import Table, build_table, table_ablation, table_tre, write_table
-from gnnreg.experiments.registry import ABLATIONS, BASELINES, EXPERIMENTS
-from gnnreg.experiments.runner import DONE
+from gnnreg.experiments.registry import ABLATIONS, BASELINES, EXPERIMENTS, PROFILES, get_profile
+from gnnreg.experiments.runner import DONE, planned_runs
 
 __all__ = ["FinishedRun", "aggregate", "build_tables", "finished_runs", "load_metrics"]
 
@@ -119,14 +119,12 @@ def build_tables(metrics: dict[str, pd.DataFrame]) -> dict[str, Table]:
     return tables
 
 
-def _planned_missing(profile_dir: Path, runs: list[FinishedRun], seeds: set[int]) -> list[str]:
+def _planned_missing(profile: str, runs: list[FinishedRun]) -> list[str]:
+    """Runs ``all`` plans for the seeds seen that have no ``DONE``."""
     have = {(r.name, r.seed) for r in runs}
-    missing = []
-    for name, exp in EXPERIMENTS.items():
-        for seed in sorted(seeds) if exp.seeded else sorted(seeds)[:1]:
-            if (name, seed) not in have:
-                missing.append(f"{name}/seed{seed}")
-    return missing
+    spec = get_profile(profile) if profile in PROFILES else None
+    plan = planned_runs(sorted({r.seed for r in runs}), baseline_seeds=spec.baseline_seeds if spec else None)
+    return [f"{name}/seed{seed}" for name, seed in plan if (name, seed) not in have]
 
 
 def aggregate(profile: str, results: str | Path = "results", wandb: bool = True, log=print) -> dict[str, Table]:
@@ -141,7 +139,6 @@ def aggregate(profile: str, results: str | Path = "results", wandb: bool = True,
     out = profile_dir / "tables"
     for stem, table in tables.items():
         write_table(table, out, stem)
-    seeds = {r.seed for r in runs}
     used = {
         "profile": profile,
         "runs": [{"experiment": r.name, "label": r.label, "seed": r.seed,
@@ -149,7 +146,7 @@ def aggregate(profile: str, results: str | Path = "results", wandb: bool = True,
                   "fit_git_commit": r.done.get("fit_git_commit"), "fit_git_dirty": r.done.get("fit_git_dirty"),
                   "evaluate_git_commit": r.done.get("evaluate_git_commit"),
                   "configs": r.done.get("configs")} for r in runs],
-        "missing": _planned_missing(profile_dir, runs, seeds),
+        "missing": _planned_missing(profile, runs),
         "tables": sorted(tables),
     }
     with atomic_write(profile_dir / "runs_used.json") as tmp:

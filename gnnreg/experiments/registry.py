@@ -91,11 +91,15 @@ def get(name: str) -> Experiment:
 class Profile:
     """A compute profile: its complete config, the optional experiment budget override, the phantom
     data set generated when the data root is missing (``(cases, spacing_mm)`` at seed 0, or None:
-    the profile expects real data) and the number of random test pairs for TRE-pair."""
+    the profile expects real data), the default data root, the number of random test pairs for
+    TRE-pair and how many seeds the learning baselines get."""
 
     name: str
     phantoms: tuple[int, float] | None
     n_pairs: int = 100
+    data_root: str = "data/phantoms"
+    #: how many of the given seeds the learning baselines run (None: all); the ablations run all
+    baseline_seeds: int | None = None
 
     @property
     def config(self) -> Path:
@@ -111,9 +115,10 @@ class Profile:
 
 
 PROFILES: dict[str, Profile] = {
-    "smoke": Profile("smoke", phantoms=(6, 2.0), n_pairs=4),
-    # the cpu profile's data: as `make demo` writes them (24 cases at 1 mm, seed 0)
-    "cpu": Profile("cpu", phantoms=(24, 1.0), n_pairs=100),
+    "smoke": Profile("smoke", phantoms=(6, 2.0), n_pairs=4, data_root="data/phantoms-smoke"),
+    # the cpu profile's data: as `make demo` writes them (24 cases at 1 mm, seed 0); the learning
+    # baselines get one seed so that `make ablation-all` fits the 2-core time budget
+    "cpu": Profile("cpu", phantoms=(24, 1.0), n_pairs=100, baseline_seeds=1),
     "paper": Profile("paper", phantoms=None, n_pairs=100),
 }
 

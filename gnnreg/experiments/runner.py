@@ -19,7 +19,8 @@ The seed varies network initialisation and training order only; the data split a
 (``data.seed``) stay fixed so seeds can be pooled on one test set. NiftyReg rows have no fit:
 ``gnnreg evaluate --niftyreg ssd|nmi --config configs/<profile>.yaml``.
 
-Data: ``data_root`` (default ``data/phantoms``, or ``$GNNREG_DATA_ROOT``) is generated with
+Data: ``data_root`` (default ``data/phantoms``, smoke: ``data/phantoms-smoke``, or
+``$GNNREG_DATA_ROOT``) is generated with
 :func:`data_modules.phantoms.write_phantom_dataset` when it does not exist, as the profile says
 (cpu: 24 cases at 1 mm, seed 0 -- what ``make demo`` writes; smoke: 6 cases at 2 mm; the paper
 profile expects real data and refuses). ``cache_dir`` (``$GNNREG_CACHE_DIR``) overrides the profile's
@@ -61,11 +62,11 @@ class RunSettings:
 
     def __post_init__(self):
         env = os.environ
-        self.data_root = Path(self.data_root or env.get("GNNREG_DATA_ROOT") or "data/phantoms")
+        self.spec: Profile = get_profile(self.profile)
+        self.data_root = Path(self.data_root or env.get("GNNREG_DATA_ROOT") or self.spec.data_root)
         cache = self.cache_dir or env.get("GNNREG_CACHE_DIR")
         self.cache_dir = Path(cache) if cache else None
         self.results = Path(self.results or env.get("GNNREG_RESULTS") or "results")
-        self.spec: Profile = get_profile(self.profile)
         if self.n_pairs is None:
             self.n_pairs = self.spec.n_pairs
 
@@ -206,14 +207,17 @@ def run_experiment(name: str, seed: int, settings: RunSettings) -> str:
     return "done"
 
 
-def planned_runs(seeds: Sequence[int], only: Sequence[str] | None = None) -> list[tuple[str, int]]:
-    """(name, seed) of ``all``: every ablation and baseline (or ``only`` these) for every seed;
-    seed-independent experiments (NiftyReg) for the first seed only."""
+def planned_runs(seeds: Sequence[int], only: Sequence[str] | None = None,
+                 baseline_seeds: int | None = None) -> list[tuple[str, int]]:
+    """(name, seed) of ``all``: every ablation and baseline (or ``only`` these) for every seed,
+    the learning baselines for the first ``baseline_seeds`` seeds only (None: all), seed-independent
+    experiments (NiftyReg) for the first seed only."""
     names = list(only) if only else [e.name for e in ABLATIONS + BASELINES]
     runs = []
     for name in names:
         exp = get(name)
-        runs += [(name, s) for s in (seeds if exp.seeded else seeds[:1])]
+        n = None if exp.group == "ablation" else baseline_seeds
+        runs += [(name, s) for s in (list(seeds)[:n] if exp.seeded else list(seeds)[:1])]
     return runs
 
 
@@ -226,7 +230,7 @@ def run_all(settings: RunSettings, seeds: Sequence[int] = (0, 1), only: Sequence
     if not seeds:
         raise ValueError("--seeds: give at least one seed")
     status = {}
-    for name, seed in planned_runs(seeds, only):
+    for name, seed in planned_runs(seeds, only, settings.spec.baseline_seeds):
         key = f"{name}/seed{seed}"
         try:
             status[key] = run_experiment(name, seed, settings)
