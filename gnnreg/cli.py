@@ -24,6 +24,8 @@ TOOLS = {
     "phantom": "write a folder dataset of synthetic lumbar vertebra CT phantoms",
     "prepare": "prepare (and cache) every vertebra of a dataset: crops, meshes, labels, reference",
     "evaluate": "evaluate trained models (and NiftyReg) as the paper does: TRE, Dice/HD/ASSD, tables, figures",
+    "segment": "segment one vertebra of a CT with a trained model: mask (original grid) and labelled mesh",
+    "transfer": "carry landmarks / planned trajectories (CSV or Slicer .mrk.json) from one CT to another",
     "demo": "the main job on embedded data: phantoms -> prepare -> train -> evaluate -> tables",
     "subregions": "propose the 9 cutting planes (sub-region labels) of a vertebra mask, or re-label from planes",
 }
@@ -131,9 +133,11 @@ def main(argv: list[str] | None = None) -> int:
     from gnnreg.cli_demo import cmd_demo
     from gnnreg.cli_evaluate import cmd_evaluate
     from gnnreg.cli_subregions import cmd_subregions
+    from gnnreg.cli_tools import cmd_segment, cmd_transfer
 
     handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare, "evaluate": cmd_evaluate,
-                "subregions": cmd_subregions, "demo": cmd_demo}
+                "subregions": cmd_subregions, "demo": cmd_demo,
+                "segment": cmd_segment, "transfer": cmd_transfer}
     if command not in handlers:
         print(_usage(), file=sys.stderr)
         print(f"\nerror: unknown command {command!r}", file=sys.stderr)

@@ -28,9 +28,6 @@ reference -> image ``(v_ref, v_ref + d)``, image 1 -> image 2 through the refere
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,7 +45,7 @@ from gnnreg.registration.correspondence import pairwise_through_reference, refer
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, TransferResult
 
 __all__ = ["LABEL_NAMES", "InferenceConfig", "Segmentation", "TrainedModel", "carry_points", "inside_image",
-           "load_model", "mesh_mask", "prepare_crop", "segment", "single_threaded_blas",
+           "load_model", "mesh_mask", "prepare_crop", "segment",
            "vertebra_centre",
            "vertebra_label"]
 
@@ -58,7 +55,6 @@ LABEL_NAMES: dict[str, dict[int, str]] = {"verse": VERSE_LABELS, "totalseg": TOT
                                           "totalseg-v1": TOTALSEG_V1_SPINE}
 _DEFAULTS = PreprocessConfig()
 #: (prefix, suffix) of OpenBLAS's thread-count functions: numpy's and scipy's wheels, plain builds
-_OPENBLAS_APIS = (("scipy_openblas", "64_"), ("scipy_openblas", ""), ("openblas", "64_"), ("openblas", ""))
 
 
 @dataclass(frozen=True)
@@ -240,49 +236,6 @@ def mesh_mask(verts_world: np.ndarray, faces: np.ndarray, affine: np.ndarray, sh
     return out
 
 
-@contextlib.contextmanager
-def single_threaded_blas() -> Iterator[None]:
-    """Run the block with every loaded OpenBLAS on one thread, then restore the counts.
-
-    Phi's first query makes scipy compute one small LAPACK solve per tetrahedron; with
-    multithreaded OpenBLAS on a busy 2-core machine that took 25 s instead of 0.06 s for a
-    1.6k-vertex mesh here (see :mod:`gnnreg.registration.interpolator`). ``OPENBLAS_NUM_THREADS``
-    only acts before numpy is imported, which a library cannot ensure, so the thread count is set
-    on the loaded libraries (threadpoolctl when installed, else OpenBLAS's own setter found in
-    ``/proc/self/maps``; elsewhere this is a no-op)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        threadpool_limits = None
-    if threadpool_limits is not None:
-        with threadpool_limits(limits=1, user_api="blas"):
-            yield
-        return
-    saved = []
-    try:
-        with open("/proc/self/maps") as maps:
-            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.rsplit("/", 1)[-1].lower()})
-    except OSError:
-        paths = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for prefix, suffix in _OPENBLAS_APIS:
-            getter = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
-            setter = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
-            if getter is not None and setter is not None:
-                saved.append((setter, int(getter())))
-                setter(1)
-                break
-    try:
-        yield
-    finally:
-        for setter, count in saved:
-            setter(count)
-
-
 def carry_points(points: np.ndarray, reference_world: np.ndarray, target: Segmentation,
                  source: Segmentation | None = None) -> TransferResult:
     """Carry world points into ``target``'s image with Phi: from the reference's world frame when
@@ -294,5 +247,4 @@ def carry_points(points: np.ndarray, reference_world: np.ndarray, target: Segmen
         src, dst = reference_to_target(reference_world, d_t2)
     else:
         src, dst = pairwise_through_reference(reference_world, source.verts_world - reference_world, d_t2)
-    with single_threaded_blas():
-        return PiecewiseLinearInterpolator(src, dst)(points)
+    return PiecewiseLinearInterpolator(src, dst)(points)

@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
+from threadpoolctl import threadpool_limits
 
 from gnnreg.registration.correspondence import as_points
 
@@ -76,6 +77,13 @@ class PiecewiseLinearInterpolator:
         self._tree: cKDTree | None = None
 
     def __call__(self, points) -> TransferResult:
+        # scipy's per-tetrahedron barycentric transforms (computed on the first query) are tiny
+        # LAPACK solves: multithreaded OpenBLAS made them 25 s instead of 0.05 s for a 1.6k-vertex
+        # mesh on a busy 2-core machine here, so BLAS runs on one thread for the query
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._transfer(points)
+
+    def _transfer(self, points) -> TransferResult:
         pts = np.asarray(points, dtype=np.float64)
         pts = as_points(pts.reshape(1, 3) if pts.shape == (3,) else pts, "points")
         simplex = self.tri.find_simplex(pts)
