@@ -27,6 +27,7 @@ TOOLS = {
     "segment": "segment one vertebra of a CT with a trained model: mask (original grid) and labelled mesh",
     "transfer": "carry landmarks / planned trajectories (CSV or Slicer .mrk.json) from one CT to another",
     "demo": "the main job on embedded data: phantoms -> prepare -> train -> evaluate -> tables",
+    "experiment": "run the ablations/baselines of Table 3 (run, all, aggregate, sweep-agent)",
     "subregions": "propose the 9 cutting planes (sub-region labels) of a vertebra mask, or re-label from planes",
 }
 
@@ -132,12 +133,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from gnnreg.cli_demo import cmd_demo
     from gnnreg.cli_evaluate import cmd_evaluate
+    from gnnreg.cli_experiments import cmd_experiment
     from gnnreg.cli_subregions import cmd_subregions
     from gnnreg.cli_tools import cmd_segment, cmd_transfer
 
     handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare, "evaluate": cmd_evaluate,
                 "subregions": cmd_subregions, "demo": cmd_demo,
-                "segment": cmd_segment, "transfer": cmd_transfer}
+                "segment": cmd_segment, "transfer": cmd_transfer, "experiment": cmd_experiment}
     if command not in handlers:
         print(_usage(), file=sys.stderr)
         print(f"\nerror: unknown command {command!r}", file=sys.stderr)

@@ -62,13 +62,14 @@ def cmd_demo(argv: list[str]) -> int:
     print(f"    {time.perf_counter() - t:.0f} s")
     checkpoints = ["--checkpoint", str(ours), "--name", "Ours"]
     if args.baseline != "none":
-        from gnnreg.experiments_names import baseline_label
+        from gnnreg.experiments.registry import get as experiment
 
-        t = _step(f"training the {baseline_label(args.baseline)} baseline")
+        label = experiment(args.baseline).label
+        t = _step(f"training the {label} baseline")
         steps = ["--trainer.max_steps", str(args.baseline_steps)] if args.baseline_steps else []
         baseline_config = ROOT / "configs" / "baselines" / f"{args.baseline}.yaml"
         ckpt = _fit(["--config", str(config), "--config", str(baseline_config)], data, args.out / args.baseline, steps)
-        checkpoints += ["--checkpoint", str(ckpt), "--name", baseline_label(args.baseline)]
+        checkpoints += ["--checkpoint", str(ckpt), "--name", label]
         print(f"    {time.perf_counter() - t:.0f} s")
     niftyreg = []
     try:

@@ -24,12 +24,15 @@ def _csv(df: pd.DataFrame, path: Path) -> None:
 
 
 def build_tables(results: EvaluationResults, methods: list[str]) -> dict:
+    """Tables 1-2 bold "Ours" where its paired t-tests are significant against every other row (as
+    the paper); without an "Ours" row (a baseline evaluated alone) they bold nothing."""
     tables = {}
     vert = results.vertebra
+    bold = {"bold": "significance"} if "Ours" in methods else {"bold": None}
     if not vert.empty:
-        tables["table1_vertebra_segmentation"] = table_vertebra_segmentation(vert, methods=methods)
+        tables["table1_vertebra_segmentation"] = table_vertebra_segmentation(vert, methods=methods, **bold)
     if not results.subregion_hd.empty:
-        tables["table2_subregion_hd"] = table_subregion_hd(results.subregion_hd, methods=methods)
+        tables["table2_subregion_hd"] = table_subregion_hd(results.subregion_hd, methods=methods, **bold)
     if not results.tre_reference.empty:
         tables["appendix_tre_reference"] = table_tre(results.tre_reference, methods=methods,
                                                      caption="TRE results in Reference to target registration.")
