@@ -99,6 +99,8 @@ class VertebraDataModule(L.LightningDataModule):
         self.splits: dict[str, list[str]] = {}
         self.reference_mesh: ReferenceMesh | None = None
         self.reference_source: Path | None = None
+        #: the reference mesh's PLY in the cache (set by setup)
+        self.reference_path: Path | None = None
         self.reference_pool: list[ReferenceMesh] = []
         self._prepared_paths: dict[str, list[Path]] | None = None
 
@@ -160,6 +162,8 @@ class VertebraDataModule(L.LightningDataModule):
         source = source or self._reference_source()
         key = digest([source.name, self.reference_vertices, self.reference_smoothing])
         path = self.cache.root / "references" / f"{source.name.split('.')[0]}.{key}.ply"
+        if source == self.reference_source:
+            self.reference_path = path
         if path.is_file() and path.with_suffix(".npz").is_file():
             return ReferenceMesh.load(path)
         ref = build_reference(load_sample(source), self.reference_vertices, self.reference_smoothing)
@@ -171,11 +175,6 @@ class VertebraDataModule(L.LightningDataModule):
         """The reference vertebra's centred crop (image, mask, ...): the fixed "moving" image
         of the registration baselines, the image the reference mesh came from."""
         return crop_item(load_sample(self.reference_source), self.preprocess.crop_size, self.preprocess.spacing)
-
-    @property
-    def reference_path(self) -> Path | None:
-        paths = sorted((self.cache.root / "references").glob("*.ply"))
-        return paths[0] if paths else None
 
     # ------------------------------------------------------------------ loaders
     def dataset_for(self, split: str, train: bool = False) -> VertebraDataset:
