@@ -1,0 +1,104 @@
+"""Registration cost per method: time per pair and peak memory, and the wall time to register all
+ordered pairs of N test vertebrae (N = 5, 10, 20).
+
+"Ours" needs N network passes and then N^2 interpolators (Phi over the deformed meshes); NiftyReg
+needs N^2 reg_f3d runs; VoxelMorph N^2 forward passes. Network weights do not change the cost, so
+untrained models with the profile's architecture are timed on real prepared phantom crops.
+
+    python benchmarks/registration_speed.py --data data/phantoms [--profile cpu] [--n 5 10 20]
+
+NiftyReg all-pairs times above ``--niftyreg-max-pairs`` registrations are extrapolated from the
+measured per-pair mean (marked "est.").
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import resource
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def main() -> None:
+    import torch
+
+    from gnnreg.baselines.methods import NiftyRegMethod
+    from gnnreg.baselines.voxelmorph import VoxelMorphModule
+    from gnnreg.cli import build_datamodule
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.registration.ours import GNNRegMethod
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="data/phantoms")
+    p.add_argument("--profile", default="cpu")
+    p.add_argument("--n", type=int, nargs="+", default=[5, 10, 20])
+    p.add_argument("--niftyreg-max-pairs", type=int, default=20)
+    p.add_argument("--skip-niftyreg", action="store_true")
+    args = p.parse_args()
+    config = ROOT / "configs" / f"{args.profile}.yaml"
+    cfg = yaml.safe_load(config.read_text())
+    dm = build_datamodule(["--config", str(config), "--data.root", args.data, "--data.split",
+                           "{train: 0.2, test: 0.8}"], "benchmark", "")
+    dm.prepare_data(progress=False)
+    dm.setup()
+    ds = dm.dataset_for("test")
+    n_max = min(max(args.n), len(ds))
+    items = [ds[i] for i in range(n_max)]
+    spacing = dm.preprocess.spacing
+    ours = GNNRegModule(spacing_mm=spacing, **{k: v for k, v in cfg["model"]["init_args"].items()
+                                                if k != "spacing_mm"})
+    ours.set_data(dm)
+    vxm_cfg = yaml.safe_load((ROOT / "configs" / "baselines" / "voxelmorph_bce_ssd.yaml").read_text())
+    vxm = VoxelMorphModule(spacing_mm=spacing, **vxm_cfg["model"]["init_args"])
+    vxm.set_data(dm)
+    methods = {"Ours": GNNRegMethod(ours, dm.preprocess.crop_size, spacing),
+               "VoxelMorph": vxm.registration_method(dm)}
+    if not args.skip_niftyreg:
+        methods["NiftyReg-SSD"] = NiftyRegMethod.from_datamodule(dm)
+    print(f"profile {args.profile}: crop {tuple(dm.preprocess.crop_size)} at {spacing} mm, "
+          f"{len(dm.reference_mesh.verts)} reference vertices, torch threads {torch.get_num_threads()}")
+    rows = []
+    for name, method in methods.items():
+        rss0 = _rss_gib()
+        per_pair, totals = [], {}
+        for n in sorted(args.n):
+            if n > n_max:
+                continue
+            pairs = list(itertools.permutations(range(n), 2))
+            if name == "Ours":
+                method._cache.clear()
+                t = time.perf_counter()
+                for i, j in pairs:
+                    method.pairwise(items[i], items[j])(items[i]["targets"].double().numpy())
+                totals[n] = (time.perf_counter() - t, False)
+                per_pair.append(totals[n][0] / len(pairs))
+                continue
+            limit = args.niftyreg_max_pairs if name.startswith("NiftyReg") else len(pairs)
+            t = time.perf_counter()
+            for i, j in pairs[:limit]:
+                method.pairwise(items[i], items[j])(items[i]["targets"].double().numpy())
+            elapsed = time.perf_counter() - t
+            mean = elapsed / min(limit, len(pairs))
+            per_pair.append(mean)
+            totals[n] = (mean * len(pairs), limit < len(pairs))
+        rows.append((name, min(per_pair), _rss_gib(), rss0, totals))
+    header = " | ".join(f"all pairs N={n} (s)" for n in args.n)
+    # peak RSS is the process's high-water mark after the method ran (methods run in this order)
+    print(f"\n| method | time per pair (s) | process peak RSS (GiB) | {header} |")
+    print("|---|---|---|" + "---|" * len(args.n))
+    for name, pp, rss, _, totals in rows:
+        cells = [f"{totals[n][0]:.1f}{' est.' if totals[n][1] else ''}" if n in totals else "-" for n in args.n]
+        print(f"| {name} | {pp:.3f} | {rss:.2f} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
