@@ -47,7 +47,7 @@ def main() -> None:
     config = ROOT / "configs" / f"{args.profile}.yaml"
     cfg = yaml.safe_load(config.read_text())
     dm = build_datamodule(["--config", str(config), "--data.root", args.data, "--data.split",
-                           "{train: 0.2, test: 0.8}"], "benchmark", "")
+                           "{train: 0.1, test: 0.9}"], "benchmark", "")
     dm.prepare_data(progress=False)
     dm.setup()
     ds = dm.dataset_for("test")
