@@ -186,3 +186,14 @@ def test_nan_loss_names_term_and_step(phantom_root, trained):
     with pytest.raises(LossNaNError, match=r"seg.*(step|t)") as err:
         module.compute_loss(batch, module.reference, module(batch["image"]))
     assert "seg" in str(err.value)
+
+
+def test_lightning_console_script_is_the_same_cli_and_collides_with_nothing():
+    from importlib.metadata import distributions
+
+    owners = {(d.metadata["Name"], ep.value) for d in distributions() for ep in d.entry_points
+              if ep.group == "console_scripts" and ep.name == "lightning"}
+    assert owners == {("gnnreg", "gnnreg.cli:lightning_main")}
+    script = Path(sys.executable).with_name("lightning")
+    res = subprocess.run([str(script), "fit", "--help"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "--run_dir" in res.stdout and "--trainer.max_steps" in res.stdout
