@@ -8,6 +8,8 @@ reference mesh travels inside the checkpoint, so a checkpoint alone rebuilds the
 
 from __future__ import annotations
 
+import inspect
+
 import lightning as L
 import numpy as np
 import torch
@@ -17,6 +19,11 @@ from gnnreg.losses import CompositeLoss
 from gnnreg.mesh import topology
 from gnnreg.model import CNNGNN
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
+
+
+def _arguments_of(cls, hparams) -> dict:
+    names = inspect.signature(cls).parameters
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in hparams.items() if k in names}
 
 
 def to_world(model_to_world: torch.Tensor, verts: torch.Tensor) -> np.ndarray:
@@ -107,15 +114,9 @@ class GNNRegModule(L.LightningModule):
     ):
         super().__init__()
         self.save_hyperparameters()
-        self.network = CNNGNN(
-            encoder_channels=list(encoder_channels), gnn_hidden=gnn_hidden,
-            gnn_layers_per_step=gnn_layers_per_step, steps=steps, alphas=list(alphas),
-            spacing_mm=spacing_mm, feature_levels=feature_levels, global_pose=global_pose)
-        self.loss = CompositeLoss(
-            lambda_seg=lambda_seg, lambda_chamfer=lambda_chamfer, lambda_norm_inter=lambda_norm_inter,
-            lambda_norm_intra=lambda_norm_intra, lambda_edge=lambda_edge, lambda_disp=lambda_disp,
-            seg_schedule=seg_schedule, delay_schedule=delay_schedule, edge_schedule=edge_schedule,
-            displacement_weighting=displacement_weighting, use_curvature=use_curvature, disp_reg=disp_reg)
+        # the flat hyperparameters feed the network and the loss by name (one key per ablation)
+        self.network = CNNGNN(**_arguments_of(CNNGNN, self.hparams))
+        self.loss = CompositeLoss(**_arguments_of(CompositeLoss, self.hparams))
         self.reference: ReferenceState | None = None
         self.reference_pool: list[ReferenceState] = []
         self.crop_size: tuple[int, int, int] | None = None
