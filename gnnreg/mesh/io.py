@@ -14,10 +14,11 @@ Writes are atomic: a temporary file in the destination folder, then ``os.replace
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from gnnreg.atomic import atomic_write
 
 #: One colour per sub-region id 1..10 (row ``id - 1``), in :data:`gnnreg.SUBREGIONS` order
 #: (SP, RL, LL, RTP, LTP, RAP, LAP, RP, LP, VB): matplotlib's ``tab10`` palette.
@@ -61,18 +62,10 @@ def labels_to_colors(labels: np.ndarray) -> np.ndarray:
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: readers see the old file or the whole new one."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` to ``path`` atomically (:func:`gnnreg.atomic.atomic_write`): readers see the
+    old file or the whole new one."""
+    with atomic_write(Path(path)) as tmp:
+        tmp.write_bytes(data)
 
 
 def write_ply(
