@@ -42,6 +42,22 @@ def check_compatible(module, dm, path) -> None:
                          f"{tuple(dm.preprocess.crop_size)} (incompatible config)")
 
 
+def split_data_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
+    """Separate ``--data.KEY VALUE`` / ``--data.KEY=VALUE`` overrides (by position, so a value that
+    also appears elsewhere on the line is not lost) from the other arguments."""
+    data, rest = [], []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg.startswith("--data.") and "=" not in arg and i + 1 < len(argv):
+            data += argv[i:i + 2]
+            i += 2
+            continue
+        (data if arg.startswith("--data.") else rest).append(arg)
+        i += 1
+    return data, rest
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gnnreg evaluate", description=DESCRIPTION,
                                 epilog="--data.KEY VALUE overrides the config's data section (as in gnnreg prepare)")
@@ -73,9 +89,7 @@ def cmd_evaluate(argv: list[str]) -> int:
     from gnnreg.evaluation.runner import Reference, evaluate
     from gnnreg.lightning_cli import run_info
 
-    data_overrides = [a for i, a in enumerate(argv) if a.startswith("--data.") or
-                      (i > 0 and argv[i - 1].startswith("--data."))]
-    rest = [a for a in argv if a not in data_overrides]
+    data_overrides, rest = split_data_overrides(argv)
     args = parser().parse_args(rest)
     if not args.checkpoint and not args.niftyreg and not args.centre_alignment:
         parser().error("give at least one --checkpoint, --niftyreg or --centre-alignment")

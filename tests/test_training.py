@@ -197,3 +197,11 @@ def test_lightning_console_script_is_the_same_cli_and_collides_with_nothing():
     script = Path(sys.executable).with_name("lightning")
     res = subprocess.run([str(script), "fit", "--help"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "--run_dir" in res.stdout and "--trainer.max_steps" in res.stdout
+
+
+def test_evaluate_splits_data_overrides_by_position():
+    from gnnreg.cli_evaluate import split_data_overrides
+
+    data, rest = split_data_overrides(["--n-pairs", "2", "--data.spacing", "2", "--data.root=x", "--out", "o"])
+    assert data == ["--data.spacing", "2", "--data.root=x"]
+    assert rest == ["--n-pairs", "2", "--out", "o"]  # the "2" of --n-pairs survives
