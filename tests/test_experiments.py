@@ -208,21 +208,15 @@ def check_table3(tmp_path, labels):
     assert [row[0] for row in logged["data"]] == list(t3.mean.index)
 
 
-def test_all_skip_resume_and_aggregate_two_ablations(phantom_root, tmp_path, capsys, monkeypatch):
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    only = ["ours", "laplacian"]
-    rc, log = run_all(phantom_root, tmp_path, only, capsys)
-    assert rc == 0, log[-3000:]
-    check_table3(tmp_path, ["Ours", "Laplacian"])
-    check_rerun_redoes_only_deleted(phantom_root, tmp_path, only, capsys)
-
-
-@pytest.mark.slow
-def test_all_every_ablation_a_baseline_and_niftyreg(phantom_root, tmp_path, capsys, monkeypatch):
+def test_all_every_config_skip_resume_and_aggregate(phantom_root, tmp_path, capsys, monkeypatch):
+    """The PROFILE=smoke run of issue 7: every ablation and every learning baseline fits a few steps
+    and is evaluated (plus NiftyReg-SSD where its binaries are installed), Table 3 and the appendix
+    tables are built, and a re-run redoes only what was deleted."""
     from gnnreg.baselines.niftyreg import NiftyRegNotFound, find_binaries
 
     monkeypatch.setenv("WANDB_MODE", "offline")
-    only = [e.name for e in registry.ABLATIONS] + ["weaklysup_bce"]
+    learning = [e.name for e in registry.BASELINES if e.trains]
+    only = [e.name for e in registry.ABLATIONS] + learning
     try:
         find_binaries()
         only.append("niftyreg_ssd")
@@ -232,7 +226,8 @@ def test_all_every_ablation_a_baseline_and_niftyreg(phantom_root, tmp_path, caps
     assert rc == 0, log[-5000:]
     check_table3(tmp_path, [e.label for e in registry.ABLATIONS])
     appendix = aggregate("smoke", tmp_path / "results", wandb=False, log=lambda *_: None)["appendix_tre_reference"]
-    assert list(appendix.mean.index) == ["Ours", "WeaklySup-BCE"] + (["NiftyReg-SSD"] if "niftyreg_ssd" in only else [])
+    assert list(appendix.mean.index) == ["Ours"] + [registry.get(n).label for n in only if n in learning
+                                                    or n.startswith("niftyreg")]
     check_rerun_redoes_only_deleted(phantom_root, tmp_path, only, capsys)
 
 
@@ -292,3 +287,33 @@ def test_bad_input_is_reported(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cmd_experiment(["run", "no_such_experiment"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------ learning, end to end
+@pytest.mark.slow
+def test_cpu_profile_ours_learns_beyond_centre_alignment(tmp_path, capsys, monkeypatch):
+    """``gnnreg experiment`` with the cpu profile (24 phantoms at 1 mm, 200 steps, ~5 min on 2 cores):
+    the trained "Ours" carries the reference's sub-region centroids to held-out vertebrae clearly
+    better than the centre-alignment floor (measured here: TRE-reference 4.5 vs 7.2 mm) and segments
+    them (Dice 0.90). A model that did not learn stays at the floor and fails."""
+    from gnnreg.cli import main
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    data = tmp_path / "phantoms"  # missing: the runner writes the profile's phantoms
+    rc = cmd_experiment(["all", "--profile", "cpu", "--seeds", "0", "--only", "ours", "--data-root", str(data),
+                         "--cache-dir", str(tmp_path / "cache"), "--results", str(tmp_path / "results"),
+                         "--no-wandb", "--n-pairs", "10"])
+    assert rc == 0, capsys.readouterr().out[-3000:]
+    run = tmp_path / "results" / "cpu" / "ours" / "seed0"
+    floor = tmp_path / "floor"
+    assert main(["evaluate", "--centre-alignment", "--config", str(run / "config.yaml"), "--out", str(floor),
+                 "--n-pairs", "10", "--data.reference_pool", "false"]) in (0, None)
+
+    def mean(folder, stem, metric=None):
+        df = pd.read_csv(folder / "metrics" / f"{stem}.csv")
+        return float(df[df["metric"] == metric]["value"].mean() if metric else df["value"].mean())
+
+    ours, centre = mean(run, "tre_reference"), mean(floor, "tre_reference")
+    assert ours < 0.8 * centre, (ours, centre)
+    assert mean(run, "tre_pair") < 0.85 * mean(floor, "tre_pair")
+    assert mean(run, "vertebra", "Dice") > 0.85

@@ -170,7 +170,7 @@ def run_experiment(name: str, seed: int, settings: RunSettings) -> str:
     folder = run_folder(settings, name, seed)
     tag = f"{settings.profile}/{name}/seed{seed}"
     if (folder / DONE).is_file():
-        settings.log(f"[skip] {tag}: {DONE}")
+        settings.log(f"[skip] {tag} ({DONE} exists)")
         return "skipped"
     ensure_data(settings)
     folder.mkdir(parents=True, exist_ok=True)
