@@ -206,6 +206,11 @@ def check_table3(tmp_path, labels):
     assert wandb_tables, "aggregate logged no wandb table"
     logged = json.loads(wandb_tables[0].read_text())
     assert [row[0] for row in logged["data"]] == list(t3.mean.index)
+    # the dashboard's bar charts live in the offline run's record stream (no summary file offline)
+    stream = next(wandb_tables[0].parents[4].glob("run-*.wandb")).read_bytes()
+    assert stream.count(b"wandb/bar/v0") >= len(t3.mean.columns)
+    for key in t3.mean.columns:
+        assert f"charts/table3_ablation/{key}_table".encode() in stream, key
 
 
 def test_all_every_config_skip_resume_and_aggregate(phantom_root, tmp_path, capsys, monkeypatch):

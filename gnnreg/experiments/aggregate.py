@@ -11,7 +11,8 @@ paper's tables, under ``<results>/<profile>/tables/`` as Markdown, LaTeX and CSV
 
 ``runs_used.json`` lists every run folder used (experiment, label, seed, git commits) and every
 planned run that had no ``DONE``. The tables are also logged to a wandb run (``aggregate-<profile>``,
-offline unless ``WANDB_MODE`` says otherwise) as ``wandb.Table``s, formatted and numeric.
+offline unless ``WANDB_MODE`` says otherwise) as ``wandb.Table``s, formatted and numeric, with one
+bar chart per Table 3 column (TRE-reference, TRE-pair, HD, ASSD, Dice by method) for the dashboard.
 """
 
 from __future__ import annotations
@@ -174,7 +175,12 @@ def _log_wandb(profile: str, profile_dir: Path, tables: dict[str, Table], used: 
         for stem, table in tables.items():
             cells = table.cells().rename(columns=dict(table.labels)).reset_index()
             payload[f"tables/{stem}"] = wandb.Table(dataframe=cells.astype(str))
-            payload[f"numbers/{stem}"] = wandb.Table(dataframe=table.to_csv_frame())
+            numbers = wandb.Table(dataframe=table.to_csv_frame())
+            payload[f"numbers/{stem}"] = numbers
+            if stem == "table3_ablation":  # the dashboard's comparison: one bar chart per column
+                for key, label in table.labels.items():
+                    payload[f"charts/{stem}/{key}"] = wandb.plot.bar(
+                        numbers, "method", f"{key}_mean", title=f"Table 3: {label} (mean over cases and seeds)")
         run.log(payload)
     finally:
         run.finish()
