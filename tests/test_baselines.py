@@ -241,6 +241,30 @@ def test_modules_reduce_their_loss_on_a_shifted_pair(make):
     assert history[-1] < 0.7 * history[0], history
 
 
+def test_network_input_is_rescaled_to_the_unit_range_per_image():
+    """VoxelMorph's preprocessing: each image is mapped to [0, 1] by its own min/max, so an affine
+    change of one image's intensities (a CT window, a HU offset) leaves the field unchanged; with
+    ``normalize_intensity=False`` it changes it."""
+    torch.manual_seed(0)
+    moving, _, fixed, _ = blob_pair()
+    for flag in (True, False):
+        torch.manual_seed(1)
+        module = VoxelMorphModule(channels=[4, 8], unet_out_channels=4, final_conv_channels=[4], spacing_mm=2.0,
+                                  integration_steps=0, normalize_intensity=flag)
+        torch.nn.init.normal_(module.network.net[-1].final_conv_out.conv.weight, 0.0, 0.1)
+        u = module(moving, fixed)
+        u_scaled = module(0.3 * moving + 0.28, 1000.0 * fixed - 1024.0)
+        if flag:
+            scaled = module.intensity(0.3 * moving + 0.28)
+            assert float(scaled.min()) == 0.0 and float(scaled.max()) == pytest.approx(1.0)
+            torch.testing.assert_close(u_scaled, u, atol=1e-5, rtol=1e-4)
+        else:
+            assert (u_scaled - u).abs().max() > 1e-2
+    flat = torch.full((1, 1, 4, 4, 4), 7.0)
+    assert torch.equal(module.intensity(flat), flat) and torch.equal(
+        VoxelMorphModule(channels=[4, 8], spacing_mm=2.0).intensity(flat), torch.zeros_like(flat))
+
+
 def test_module_rejects_unknown_losses():
     with pytest.raises(ValueError, match="label_loss='mse'"):
         VoxelMorphModule(label_loss="mse")

@@ -114,7 +114,10 @@ class DenseRegistrationModule(L.LightningModule):
     ``smoothness`` (gradient | bending), their weights ``lambda_label``, ``lambda_image``,
     ``lambda_smooth``, ``label_scales`` (Gaussian sigmas, voxels, of the multi-scale label loss),
     ``ncc_window``; optimiser: Adam with ``lr``, ``weight_decay``. ``spacing_mm`` is linked from
-    the data config.
+    the data config. ``normalize_intensity`` (default on) rescales each image to [0, 1] by its own
+    minimum and maximum before the network and the image term see it, VoxelMorph's preprocessing:
+    the crops' CT intensities span only ~0.3 of the unit range, and unscaled they left a Dice-trained
+    VoxelMorph at Dice 0.68 after 200 cpu steps where scaled ones reached 0.84.
 
     Inputs are padded (replicating the border, on the high side of each axis so voxel indices are
     unchanged) to the next multiple of :attr:`size_multiple` and the field is cropped back: the
@@ -135,6 +138,7 @@ class DenseRegistrationModule(L.LightningModule):
         lambda_smooth: float = 0.01,
         label_scales: list[float] = (0.0,),
         ncc_window: int = 9,
+        normalize_intensity: bool = True,
         lr: float = 1e-4,
         weight_decay: float = 0.0,
     ):
@@ -213,7 +217,7 @@ class DenseRegistrationModule(L.LightningModule):
         if moving.shape != fixed.shape or moving.ndim != 5:
             raise ValueError(f"{type(self).__name__}: moving {tuple(moving.shape)} and fixed "
                              f"{tuple(fixed.shape)} must be (B, 1, X, Y, Z) of one shape")
-        x = torch.cat([moving, fixed], dim=1)
+        x = torch.cat([self.intensity(moving), self.intensity(fixed)], dim=1)
         shape = x.shape[2:]
         m = self.size_multiple
         pad = [(-n) % m for n in shape]
@@ -221,6 +225,15 @@ class DenseRegistrationModule(L.LightningModule):
             x = F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0]), mode="replicate")
         u = self.to_displacement(self.network(x))
         return u[:, :, : shape[0], : shape[1], : shape[2]]
+
+    def intensity(self, image: torch.Tensor) -> torch.Tensor:
+        """Each (B, 1, X, Y, Z) image rescaled to [0, 1] by its own min and max (a flat image to 0),
+        or unchanged when ``normalize_intensity`` is off."""
+        if not self.hparams.normalize_intensity:
+            return image
+        lo = image.amin(dim=(2, 3, 4), keepdim=True)
+        span = image.amax(dim=(2, 3, 4), keepdim=True) - lo
+        return (image - lo) / torch.where(span > 0, span, torch.ones_like(span))
 
     def loss_terms(self, moving_image, moving_mask, fixed_image, fixed_mask) -> tuple[torch.Tensor, dict]:
         u = self(moving_image, fixed_image)
@@ -231,7 +244,7 @@ class DenseRegistrationModule(L.LightningModule):
             terms["label"] = self._label(warp(moving_mask, u), fixed_mask)
             total = total + hp.lambda_label * terms["label"]
         if self._image is not None:
-            terms["image"] = self._image(warp(moving_image, u), fixed_image)
+            terms["image"] = self._image(warp(self.intensity(moving_image), u), self.intensity(fixed_image))
             total = total + hp.lambda_image * terms["image"]
         return total, terms
 
