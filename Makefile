@@ -53,15 +53,16 @@ clean:
 # Runs land in results/$(PROFILE)/<name>/seed<k>/ (a finished run has a DONE marker and is skipped;
 # a killed fit resumes from its last.ckpt), tables in results/$(PROFILE)/tables/. Data: data/phantoms
 # (written as `make demo` does when missing; GNNREG_DATA_ROOT moves it). The default set is Table 3's
-# rows for every seed plus NiftyReg-SSD/NMI: about 70-90 minutes on 2 cores with the cpu profile's
-# experiment budget (configs/experiments/cpu.yaml: 200 steps). The learning baselines of the appendix
-# tables are `make baselines-all` (several hours on 2 cores: about 4 s per VoxelMorph step and over
-# 10 s per WeaklySup step were measured here); `make ablation-aggregate` rebuilds the tables.
+# rows for every seed, NiftyReg-SSD/NMI, and the seven learning baselines of the appendix tables
+# (the cpu profile gives those the first seed only). Measured on 2 quiet cores with the cpu profile's
+# budget (configs/experiments/cpu.yaml, 200 steps): ~1.5 min per ablation run, ~1 min per NiftyReg
+# variant, 2-6 min per learning baseline -- about an hour in all. `make baselines-all` runs only the
+# learning baselines; `make ablation-aggregate` rebuilds the tables from the finished runs.
 SEEDS ?= 0 1
-ABLATION_SET ?= ours variable_ref no_normal_features constant_lambda_vox classical_chamfer laplacian \
-                no_disp_reg constant_lambda_edge ours_global niftyreg_ssd niftyreg_nmi
 LEARNING_BASELINES ?= weaklysup_bce weaklysup_dice weaklysup_bce_ssd voxelmorph_bce_ssd voxelmorph_dice \
                       voxelmorph_dice_ssd voxelmorph_dice_ncc
+ABLATION_SET ?= ours variable_ref no_normal_features constant_lambda_vox classical_chamfer laplacian \
+                no_disp_reg constant_lambda_edge ours_global niftyreg_ssd niftyreg_nmi $(LEARNING_BASELINES)
 
 .PHONY: ablation-all baselines-all ablation-aggregate
 

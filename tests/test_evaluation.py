@@ -316,7 +316,7 @@ def test_table_ablation_row_order_and_best_bold():
     values["Variable ref."]["Dice"] = np.full(6, 0.95)
     values["Laplacian"]["HD"] = np.full(6, 0.1)
     table = table_ablation(_long(values))
-    assert list(table.mean.index) == ["Ours", "Ours + global", "Variable ref.", "Constant λ_vox", "Laplacian"]
+    assert list(table.mean.index) == ["Ours", "Variable ref.", "Constant λ_vox", "Laplacian", "Ours + global"]
     assert list(table.mean.columns) == list(metrics)
     assert table.bold["Dice"].tolist() == [False, False, True, False, False]  # max for Dice
     assert table.bold["HD"].tolist() == [False, False, False, False, True]  # min for distances

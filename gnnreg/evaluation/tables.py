@@ -45,10 +45,10 @@ __all__ = [
     "write_table",
 ]
 
-#: Row order of Table 3; "Ours + global" (ours with a global pre-alignment) is optional.
+#: Row order of Table 3 (the paper's), then our extra row "Ours + global" (ours with a learnt
+#: global pre-alignment), which is optional.
 ABLATION_METHODS: tuple[str, ...] = (
     "Ours",
-    "Ours + global",
     "Variable ref.",
     "w/o norm. feat.",
     "Constant λ_vox",
@@ -56,6 +56,7 @@ ABLATION_METHODS: tuple[str, ...] = (
     "Laplacian",
     "w/o disp. reg.",
     "Constant λ_edge",
+    "Ours + global",
 )
 
 #: Metrics where a larger value is better; every other metric is a distance.
