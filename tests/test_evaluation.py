@@ -318,8 +318,8 @@ def test_table_ablation_row_order_and_best_bold():
     table = table_ablation(_long(values))
     assert list(table.mean.index) == ["Ours", "Variable ref.", "Constant λ_vox", "Laplacian", "Ours + global"]
     assert list(table.mean.columns) == list(metrics)
-    assert table.bold["Dice"].tolist() == [False, False, True, False, False]  # max for Dice
-    assert table.bold["HD"].tolist() == [False, False, False, False, True]  # min for distances
+    assert table.bold["Dice"].tolist() == [False, True, False, False, False]  # max for Dice (Variable ref.)
+    assert table.bold["HD"].tolist() == [False, False, False, True, False]  # min for distances (Laplacian)
     assert table.mean.at["Variable ref.", "Dice"] == pytest.approx(95.0)
     assert "Constant $\\lambda_{\\text{vox}}$ &" in table.to_latex()
     assert table.cells().at["Variable ref.", "Dice"] == "**95.00±0.00**"
