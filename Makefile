@@ -26,8 +26,11 @@ install: $(STAMP)
 
 # NiftyReg is source-only on PyPI: cmake 4 needs the policy floor, and pip's cache may hold a
 # differently built wheel, so it is bypassed.
+# The build lands the reg_* binaries in site-packages/niftyreg/bin/ or (scikit-build >= 1.0) in
+# .venv/bin/; the check fails here, naming where it looked, rather than in a later run.
 $(BASELINES_STAMP): $(STAMP)
 	CMAKE_POLICY_VERSION_MINIMUM=3.5 $(BIN)/python -m pip install --quiet --no-cache-dir -e '.[dev,baselines]'
+	$(BIN)/python -c "from gnnreg.baselines.niftyreg import find_binaries; print('NiftyReg:', find_binaries()['reg_f3d'])"
 	@touch $@
 
 install-baselines: $(BASELINES_STAMP)

@@ -191,9 +191,36 @@ def test_missing_binaries_explain_how_to_install(tmp_path, monkeypatch):
         assert hint in message
     monkeypatch.delenv(nr.BIN_ENV)
     monkeypatch.setattr(nr, "_package_bin_dir", lambda: None)
+    monkeypatch.setattr(nr, "_environment_scripts_dir", lambda: tmp_path / "scripts")
     monkeypatch.setenv("PATH", str(tmp_path))
     with pytest.raises(nr.NiftyRegNotFound, match="make install-baselines"):
         nr.find_binaries()
+
+
+def fake_binaries(folder, names):
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        (folder / name).write_text("#!/bin/sh\n")
+        (folder / name).chmod(0o755)
+    return {name: folder / name for name in names}
+
+
+def test_binaries_in_the_environment_scripts_folder_are_found(tmp_path, monkeypatch):
+    """scikit-build >= 1.0 installs niftyreg's reg_* into the venv's bin/ (not on PATH unless the venv
+    is activated) and leaves the package's bin/ empty; a package bin/ with all four still wins, and
+    a folder holding only some of them is never mixed with another."""
+    monkeypatch.delenv(nr.BIN_ENV, raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    package, scripts = tmp_path / "package_bin", tmp_path / "venv_bin"
+    package.mkdir()
+    monkeypatch.setattr(nr, "_package_bin_dir", lambda: package)
+    monkeypatch.setattr(nr, "_environment_scripts_dir", lambda: scripts)
+    expected = fake_binaries(scripts, nr.BINARIES)
+    assert nr.find_binaries() == expected
+    fake_binaries(package, nr.BINARIES[:2])  # incomplete: still the scripts folder
+    assert nr.find_binaries() == expected
+    complete = fake_binaries(package, nr.BINARIES)
+    assert nr.find_binaries() == complete
 
 
 def test_environment_variable_overrides_the_search(binaries, tmp_path, monkeypatch):

@@ -31,6 +31,7 @@ import shlex
 import shutil
 import signal
 import subprocess
+import sysconfig
 import tempfile
 import time
 from collections.abc import Sequence
@@ -51,7 +52,8 @@ INSTALL_HINT = (
     "Install the NiftyReg baseline with `make install-baselines`, or with\n"
     "    CMAKE_POLICY_VERSION_MINIMUM=3.5 pip install --no-cache-dir '.[baselines]'\n"
     "(PyPI niftyreg==1.5.70rc1 is source-only and builds the reg_* binaries into "
-    "site-packages/niftyreg/bin/), or point the environment variable "
+    "site-packages/niftyreg/bin/ or, with scikit-build >= 1.0, the environment's bin/), or point the "
+    "environment variable "
     f"{BIN_ENV} at a folder holding {', '.join(BINARIES)}."
 )
 
@@ -89,8 +91,10 @@ def find_binaries() -> dict[str, Path]:
     """Locate reg_aladin, reg_f3d, reg_resample and reg_transform.
 
     Looks in the folder named by ``$GNNREG_NIFTYREG_BIN`` if it is set (and nowhere else), otherwise
-    in the installed ``niftyreg`` package's ``bin/`` folder, then on ``PATH``. All four come from
-    the same place, so versions never mix. Raises :class:`NiftyRegNotFound` with install hints.
+    in the installed ``niftyreg`` package's ``bin/`` folder, then in this Python environment's
+    scripts folder (where a build with scikit-build >= 1.0 installs them; a venv's ``bin/`` is not
+    on ``PATH`` unless activated), then on ``PATH``. All four come from the same place, so versions
+    never mix. Raises :class:`NiftyRegNotFound` with install hints.
     """
     override = os.environ.get(BIN_ENV)
     if override:
@@ -102,12 +106,14 @@ def find_binaries() -> dict[str, Path]:
             )
         return found
     package_bin = _package_bin_dir()
-    if package_bin is not None and (found := _binaries_in(package_bin)) is not None:
-        return found
+    for folder in (package_bin, _environment_scripts_dir()):
+        if folder is not None and (found := _binaries_in(folder)) is not None:
+            return found
     on_path = {b: shutil.which(b) for b in BINARIES}
     if all(on_path.values()):
         return {b: Path(p) for b, p in on_path.items()}
-    looked = f"the niftyreg package ({package_bin or 'not installed'}) and PATH"
+    looked = (f"the niftyreg package ({package_bin or 'not installed'}), the environment's scripts "
+              f"folder ({_environment_scripts_dir()}) and PATH")
     raise NiftyRegNotFound(f"NiftyReg binaries not found in {looked}.\n{INSTALL_HINT}")
 
 
@@ -128,6 +134,12 @@ def _package_bin_dir() -> Path | None:
     except ImportError:
         return None
     return Path(niftyreg.bin_path)
+
+
+def _environment_scripts_dir() -> Path | None:
+    """The running environment's scripts folder (a venv's ``bin/``)."""
+    path = sysconfig.get_path("scripts")
+    return Path(path) if path else None
 
 
 def _binaries_in(folder: Path) -> dict[str, Path] | None:
