@@ -120,6 +120,10 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+#: exit status of a command stopped by SIGTERM (128 + 15, as a shell reports it)
+SIGTERM_STATUS = 143
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -127,9 +131,16 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command, rest = argv[0], argv[1:]
     if command in LIGHTNING_SUBCOMMANDS:
+        from lightning.pytorch.utilities.exceptions import SIGTERMException
+
         from gnnreg.lightning_cli import run_lightning_cli
 
-        run_lightning_cli([command, *rest])
+        try:
+            run_lightning_cli([command, *rest])
+        except SIGTERMException:  # Lightning stops the loop on SIGTERM with a SystemExit of status 0
+            print(f"error: gnnreg {command} interrupted by SIGTERM; resume a fit from its last periodic "
+                  "checkpoint with --ckpt_path last", file=sys.stderr)
+            return SIGTERM_STATUS
         return 0
     from gnnreg.cli_demo import cmd_demo
     from gnnreg.cli_evaluate import cmd_evaluate

@@ -90,11 +90,18 @@ def _dispatch(args) -> int:
     if args.action == "run":
         try:
             run_experiment(args.name, args.seed, settings)
-        except RuntimeError as exc:  # a failed fit/evaluate, or NiftyReg not installed
+        except RuntimeError as exc:  # a failed or SIGTERM-stopped fit/evaluate, or NiftyReg not installed
+            from gnnreg.cli import SIGTERM_STATUS
+            from gnnreg.experiments.runner import RunInterrupted
+
             print(f"error: {exc}", file=sys.stderr)
-            return 1
+            return SIGTERM_STATUS if isinstance(exc, RunInterrupted) else 1
         return 0
     status = run_all(settings, seeds=args.seeds, only=args.only)
+    if "interrupted" in status.values():
+        from gnnreg.cli import SIGTERM_STATUS
+
+        return SIGTERM_STATUS
     return 1 if "failed" in status.values() else 0
 
 

@@ -236,6 +236,26 @@ def test_all_every_config_skip_resume_and_aggregate(phantom_root, tmp_path, caps
     check_rerun_redoes_only_deleted(phantom_root, tmp_path, only, capsys)
 
 
+def test_all_stops_at_a_sigterm_instead_of_starting_the_next_run(phantom_root, tmp_path, capsys, monkeypatch):
+    """A fit stopped by SIGTERM (``gnnreg fit`` exits 143, see tests/test_training.py) stops the whole
+    ``experiment all`` with status 143: no FIT_DONE/DONE for that run, no later run started."""
+    from gnnreg.experiments import runner
+
+    calls = []
+
+    def interrupted_fit(args):
+        calls.append(args[0])
+        raise runner.RunInterrupted("gnnreg fit was stopped by SIGTERM")
+
+    monkeypatch.setattr(runner, "_cli", interrupted_fit)
+    rc, log = run_all(phantom_root, tmp_path, ["ours", "laplacian"], capsys)
+    assert rc == 143 and calls == ["fit"], log[-2000:]
+    assert "[interrupted] ours/seed0" in log and "interrupted: 1" in log
+    res = tmp_path / "results" / "smoke"
+    assert not (res / "ours" / "seed0" / "FIT_DONE").exists() and not (res / "ours" / "seed0" / "DONE").exists()
+    assert not (res / "laplacian").exists()
+
+
 # ----------------------------------------------------------------------------- aggregation numbers
 def fake_run(profile_dir: Path, name: str, seed: int, rng) -> dict[str, pd.DataFrame]:
     """A finished run folder with random metrics CSVs (two cases, all sub-regions)."""

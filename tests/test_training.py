@@ -1,4 +1,4 @@
-"""Training through the real CLI on phantoms: a smoke fit + evaluate, resume after SIGKILL at the
+"""Training through the real CLI on phantoms: a smoke fit + evaluate, resume after SIGKILL/SIGTERM at the
 same step and schedule position, seeded reproducibility, DDP on two CPU processes, and the clear
 errors for bad configs and checkpoints."""
 
@@ -85,13 +85,17 @@ def test_evaluate_from_checkpoint_alone(phantom_root, trained, capsys):
     assert (tre["value"] >= 0).all() and tre["value"].notna().all()
 
 
-def test_resume_after_sigkill_continues_step_and_schedule(phantom_root, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["sigkill", "sigterm"])
+def test_resume_after_a_kill_continues_step_and_schedule(phantom_root, tmp_path, sig):
+    """SIGKILL, or SIGTERM (which Lightning turns into a SystemExit of status 0: gnnreg reports 143
+    so that `gnnreg experiment` and shells see the fit did not finish), then ``--ckpt_path last``."""
     args = fit_args(phantom_root, tmp_path, "run", "--trainer.max_steps", "400",
                     "--checkpoint_every_n_steps", "3", "--trainer.check_val_every_n_epoch", "1000")
     # prepare the cache first so the killed run spends its time training
     assert main(["prepare", "--config", SMOKE, "--data.root", str(phantom_root), "--data.cache_dir",
                  str(tmp_path / "cache")]) == 0
-    proc = subprocess.Popen(gnnreg_cmd(*args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    stderr = open(tmp_path / "stderr.txt", "w")  # closed once the process has ended
+    proc = subprocess.Popen(gnnreg_cmd(*args), stdout=subprocess.DEVNULL, stderr=stderr,
                             env=os.environ | {"WANDB_MODE": "offline"})
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
     deadline = time.time() + 240
@@ -105,9 +109,13 @@ def test_resume_after_sigkill_continues_step_and_schedule(phantom_root, tmp_path
                 continue
             if step >= 6:
                 break
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.send_signal(sig)
+    rc = proc.wait(timeout=120)
+    stderr.close()
     assert step >= 6, "the run never wrote a checkpoint"
+    if sig == signal.SIGTERM:
+        assert rc == 143, (tmp_path / "stderr.txt").read_text()[-2000:]
+        assert "interrupted by SIGTERM" in (tmp_path / "stderr.txt").read_text()
     killed_at = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
     final = killed_at + 3
     assert main([*fit_args(phantom_root, tmp_path, "run", "--trainer.max_steps", str(final),

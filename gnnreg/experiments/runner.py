@@ -134,9 +134,13 @@ def evaluate_args(exp: Experiment, settings: RunSettings, folder: Path) -> list[
             "--config", str(folder / "config.yaml"), *common, "--data.reference_pool", "false"]
 
 
+class RunInterrupted(RuntimeError):
+    """A fit stopped by SIGTERM: its folder holds the last periodic checkpoint to resume from."""
+
+
 def _cli(args: list[str]) -> None:
     """Run a ``gnnreg`` command in this process; a non-zero status raises."""
-    from gnnreg.cli import main
+    from gnnreg.cli import SIGTERM_STATUS, main
 
     # sys.argv as if `gnnreg <args>` had been typed: LightningCLI reads it, and Lightning's DDP
     # launcher re-runs it in its child processes
@@ -147,6 +151,8 @@ def _cli(args: list[str]) -> None:
         rc = exc.code if isinstance(exc.code, int) else 2
     finally:
         sys.argv = saved
+    if rc == SIGTERM_STATUS:
+        raise RunInterrupted(f"gnnreg {args[0]} was stopped by SIGTERM: gnnreg {' '.join(args)}")
     if rc:
         raise RuntimeError(f"gnnreg {args[0]} exited with status {rc}: gnnreg {' '.join(args)}")
 
@@ -222,8 +228,9 @@ def planned_runs(seeds: Sequence[int], only: Sequence[str] | None = None,
 
 
 def run_all(settings: RunSettings, seeds: Sequence[int] = (0, 1), only: Sequence[str] | None = None) -> dict:
-    """Run every planned experiment in order, continuing past failures. Returns
-    ``{"<name>/seed<k>": "done" | "skipped" | "failed" | "unavailable"}`` ("unavailable": the NiftyReg
+    """Run every planned experiment in order, continuing past failures but stopping at a SIGTERM
+    (that run is ``"interrupted"``, the later ones are not attempted). Returns
+    ``{"<name>/seed<k>": "done" | "skipped" | "failed" | "unavailable" | "interrupted"}`` ("unavailable": the NiftyReg
     binaries are not installed -- ``make install-baselines``)."""
     from gnnreg.baselines.niftyreg import NiftyRegNotFound
 
@@ -237,10 +244,15 @@ def run_all(settings: RunSettings, seeds: Sequence[int] = (0, 1), only: Sequence
         except NiftyRegNotFound as exc:
             settings.log(f"[unavailable] {key}: {exc}")
             status[key] = "unavailable"
+        except RunInterrupted as exc:  # the user or a scheduler wants everything stopped, not the next run
+            settings.log(f"[interrupted] {key}: {exc}; re-run the same command to resume")
+            status[key] = "interrupted"
+            break
         except Exception:  # noqa: BLE001 -- one failed run must not stop the others
             settings.log(f"[failed] {key}:\n{traceback.format_exc()}")
             status[key] = "failed"
-    counts = {s: sum(v == s for v in status.values()) for s in ("done", "skipped", "failed", "unavailable")}
+    counts = {s: sum(v == s for v in status.values())
+              for s in ("done", "skipped", "failed", "unavailable", "interrupted")}
     settings.log("[all] " + ", ".join(f"{k}: {v}" for k, v in counts.items()))
     sys.stdout.flush()
     return status
