@@ -69,13 +69,15 @@ ABLATION_SET ?= ours variable_ref no_normal_features constant_lambda_vox classic
 
 .PHONY: ablation-all baselines-all ablation-aggregate
 
-ablation-all: $(STAMP) $(BASELINES_STAMP)
-	$(BIN)/gnnreg experiment all --profile $(PROFILE) --seeds $(SEEDS) --only $(ABLATION_SET); \
+# run the experiments $(1), then aggregate even if some failed (the status reports the failure)
+run_and_aggregate = $(BIN)/gnnreg experiment all --profile $(PROFILE) --seeds $(SEEDS) --only $(1); \
 	  status=$$?; $(BIN)/gnnreg experiment aggregate --profile $(PROFILE) || status=1; exit $$status
 
+ablation-all: $(STAMP) $(BASELINES_STAMP)
+	$(call run_and_aggregate,$(ABLATION_SET))
+
 baselines-all: $(STAMP)
-	$(BIN)/gnnreg experiment all --profile $(PROFILE) --seeds $(SEEDS) --only $(LEARNING_BASELINES); \
-	  status=$$?; $(BIN)/gnnreg experiment aggregate --profile $(PROFILE) || status=1; exit $$status
+	$(call run_and_aggregate,$(LEARNING_BASELINES))
 
 ablation-aggregate: $(STAMP)
 	$(BIN)/gnnreg experiment aggregate --profile $(PROFILE)

@@ -77,30 +77,25 @@ def _dispatch(args) -> int:
         for name, exp in EXPERIMENTS.items():
             print(f"{name:<22} {exp.label:<22} {exp.group:<9} {' '.join(exp.configs) or '--niftyreg ' + exp.niftyreg}")
         return 0
+    from gnnreg.cli import SIGTERM_STATUS
+    from gnnreg.experiments.runner import RunInterrupted, RunSettings, run_all, run_experiment
+
+    settings = RunSettings(profile=args.profile, data_root=args.data_root, cache_dir=args.cache_dir,
+                           results=args.results, wandb=not args.no_wandb, n_pairs=getattr(args, "n_pairs", None))
     if args.action == "aggregate":
         from gnnreg.experiments.aggregate import aggregate
 
-        aggregate(args.profile, args.results or os.environ.get("GNNREG_RESULTS") or "results",
-                  wandb=not args.no_wandb)
+        aggregate(args.profile, settings.results, wandb=not args.no_wandb)
         return 0
-    from gnnreg.experiments.runner import RunSettings, run_all, run_experiment
-
-    settings = RunSettings(profile=args.profile, data_root=args.data_root, cache_dir=args.cache_dir,
-                           results=args.results, wandb=not args.no_wandb, n_pairs=args.n_pairs)
     if args.action == "run":
         try:
             run_experiment(args.name, args.seed, settings)
         except RuntimeError as exc:  # a failed or SIGTERM-stopped fit/evaluate, or NiftyReg not installed
-            from gnnreg.cli import SIGTERM_STATUS
-            from gnnreg.experiments.runner import RunInterrupted
-
             print(f"error: {exc}", file=sys.stderr)
             return SIGTERM_STATUS if isinstance(exc, RunInterrupted) else 1
         return 0
     status = run_all(settings, seeds=args.seeds, only=args.only)
     if "interrupted" in status.values():
-        from gnnreg.cli import SIGTERM_STATUS
-
         return SIGTERM_STATUS
     return 1 if "failed" in status.values() else 0
 

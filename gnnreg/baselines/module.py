@@ -214,10 +214,17 @@ class DenseRegistrationModule(L.LightningModule):
 
     def forward(self, moving: torch.Tensor, fixed: torch.Tensor) -> torch.Tensor:
         """Displacement (B, 3, X, Y, Z) on the fixed grid for images (B, 1, X, Y, Z)."""
+        self._check_pair(moving, fixed)
+        return self._displacement(self.intensity(moving), self.intensity(fixed))
+
+    def _check_pair(self, moving: torch.Tensor, fixed: torch.Tensor) -> None:
         if moving.shape != fixed.shape or moving.ndim != 5:
             raise ValueError(f"{type(self).__name__}: moving {tuple(moving.shape)} and fixed "
                              f"{tuple(fixed.shape)} must be (B, 1, X, Y, Z) of one shape")
-        x = torch.cat([self.intensity(moving), self.intensity(fixed)], dim=1)
+
+    def _displacement(self, moving: torch.Tensor, fixed: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` on a checked pair already passed through :meth:`intensity`."""
+        x = torch.cat([moving, fixed], dim=1)
         shape = x.shape[2:]
         m = self.size_multiple
         pad = [(-n) % m for n in shape]
@@ -236,7 +243,10 @@ class DenseRegistrationModule(L.LightningModule):
         return (image - lo) / torch.where(span > 0, span, torch.ones_like(span))
 
     def loss_terms(self, moving_image, moving_mask, fixed_image, fixed_mask) -> tuple[torch.Tensor, dict]:
-        u = self(moving_image, fixed_image)
+        self._check_pair(moving_image, fixed_image)
+        # rescaled once: the network and the image term see the same [0, 1] images
+        moving_image, fixed_image = self.intensity(moving_image), self.intensity(fixed_image)
+        u = self._displacement(moving_image, fixed_image)
         hp = self.hparams
         terms = {"smooth": self._smooth(u)}
         total = hp.lambda_smooth * terms["smooth"]
@@ -244,7 +254,7 @@ class DenseRegistrationModule(L.LightningModule):
             terms["label"] = self._label(warp(moving_mask, u), fixed_mask)
             total = total + hp.lambda_label * terms["label"]
         if self._image is not None:
-            terms["image"] = self._image(warp(self.intensity(moving_image), u), self.intensity(fixed_image))
+            terms["image"] = self._image(warp(moving_image, u), fixed_image)
             total = total + hp.lambda_image * terms["image"]
         return total, terms
 

@@ -105,15 +105,15 @@ def find_binaries() -> dict[str, Path]:
                 f"{BIN_ENV}={override!r} lacks executable(s) {', '.join(missing)}.\n{INSTALL_HINT}"
             )
         return found
-    package_bin = _package_bin_dir()
-    for folder in (package_bin, _environment_scripts_dir()):
+    package_bin, scripts = _package_bin_dir(), _environment_scripts_dir()
+    for folder in (package_bin, scripts):
         if folder is not None and (found := _binaries_in(folder)) is not None:
             return found
     on_path = {b: shutil.which(b) for b in BINARIES}
     if all(on_path.values()):
         return {b: Path(p) for b, p in on_path.items()}
     looked = (f"the niftyreg package ({package_bin or 'not installed'}), the environment's scripts "
-              f"folder ({_environment_scripts_dir()}) and PATH")
+              f"folder ({scripts}) and PATH")
     raise NiftyRegNotFound(f"NiftyReg binaries not found in {looked}.\n{INSTALL_HINT}")
 
 

@@ -41,8 +41,8 @@ from pathlib import Path
 from gnnreg.atomic import atomic_dir, atomic_write
 from gnnreg.experiments.registry import ABLATIONS, BASELINES, Experiment, Profile, get, get_profile
 
-__all__ = ["RunSettings", "add_location_arguments", "ensure_data", "evaluate_args", "fit_args", "planned_runs",
-           "run_all", "run_experiment", "run_folder"]
+__all__ = ["RunInterrupted", "RunSettings", "add_location_arguments", "ensure_data", "evaluate_args", "fit_args",
+           "planned_runs", "run_all", "run_experiment", "run_folder"]
 
 DONE, FIT_DONE = "DONE", "FIT_DONE"
 
