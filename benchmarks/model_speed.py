@@ -34,8 +34,9 @@ def run_one(name: str, device: str, repeats: int) -> dict:
     import torch
     import trimesh
 
-    from gnnreg.lightning_module import GNNRegModule, ReferenceState
+    from gnnreg.lightning_module import GNNRegModule
     from gnnreg.mesh import frames
+    from gnnreg.model.reference import ReferenceState
 
     cfg = _profile(name)
     crop = tuple(cfg["data"]["crop_size"])

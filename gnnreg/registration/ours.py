@@ -17,6 +17,7 @@ from data_modules.reference import reference_from_mask
 from gnnreg.evaluation.metrics import dice
 from gnnreg.mesh import frames
 from gnnreg.mesh.voxelize import mesh_to_mask
+from gnnreg.model.reference import ReferenceState
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
 from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
 
@@ -50,8 +51,6 @@ class GNNRegMethod(RegistrationMethod):
         if verts_model is None:
             out = self.module(image)
         else:
-            from gnnreg.lightning_module import ReferenceState
-
             out = self.module(image, ReferenceState(verts_model, faces).to(self.module.device))
         verts = out["meshes"][-1][0].double().cpu().numpy()
         return _world(item, verts), out["seg_logits"][0, 0].cpu().numpy()
