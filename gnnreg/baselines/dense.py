@@ -29,7 +29,8 @@ import torch.nn.functional as F
 from gnnreg.mesh import frames
 from gnnreg.registration.interpolator import TransferResult
 
-__all__ = ["DenseField", "crop_to_world", "identity_grid", "sample_field", "voxel_to_normalised", "warp"]
+__all__ = ["DenseField", "crop_to_world", "identity_grid", "item_crop_to_world", "sample_field", "voxel_to_normalised",
+           "warp"]
 
 
 def crop_to_world(item: dict) -> np.ndarray:
@@ -44,6 +45,12 @@ def crop_to_world(item: dict) -> np.ndarray:
     shape = tuple(int(s) for s in item["image"].shape[-3:])
     m2w = np.asarray(torch.as_tensor(item["model_to_world"]).double().cpu().numpy())
     return m2w @ frames.model_frame(shape, 1.0)
+
+
+def item_crop_to_world(item: dict) -> np.ndarray:
+    """A crop dict's voxel -> world affine: its own ``crop_to_world`` entry when it has one (the
+    baselines' reference item), else :func:`crop_to_world`."""
+    return np.asarray(item["crop_to_world"], np.float64) if "crop_to_world" in item else crop_to_world(item)
 
 
 def voxel_to_normalised(shape: tuple[int, int, int]) -> np.ndarray:

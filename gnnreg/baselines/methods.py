@@ -28,7 +28,8 @@ import nibabel as nib
 import numpy as np
 
 from gnnreg.baselines import niftyreg as nr
-from gnnreg.baselines.module import DenseRegistrationModule, ReferenceImage, item_crop_to_world
+from gnnreg.baselines.dense import item_crop_to_world
+from gnnreg.baselines.reference import ReferenceImage
 from gnnreg.mesh.frames import voxel_to_world
 from gnnreg.registration.interpolator import TransferResult
 from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
@@ -41,7 +42,7 @@ class DenseFieldMethod(RegistrationMethod):
     its reference crop and mesh come from its checkpoint). ``name`` defaults to the loss variant's
     label, e.g. ``"VoxelMorph-BCE-SSD"``."""
 
-    def __init__(self, module: DenseRegistrationModule, name: str | None = None):
+    def __init__(self, module, name: str | None = None):
         if module.reference is None:
             raise ValueError(f"DenseFieldMethod: {type(module).__name__} has no reference image; load it "
                              "from a checkpoint or set it up with a DataModule first")

@@ -24,7 +24,6 @@ the keys "Ours" logs.
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
 from functools import partial
 
 import lightning as L
@@ -34,67 +33,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from gnnreg.baselines import losses
-from gnnreg.baselines.dense import DenseField, crop_to_world, warp
+from gnnreg.baselines.dense import DenseField, item_crop_to_world, warp
+from gnnreg.baselines.reference import ReferenceImage
 from gnnreg.evaluation.metrics import dice
 
-__all__ = ["DenseRegistrationModule", "ReferenceImage", "load_dense_module", "mean_target_error"]
-
-
-@dataclass
-class ReferenceImage:
-    """The fixed moving image of the baselines: the reference crop and its mesh's evaluation data."""
-
-    image: torch.Tensor                  # (1, X, Y, Z)
-    mask: torch.Tensor                   # (1, X, Y, Z)
-    crop_to_world: np.ndarray            # (4, 4) crop voxel -> world mm
-    target_names: list[str] = field(default_factory=list)
-    targets_world: np.ndarray | None = None   # (T, 3)
-    verts_world: np.ndarray | None = None     # (V, 3) the reference mesh
-    faces: np.ndarray | None = None
-    subregion: np.ndarray | None = None
-
-    @classmethod
-    def from_datamodule(cls, dm) -> ReferenceImage:
-        item = dm.reference_item()
-        ref = dm.reference_mesh
-        names = list(ref.targets) if ref is not None else []
-        return cls(item["image"], item["mask"], crop_to_world(item), names,
-                   np.stack([ref.targets[n] for n in names]) if names else None,
-                   None if ref is None else ref.verts, None if ref is None else ref.faces,
-                   None if ref is None else ref.subregion)
-
-    def item(self) -> dict:
-        """A crop dict of the reference for :meth:`DenseRegistrationModule.register`."""
-        return {"image": self.image, "mask": self.mask, "crop_to_world": self.crop_to_world}
-
-    def __post_init__(self):
-        self.image, self.mask = (torch.as_tensor(v).float().cpu() for v in (self.image, self.mask))
-        self.target_names = [str(n) for n in self.target_names]
-        self.crop_to_world = _array(self.crop_to_world, np.float64)
-        self.targets_world, self.verts_world = (_array(v, np.float64) for v in (self.targets_world, self.verts_world))
-        self.faces, self.subregion = (_array(v, np.int64) for v in (self.faces, self.subregion))
-
-    def state(self) -> dict:
-        """Tensors, strings and None only, so ``torch.load(weights_only=True)`` reads it."""
-        def tensor(v):
-            return None if v is None else torch.from_numpy(np.asarray(v))
-
-        return {"image": self.image, "mask": self.mask, "crop_to_world": tensor(self.crop_to_world),
-                "target_names": list(self.target_names), "targets_world": tensor(self.targets_world),
-                "verts_world": tensor(self.verts_world), "faces": tensor(self.faces),
-                "subregion": tensor(self.subregion)}
-
-
-def _array(value, dtype) -> np.ndarray | None:
-    if value is None:
-        return None
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    return np.asarray(value, dtype=dtype)
-
-
-def item_crop_to_world(item: dict) -> np.ndarray:
-    return np.asarray(item["crop_to_world"], np.float64) if "crop_to_world" in item else crop_to_world(item)
+__all__ = ["DenseRegistrationModule", "load_dense_module", "mean_target_error"]
 
 
 def mean_target_error(moved: np.ndarray, names: list[str], truth_names: list[str], truth: np.ndarray) -> float:
