@@ -1,0 +1,311 @@
+"""Classical pose of one surface onto another: trimmed, symmetric ICP, rigid -> similarity -> affine.
+
+Not in the paper (our pose stage, issue 11). Chamfer, normal and edge losses cannot see a surface
+slide along itself, so a reference vertebra turned by 10-15 degrees or 15 % larger than its target is
+matched by sliding vertices rather than by turning and scaling the mesh. This module finds that
+global map first, by iterated closest points (Besl & McKay 1992) with a closed-form update per
+iteration:
+
+* rigid / similarity -- Umeyama (1991), weighted least squares rotation, scale and translation;
+* affine -- ordinary least squares of ``y ~ A x + t``.
+
+Correspondences are symmetric (every source point to its nearest target point and every target
+point to its nearest moved source point, by :class:`scipy.spatial.cKDTree`), so the map cannot
+shrink the source into one part of the target. The worst ``trim`` fraction of each direction is
+dropped (outlier blobs, a missing process). Several rotation starts about the centroid are tried
+with a short rigid fit, and the one with the lowest trimmed Chamfer distance is refined.
+
+Every result is checked (:class:`PoseChecks`: residual, overlap, rotation, scale, anisotropy); a
+stage that fails falls back to the previous one, down to centroid alignment, and says why.
+Units are the caller's (the checks are in millimetres, so give points in mm).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+#: the pose stages in order; ``centroid`` is the translation between the two centroids
+STAGES = ("centroid", "rigid", "similarity", "affine")
+MODES = ("none", "rigid", "similarity", "affine")
+
+
+def homogeneous(linear: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = linear
+    m[:3, 3] = translation
+    return m
+
+
+def apply(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ affine[:3, :3].T + affine[:3, 3]
+
+
+def umeyama(x: np.ndarray, y: np.ndarray, weights: np.ndarray | None = None, scaling: bool = True) -> np.ndarray:
+    """The rotation R, scale s and translation t minimising sum_i w_i |s R x_i + t - y_i|^2
+    (Umeyama 1991, Eq. 40-42), as a 4x4 matrix; ``scaling=False`` fixes s = 1 (rigid)."""
+    w = np.ones(len(x)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    mx, my = w @ x, w @ y
+    xc, yc = x - mx, y - my
+    cov = (yc * w[:, None]).T @ xc
+    u, d, vt = np.linalg.svd(cov)
+    sign = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        sign[2, 2] = -1.0
+    rot = u @ sign @ vt
+    var_x = float(w @ (xc**2).sum(axis=1))
+    scale = float(np.trace(np.diag(d) @ sign) / var_x) if scaling and var_x > 0 else 1.0
+    return homogeneous(scale * rot, my - scale * rot @ mx)
+
+
+def least_squares_affine(x: np.ndarray, y: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """The affine map (A, t) minimising sum_i w_i |A x_i + t - y_i|^2, as a 4x4 matrix."""
+    w = np.ones(len(x)) if weights is None else np.asarray(weights, dtype=np.float64)
+    sw = np.sqrt(w)[:, None]
+    design = np.hstack([x, np.ones((len(x), 1))]) * sw
+    sol, *_ = np.linalg.lstsq(design, y * sw, rcond=None)
+    return homogeneous(sol[:3].T, sol[3])
+
+
+def _skew_rows(p: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) matrices [p]x with [p]x w = p x w."""
+    z = np.zeros(len(p))
+    return np.stack([np.stack([z, -p[:, 2], p[:, 1]], -1), np.stack([p[:, 2], z, -p[:, 0]], -1),
+                     np.stack([-p[:, 1], p[:, 0], z], -1)], -2)
+
+
+def solve_increment(p: np.ndarray, y: np.ndarray, n: np.ndarray | None, stage: str,
+                    point_weight: float = 0.01) -> np.ndarray:
+    """One Gauss-Newton step of ICP: the map (4x4) of the given ``stage`` that moves the current
+    points ``p`` towards their partners ``y``, minimising
+
+        sum_i (n_i . (p_i' - y_i))^2 + point_weight * |p_i' - y_i|^2
+
+    -- point-to-plane (Chen & Medioni 1992) with a point-to-point term that keeps sliding
+    directions determined; without normals ``n`` it is point-to-point alone. ``affine`` solves
+    p' = B p + b exactly (linear in B, b); ``rigid`` / ``similarity`` linearise
+    p' = (1 + s) R(w) p + t about p's centroid and re-project the result onto the group
+    (rotation exp([w]x), scale 1 + s). Point-to-point alone has the closed forms
+    :func:`umeyama` and :func:`least_squares_affine`, used when ``n`` is None."""
+    if n is None:
+        return least_squares_affine(p, y) if stage == "affine" else umeyama(p, y, scaling=stage == "similarity")
+    c = p.mean(axis=0)
+    pc, yc = p - c, y - c
+    # rows of J such that p' - p = J theta (3 rows per point)
+    if stage == "affine":
+        jac = np.zeros((len(p), 3, 12))
+        for r in range(3):
+            jac[:, r, 3 * r:3 * r + 3] = pc
+            jac[:, r, 9 + r] = 1.0
+    else:
+        cols = [-_skew_rows(pc)]  # w x p = -[p]x w
+        if stage == "similarity":
+            cols.append(pc[:, :, None])
+        cols.append(np.broadcast_to(np.eye(3), (len(p), 3, 3)))
+        jac = np.concatenate(cols, axis=2)
+    resid = yc - pc  # B = I + dB: p' - p = J theta
+    w = np.sqrt(point_weight)
+    rows_j = np.concatenate([w * jac.reshape(-1, jac.shape[2]), np.einsum("ni,nij->nj", n, jac)])
+    rows_r = np.concatenate([w * resid.reshape(-1), np.einsum("ni,ni->n", n, resid)])
+    # normal equations: a (<= 12)-square system, far cheaper than an SVD of the tall one
+    theta = np.linalg.solve(rows_j.T @ rows_j, rows_j.T @ rows_r)
+    if stage == "affine":
+        linear, t = np.eye(3) + theta[:9].reshape(3, 3), theta[9:12]
+    else:
+        rot = Rotation.from_rotvec(theta[:3]).as_matrix()
+        scale = 1.0 + theta[3] if stage == "similarity" else 1.0
+        linear, t = scale * rot, theta[-3:]
+    # p' = linear (p - c) + c + t
+    return homogeneous(linear, c + t - linear @ c)
+
+
+@dataclass(frozen=True)
+class PoseChecks:
+    """Plausibility of a fitted pose; a stage that fails one falls back to the previous stage.
+
+    ``max_residual_mm``: the trimmed symmetric mean surface distance after the fit;
+    ``min_overlap``: the fraction of target points within ``overlap_mm`` of the moved source;
+    ``max_rotation_deg``: the rotation angle of the linear part's polar factor;
+    ``scale_range``: the cube root of the determinant; ``max_anisotropy``: the ratio of the
+    largest to the smallest singular value of the linear part.
+    """
+
+    max_residual_mm: float = 4.0
+    min_overlap: float = 0.6
+    overlap_mm: float = 3.0
+    max_rotation_deg: float = 35.0
+    scale_range: tuple[float, float] = (0.7, 1.45)
+    max_anisotropy: float = 1.5
+
+    def failures(self, affine: np.ndarray, residual: float, overlap: float) -> list[str]:
+        linear = affine[:3, :3]
+        sv = np.linalg.svd(linear, compute_uv=False)
+        det = float(np.linalg.det(linear))
+        out = []
+        if residual > self.max_residual_mm:
+            out.append(f"residual {residual:.2f} mm > {self.max_residual_mm}")
+        if overlap < self.min_overlap:
+            out.append(f"overlap {overlap:.2f} < {self.min_overlap}")
+        if det <= 0:
+            return [*out, "reflection"]
+        u, _, vt = np.linalg.svd(linear)
+        angle = float(np.rad2deg(Rotation.from_matrix(u @ vt).magnitude()))
+        if angle > self.max_rotation_deg:
+            out.append(f"rotation {angle:.1f} deg > {self.max_rotation_deg}")
+        scale = det ** (1.0 / 3.0)
+        if not self.scale_range[0] <= scale <= self.scale_range[1]:
+            out.append(f"scale {scale:.2f} outside {tuple(self.scale_range)}")
+        if sv[0] / sv[-1] > self.max_anisotropy:
+            out.append(f"anisotropy {sv[0] / sv[-1]:.2f} > {self.max_anisotropy}")
+        return out
+
+
+@dataclass
+class PoseFit:
+    """The accepted pose (source -> target, 4x4), the stage it reached, its trimmed Chamfer
+    distance and overlap, and why any later stage was rejected."""
+
+    affine: np.ndarray
+    stage: str
+    residual: float
+    overlap: float
+    requested: str
+    rejected: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def fell_back(self) -> bool:
+        return self.stage != self.requested
+
+    def describe(self) -> str:
+        text = f"pose {self.stage} (residual {self.residual:.2f} mm, overlap {self.overlap:.2f})"
+        if self.rejected:
+            text += "; rejected " + "; ".join(f"{s}: {why}" for s, why in self.rejected.items())
+        return text
+
+
+def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    return points if len(points) <= n else points[rng.choice(len(points), n, replace=False)]
+
+
+def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: cKDTree, trim: float):
+    """Symmetric trimmed closest-point pairs: (indices into the source, target points, target
+    normals or None, trimmed Chamfer distance)."""
+    d_fwd, i_fwd = tgt_tree.query(moved)
+    d_bwd, i_bwd = cKDTree(moved).query(tgt)
+    keep_f = d_fwd <= np.quantile(d_fwd, 1.0 - trim)
+    keep_b = d_bwd <= np.quantile(d_bwd, 1.0 - trim)
+    src_idx = np.concatenate([np.flatnonzero(keep_f), i_bwd[keep_b]])
+    tgt_idx = np.concatenate([i_fwd[keep_f], np.flatnonzero(keep_b)])
+    normals = None if tgt_normals is None else tgt_normals[tgt_idx]
+    return src_idx, tgt[tgt_idx], normals, 0.5 * (d_fwd[keep_f].mean() + d_bwd[keep_b].mean())
+
+
+def _icp(src, tgt, tgt_normals, tgt_tree, affine, stage, iterations, trim, tol=1e-9):
+    prev = np.inf
+    for _ in range(int(iterations)):
+        moved = apply(affine, src)
+        idx, y, n, cost = _pairs(moved, tgt, tgt_normals, tgt_tree, trim)
+        affine = solve_increment(moved[idx], y, n, stage) @ affine
+        if stage != "affine":  # keep the composed map exactly in its group
+            affine = _project(affine, stage)
+        if abs(prev - cost) <= tol * max(cost, 1e-12):
+            break
+        prev = cost
+    return affine
+
+
+def _project(affine: np.ndarray, stage: str) -> np.ndarray:
+    u, sv, vt = np.linalg.svd(affine[:3, :3])
+    scale = float(np.exp(np.log(sv).mean())) if stage == "similarity" else 1.0
+    return homogeneous(scale * u @ vt, affine[:3, 3])
+
+
+def _score(src, tgt, tgt_tree, affine, trim, overlap_mm):
+    moved = apply(affine, src)
+    d_fwd, _ = tgt_tree.query(moved)
+    d_bwd, _ = cKDTree(moved).query(tgt)
+    residual = 0.5 * (np.sort(d_fwd)[: max(1, int(len(d_fwd) * (1 - trim)))].mean()
+                      + np.sort(d_bwd)[: max(1, int(len(d_bwd) * (1 - trim)))].mean())
+    return float(residual), float(np.mean(d_bwd <= overlap_mm))
+
+
+def rotation_starts(angle_deg: float) -> list[np.ndarray]:
+    """The identity and rotations by +-``angle_deg`` about each axis (7 starts); [identity] at 0."""
+    starts = [np.eye(3)]
+    if angle_deg > 0:
+        for axis in np.eye(3):
+            for sign in (1.0, -1.0):
+                starts.append(Rotation.from_rotvec(sign * np.deg2rad(angle_deg) * axis).as_matrix())
+    return starts
+
+
+def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
+             target_normals: np.ndarray | None = None, trim: float = 0.1,
+             iterations: Sequence[int] = (15, 15, 15), start_angle_deg: float = 15.0, start_iterations: int = 8,
+             max_points: int = 2000, checks: PoseChecks | None = None, seed: int = 0) -> PoseFit:
+    """Fit ``source`` points (N, 3) onto ``target`` points (M, 3) (any order, any counts) by
+    centroid alignment, then trimmed symmetric ICP through the stages up to ``mode``
+    (``rigid`` | ``similarity`` | ``affine``; ``none`` returns the centroid translation).
+
+    ``iterations`` per stage (rigid, similarity, affine); ``start_angle_deg`` the rotation starts
+    (:func:`rotation_starts`), each fitted rigidly for ``start_iterations`` on up to 600 points;
+    ``max_points`` subsamples both sets (seeded) for speed. With ``target_normals`` (M, 3) the
+    updates are point-to-plane (:func:`solve_increment`), which converges where point-to-point
+    locks onto the vertex sampling. The result is checked stage by stage
+    (``checks``; ``None`` uses :class:`PoseChecks`' defaults) and the last accepted stage is returned.
+    """
+    if mode not in MODES:
+        raise ValueError(f"pose mode: expected one of {MODES}, got {mode!r}")
+    source = np.asarray(source, dtype=np.float64).reshape(-1, 3)
+    target = np.asarray(target, dtype=np.float64).reshape(-1, 3)
+    if len(source) < 4 or len(target) < 4:
+        raise ValueError(f"fit_pose: need at least 4 points each, got {len(source)} source and {len(target)} target")
+    if not 0.0 <= trim < 0.5:
+        raise ValueError(f"fit_pose: trim must lie in [0, 0.5), got {trim}")
+    checks = checks or PoseChecks()
+    rng = np.random.default_rng(seed)
+    if target_normals is not None:
+        target_normals = np.asarray(target_normals, dtype=np.float64).reshape(-1, 3)
+        if len(target_normals) != len(target):
+            raise ValueError(f"fit_pose: {len(target_normals)} target normals for {len(target)} target points")
+    src = _subsample(source, max_points, rng)
+    keep = np.arange(len(target)) if len(target) <= max_points else rng.choice(len(target), max_points, replace=False)
+    tgt = target[keep]
+    tgt_n = None if target_normals is None else target_normals[keep]
+    tgt_tree = cKDTree(tgt)
+    c_src, c_tgt = source.mean(axis=0), target.mean(axis=0)
+    centroid = homogeneous(np.eye(3), c_tgt - c_src)
+    residual, overlap = _score(src, tgt, tgt_tree, centroid, trim, checks.overlap_mm)
+    best = PoseFit(centroid, "centroid", residual, overlap, "centroid" if mode == "none" else mode)
+    if mode == "none":
+        return best
+    # rotation starts about the source centroid, each refined briefly, on a coarse subsample
+    coarse_src = _subsample(src, 600, rng)
+    coarse = np.arange(len(tgt)) if len(tgt) <= 600 else rng.choice(len(tgt), 600, replace=False)
+    coarse_tgt, coarse_n = tgt[coarse], None if tgt_n is None else tgt_n[coarse]
+    coarse_tree = cKDTree(coarse_tgt)
+    candidates = []
+    for rot in rotation_starts(start_angle_deg):
+        start = homogeneous(rot, c_tgt - rot @ c_src)
+        fitted = _icp(coarse_src, coarse_tgt, coarse_n, coarse_tree, start, "rigid", start_iterations, trim)
+        candidates.append((_score(coarse_src, coarse_tgt, coarse_tree, fitted, trim, checks.overlap_mm)[0], fitted))
+    affine = min(candidates, key=lambda c: c[0])[1]
+    fits = []
+    for stage, n_iter in zip(STAGES[1:], iterations, strict=True):
+        affine = _icp(src, tgt, tgt_n, tgt_tree, affine, stage, n_iter, trim)
+        fits.append((stage, affine, *_score(src, tgt, tgt_tree, affine, trim, checks.overlap_mm)))
+        if stage == mode:
+            break
+    rejected = {}
+    for stage, affine, residual, overlap in reversed(fits):  # the highest stage that passes
+        why = checks.failures(affine, residual, overlap)
+        if not why:
+            return PoseFit(affine, stage, residual, overlap, mode, rejected)
+        rejected[stage] = ", ".join(why)
+    best.rejected = rejected
+    return best

@@ -1,0 +1,126 @@
+"""The classical pose stage (gnnreg.mesh.icp): known rigid, similarity and affine maps are
+recovered whatever the vertex order, outlier blobs are trimmed, and implausible fits fall back."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from gnnreg.mesh import icp
+
+
+def _bumpy_mesh(seed=0, subdivisions=4):
+    """An asymmetric closed surface (mm): an ellipsoid with smooth bumps, about 60 x 45 x 30 mm."""
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v = np.asarray(sphere.vertices)
+    rng = np.random.default_rng(seed)
+    bumps = np.zeros(len(v))
+    for _ in range(6):
+        centre = rng.normal(size=3)
+        centre /= np.linalg.norm(centre)
+        bumps += rng.uniform(0.15, 0.35) * np.exp(-np.sum((v - centre) ** 2, axis=1) / 0.15)
+    v = v * (1.0 + bumps)[:, None] * np.array([30.0, 22.0, 15.0]) + np.array([5.0, -3.0, 2.0])
+    return trimesh.Trimesh(v, sphere.faces, process=False)
+
+
+def _bumpy_surface(seed=0):
+    return np.asarray(_bumpy_mesh(seed).vertices)
+
+
+def _moved(mesh, affine, order):
+    """The mesh's vertices and vertex normals under ``affine``, in the given order."""
+    moved = mesh.copy()
+    moved.apply_transform(affine)
+    return np.asarray(moved.vertices)[order], np.asarray(moved.vertex_normals)[order]
+
+
+def _transform(kind, rng):
+    rot = Rotation.from_rotvec(np.deg2rad(12.0) * np.array([0.6, -0.5, 0.62])).as_matrix()
+    linear = rot
+    if kind in ("similarity", "affine"):
+        linear = 1.15 * rot
+    if kind == "affine":
+        linear = linear @ np.array([[1.08, 0.05, 0.0], [0.0, 0.94, 0.06], [0.04, 0.0, 1.03]])
+    return icp.homogeneous(linear, np.array([4.0, -6.0, 3.0]))
+
+
+@pytest.mark.parametrize("kind", ["rigid", "similarity", "affine"])
+def test_fit_pose_recovers_a_known_map_whatever_the_vertex_order(kind):
+    rng = np.random.default_rng(1)
+    mesh = _bumpy_mesh()
+    src = np.asarray(mesh.vertices)
+    truth = _transform(kind, rng)
+    tgt, normals = _moved(mesh, truth, rng.permutation(len(src)))
+    fit = icp.fit_pose(src, tgt, kind, target_normals=normals, trim=0.05, iterations=(60, 60, 60),
+                       max_points=10**6)
+    assert fit.stage == kind and not fit.rejected
+    extent = np.ptp(tgt, axis=0).max()
+    err = np.abs(icp.apply(fit.affine, src) - icp.apply(truth, src)).max()
+    assert err < 1e-3 * extent, (kind, err, extent)
+    # a lower stage cannot represent the scaled / sheared map exactly
+    if kind != "rigid":
+        lower = icp.fit_pose(src, tgt, "rigid", target_normals=normals, trim=0.05, max_points=10**6)
+        assert np.abs(icp.apply(lower.affine, src) - icp.apply(truth, src)).max() > 10 * err
+
+
+def test_fit_pose_trims_outlier_blobs():
+    rng = np.random.default_rng(2)
+    mesh = _bumpy_mesh()
+    src = np.asarray(mesh.vertices)
+    truth = _transform("similarity", rng)
+    tgt, normals = _moved(mesh, truth, np.arange(len(src)))
+    blob = rng.normal(size=(int(0.06 * len(tgt)), 3)) * 3.0 + tgt.mean(axis=0) + np.array([70.0, 0.0, 0.0])
+    blob_normals = rng.normal(size=blob.shape)
+    blob_normals /= np.linalg.norm(blob_normals, axis=1, keepdims=True)
+    dirty_tgt, dirty_n = np.concatenate([tgt, blob]), np.concatenate([normals, blob_normals])
+    loose = icp.PoseChecks(max_residual_mm=1e9, min_overlap=0.0)
+    clean = icp.fit_pose(src, tgt, "similarity", target_normals=normals, trim=0.1, max_points=10**6)
+    dirty = icp.fit_pose(src, dirty_tgt, "similarity", target_normals=dirty_n, trim=0.1, max_points=10**6)
+    untrimmed = icp.fit_pose(src, dirty_tgt, "similarity", target_normals=dirty_n, trim=0.0, max_points=10**6,
+                             checks=loose)
+    extent = np.ptp(tgt, axis=0).max()
+
+    def err(f):
+        return np.linalg.norm(icp.apply(f.affine, src) - icp.apply(truth, src), axis=1).mean()
+
+    assert dirty.stage == "similarity"
+    assert err(dirty) < 0.01 * extent
+    assert err(untrimmed) > 3 * err(dirty)  # the blob pulls an untrimmed fit
+    assert err(clean) < 1e-3 * extent
+
+
+def test_an_implausible_stage_falls_back_and_says_why():
+    src = _bumpy_surface()
+    # a target twice the size: the similarity stage's scale is refused, the rigid one kept
+    tgt = 2.0 * (src - src.mean(axis=0)) + src.mean(axis=0)
+    fit = icp.fit_pose(src, tgt, "affine", checks=icp.PoseChecks(max_residual_mm=1e9, min_overlap=0.0))
+    assert fit.stage == "rigid" and fit.fell_back
+    assert "scale" in fit.rejected["similarity"]
+    assert "similarity: scale" in fit.describe() and "rejected" in fit.describe()
+    # no stage passes a strict residual: centroid alignment, the pure translation
+    none = icp.fit_pose(src, tgt, "affine", checks=icp.PoseChecks(max_residual_mm=1e-3))
+    assert none.stage == "centroid"
+    np.testing.assert_allclose(none.affine[:3, :3], np.eye(3))
+    np.testing.assert_allclose(none.affine[:3, 3], tgt.mean(axis=0) - src.mean(axis=0))
+
+
+def test_mode_none_is_the_centroid_translation_and_bad_arguments_are_refused():
+    src = _bumpy_surface()
+    fit = icp.fit_pose(src, src + 3.0, "none")
+    assert fit.stage == "centroid" and not fit.fell_back
+    np.testing.assert_allclose(fit.affine[:3, 3], 3.0)
+    with pytest.raises(ValueError, match="pose mode"):
+        icp.fit_pose(src, src, "projective")
+    with pytest.raises(ValueError, match="at least 4"):
+        icp.fit_pose(src[:3], src, "rigid")
+
+
+def test_umeyama_and_least_squares_against_exact_maps():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(50, 3))
+    truth = _transform("similarity", rng)
+    np.testing.assert_allclose(icp.umeyama(x, icp.apply(truth, x)), truth, atol=1e-10)
+    aff = _transform("affine", rng)
+    np.testing.assert_allclose(icp.least_squares_affine(x, icp.apply(aff, x)), aff, atol=1e-10)
+    rigid = icp.umeyama(x, icp.apply(truth, x), scaling=False)
+    np.testing.assert_allclose(np.linalg.det(rigid[:3, :3]), 1.0, atol=1e-10)
