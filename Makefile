@@ -39,8 +39,9 @@ install-baselines: $(BASELINES_STAMP)
 demo: $(BASELINES_STAMP)
 	$(BIN)/gnnreg demo --profile $(PROFILE) --data $(DEMO_DATA) --cases $(DEMO_CASES) --out $(DEMO_DIR)
 
-test: $(STAMP)
-	$(BIN)/python -m pytest -q
+# the real NiftyReg baseline is built (once, cached in .venv) so that none of its tests is skipped
+test: $(BASELINES_STAMP)
+	GNNREG_REQUIRE_NIFTYREG=1 $(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow

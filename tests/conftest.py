@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 REAL_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+
+
+@pytest.fixture(scope="session")
+def niftyreg_binaries() -> dict[str, Path]:
+    """The NiftyReg binaries; the test is skipped without them, or fails when the environment sets
+    ``GNNREG_REQUIRE_NIFTYREG=1`` (``make test`` does, after building them: CI skips none)."""
+    from gnnreg.baselines import niftyreg as nr
+
+    try:
+        return nr.find_binaries()
+    except nr.NiftyRegNotFound as err:
+        if os.environ.get("GNNREG_REQUIRE_NIFTYREG") == "1":
+            pytest.fail(f"NiftyReg binaries required (GNNREG_REQUIRE_NIFTYREG=1) but not found: {err}")
+        pytest.skip(f"NiftyReg binaries not installed: {err}")
 
 
 def real_data(*parts: str) -> Path:

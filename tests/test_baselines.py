@@ -375,16 +375,6 @@ def phantom_crop(c2w: np.ndarray, shape, shift) -> tuple[np.ndarray, np.ndarray]
     return value, box > 0.5
 
 
-@pytest.fixture(scope="module")
-def niftyreg_binaries():
-    from gnnreg.baselines import niftyreg as nr
-
-    try:
-        return nr.find_binaries()
-    except nr.NiftyRegNotFound as err:
-        pytest.skip(f"NiftyReg binaries not installed: {err}")
-
-
 def test_niftyreg_method_carries_reference_targets_on_a_shifted_pair(niftyreg_binaries, tmp_path):
     shape, t = (32, 32, 32), np.array([4.0, -2.0, 2.0])
     ref_c2w = affine(np.eye(3) * 2.0, [-31.0, -31.0, -31.0])

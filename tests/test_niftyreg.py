@@ -81,11 +81,8 @@ def dice(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @pytest.fixture(scope="module")
-def binaries():
-    try:
-        return nr.find_binaries()
-    except nr.NiftyRegNotFound as err:
-        pytest.skip(f"NiftyReg binaries not installed: {err}")
+def binaries(niftyreg_binaries):
+    return niftyreg_binaries
 
 
 @pytest.fixture(scope="module")
