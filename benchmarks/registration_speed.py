@@ -31,9 +31,9 @@ def _rss_gib() -> float:
 def main() -> None:
     import torch
 
+    from data_modules.config import build_datamodule
     from gnnreg.baselines.methods import NiftyRegMethod
     from gnnreg.baselines.voxelmorph import VoxelMorphModule
-    from gnnreg.cli import build_datamodule
     from gnnreg.lightning_module import GNNRegModule
     from gnnreg.registration.ours import GNNRegMethod
 

@@ -9,20 +9,18 @@ and exit status 2.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
-from pathlib import Path
 
 # scipy.spatial (Delaunay transforms in the interpolator) oversubscribes OpenBLAS threads on small
 # machines: 23 s instead of 0.5 s for 10k points measured here. Set before numpy is imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+from gnnreg.cli_data import TOOLS as DATA_TOOLS  # noqa: E402 -- after the thread setting
+
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 TOOLS = {
-    "phantom": "write a folder dataset of synthetic lumbar vertebra CT phantoms",
-    "prepare": "prepare (and cache) every vertebra of a dataset: crops, meshes, labels, reference",
+    **DATA_TOOLS,
     "evaluate": "evaluate trained models (and NiftyReg) as the paper does: TRE, Dice/HD/ASSD, tables, figures",
     "segment": "segment one vertebra of a CT with a trained model: mask (original grid) and labelled mesh",
     "transfer": "carry landmarks / planned trajectories (CSV or Slicer .mrk.json) from one CT to another",
@@ -37,91 +35,11 @@ def _fail(exc: Exception) -> int:
     return 2
 
 
-def cmd_phantom(argv: list[str]) -> int:
-    from data_modules.phantoms import write_phantom_dataset
-
-    p = argparse.ArgumentParser(prog="gnnreg phantom", description=TOOLS["phantom"])
-    p.add_argument("--out", required=True, type=Path, help="output folder (must not exist or be empty)")
-    p.add_argument("--cases", type=int, default=20, help="number of cases (one subject each)")
-    p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files")
-    p.add_argument("--spacing", type=float, default=1.0, help="voxel size in mm")
-    p.add_argument("--orientation", default="RAS", help="axis codes of the stored arrays, e.g. RAS, PIR, LPS")
-    args = p.parse_args(argv)
-    if args.cases < 1:
-        p.error("--cases must be at least 1")
-    names = write_phantom_dataset(args.out, args.cases, args.seed, args.spacing,
-                                  orientation=args.orientation, progress=True)
-    print(f"wrote {len(names)} phantom cases to {args.out}")
-    return 0
-
-
-def _data_parser(prog: str, description: str):
-    import lightning as L
-    from jsonargparse import ArgumentParser
-
-    parser = ArgumentParser(prog=prog, description=description)
-    parser.add_argument("--config", type=str, default=None,
-                        help="a gnnreg/LightningCLI YAML config; only its 'data' section is used")
-    parser.add_subclass_arguments(L.LightningDataModule, "data", required=False)
-    return parser
-
-
-def build_datamodule(argv: list[str], prog: str, description: str):
-    """Parse ``--config CFG`` + ``--data.*`` overrides into an instantiated DataModule."""
-    import yaml
-
-    parser = _data_parser(prog, description)
-    configs, rest = [], []
-    it = iter(argv)
-    for arg in it:
-        if arg == "--config":
-            path = next(it, None)
-            if path is None:
-                parser.error("--config needs a file")
-            configs.append(Path(path))
-        else:
-            rest.append(arg)
-    # the data sections of several --config files apply in order, as in LightningCLI
-    sections = []
-    for config in configs:
-        if not config.is_file():
-            raise FileNotFoundError(f"{config}: config file not found")
-        loaded = yaml.safe_load(config.read_text()) or {}
-        section = loaded.get("data")
-        if section is not None:
-            if "class_path" not in section:
-                section = {"class_path": "data_modules.VertebraDataModule", "init_args": section}
-            sections.append(section)
-    if not sections:
-        sections = [{"class_path": "data_modules.VertebraDataModule"}]
-    data_args = [a for s in sections for a in ("--data", json.dumps(s))]
-    cfg = parser.parse_args([*data_args, *rest])
-    return parser.instantiate_classes(cfg).data
-
-
-def cmd_prepare(argv: list[str]) -> int:
-    dm = build_datamodule(argv, "gnnreg prepare", TOOLS["prepare"])
-    prepared = dm.prepare_data(progress=True)
-    dm.setup()
-    n = sum(len(v) for v in prepared.values())
-    ref = dm.reference_mesh
-    print(f"prepared {n} vertebrae from {len(prepared)} cases into {dm.cache.root}")
-    for split, paths in dm.samples.items():
-        print(f"  {split}: {len(paths)} vertebrae ({len(dm.splits[split])} subjects)")
-    print(f"  reference mesh: {ref.case} {ref.vertebra}, {len(ref.verts)} vertices, "
-          f"{len(ref.faces)} faces -> {dm.reference_path}")
-    return 0
-
-
 def _usage() -> str:
     lines = ["usage: gnnreg <command> [options]", "", "Lightning commands (LightningCLI):"]
     lines += [f"  {c:<10} see 'gnnreg {c} --help'" for c in LIGHTNING_SUBCOMMANDS]
     lines += ["", "Tools:"] + [f"  {c:<10} {d}" for c, d in TOOLS.items()]
     return "\n".join(lines)
-
-
-#: exit status of a command stopped by SIGTERM (128 + 15, as a shell reports it)
-SIGTERM_STATUS = 143
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -130,18 +48,19 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     command, rest = argv[0], argv[1:]
-    if command in LIGHTNING_SUBCOMMANDS:
-        from lightning.pytorch.utilities.exceptions import SIGTERMException
+    from gnnreg.experiments.runner import SIGTERM_STATUS, RunInterrupted
 
-        from gnnreg.lightning_cli import run_lightning_cli
+    if command in LIGHTNING_SUBCOMMANDS:
+        from gnnreg.experiments.runner import run_lightning
 
         try:
-            run_lightning_cli([command, *rest])
-        except SIGTERMException:  # Lightning stops the loop on SIGTERM with a SystemExit of status 0
+            run_lightning([command, *rest])
+        except RunInterrupted:
             print(f"error: gnnreg {command} interrupted by SIGTERM; resume a fit from its last periodic "
                   "checkpoint with --ckpt_path last", file=sys.stderr)
             return SIGTERM_STATUS
         return 0
+    from gnnreg.cli_data import cmd_phantom, cmd_prepare
     from gnnreg.cli_demo import cmd_demo
     from gnnreg.cli_evaluate import cmd_evaluate
     from gnnreg.cli_experiments import cmd_experiment
@@ -159,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return handlers[command](rest)
+    except RunInterrupted as exc:  # a fit inside 'gnnreg demo' stopped by SIGTERM
+        print(f"error: {exc}; re-run the same command to resume", file=sys.stderr)
+        return SIGTERM_STATUS
     except (DataError, FileNotFoundError, ValueError) as exc:
         return _fail(exc)
 

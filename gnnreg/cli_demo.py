@@ -22,18 +22,19 @@ def _step(msg: str) -> float:
 
 
 def _fit(config_args: list[str], data: list[str], run_dir: Path, extra: list[str]) -> Path:
-    from gnnreg.cli import main
+    from gnnreg.experiments.runner import run_lightning
 
     args = ["fit", *config_args, *data, "--run_dir", str(run_dir), *extra]
     if (run_dir / "checkpoints" / "last.ckpt").is_file():
         args += ["--ckpt_path", "last"]  # resume, or return at once when it had finished
-    main(args)
+    run_lightning(args)
     return run_dir / "checkpoints" / "last.ckpt"
 
 
 def cmd_demo(argv: list[str]) -> int:
     from data_modules.phantoms import write_phantom_dataset
-    from gnnreg.cli import main
+    from gnnreg.cli_data import cmd_prepare
+    from gnnreg.experiments.evaluate import print_report, run_evaluation
 
     p = argparse.ArgumentParser(prog="gnnreg demo", description=DESCRIPTION)
     p.add_argument("--profile", default="cpu", help="configs/<profile>.yaml (cpu, paper, smoke)")
@@ -55,12 +56,12 @@ def cmd_demo(argv: list[str]) -> int:
         write_phantom_dataset(args.data, args.cases, seed=0, spacing=args.spacing, progress=True)
         print(f"    {time.perf_counter() - t:.0f} s")
     t = _step("preparing vertebrae (crops, meshes, sub-regions, reference mesh)")
-    main(["prepare", "--config", str(config), *data])
+    cmd_prepare(["--config", str(config), *data])
     print(f"    {time.perf_counter() - t:.0f} s")
     t = _step(f"training Ours ({args.profile} profile)")
     ours = _fit(["--config", str(config)], data, args.out / "ours", ["--trainer.enable_progress_bar", "true", *extra])
     print(f"    {time.perf_counter() - t:.0f} s")
-    checkpoints = ["--checkpoint", str(ours), "--name", "Ours"]
+    checkpoints, names = [ours], ["Ours"]
     if args.baseline != "none":
         from gnnreg.experiments.registry import get as experiment
 
@@ -69,19 +70,21 @@ def cmd_demo(argv: list[str]) -> int:
         steps = ["--trainer.max_steps", str(args.baseline_steps)] if args.baseline_steps else []
         baseline_config = ROOT / "configs" / "baselines" / f"{args.baseline}.yaml"
         ckpt = _fit(["--config", str(config), "--config", str(baseline_config)], data, args.out / args.baseline, steps)
-        checkpoints += ["--checkpoint", str(ckpt), "--name", label]
+        checkpoints.append(ckpt)
+        names.append(label)
         print(f"    {time.perf_counter() - t:.0f} s")
     niftyreg = []
     try:
         from gnnreg.baselines.niftyreg import find_binaries
 
         find_binaries()
-        niftyreg = ["--niftyreg", "ssd"]
+        niftyreg = ["ssd"]
     except Exception as exc:  # noqa: BLE001 -- NiftyReg is optional: say why it is skipped
         print(f"    NiftyReg skipped: {str(exc).splitlines()[0]}")
     t = _step("evaluating on the held-out phantoms (reference->target and pairwise TRE, Dice/HD/ASSD)")
-    main(["evaluate", *checkpoints, *niftyreg, "--centre-alignment", "--config", str(config), *data,
-          "--out", str(args.out / "evaluation"), "--n-pairs", str(args.n_pairs)])
+    rep = run_evaluation(config, args.out / "evaluation", checkpoints=checkpoints, names=names, niftyreg=niftyreg,
+                         centre_alignment=True, n_pairs=args.n_pairs, data_overrides=data)
+    print_report(rep, args.out / "evaluation")
     print(f"    {time.perf_counter() - t:.0f} s")
     print(f"\ndemo finished in {(time.perf_counter() - t0) / 60:.1f} min; results in {args.out}/evaluation/")
     return 0

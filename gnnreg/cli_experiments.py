@@ -77,8 +77,7 @@ def _dispatch(args) -> int:
         for name, exp in EXPERIMENTS.items():
             print(f"{name:<22} {exp.label:<22} {exp.group:<9} {' '.join(exp.configs) or '--niftyreg ' + exp.niftyreg}")
         return 0
-    from gnnreg.cli import SIGTERM_STATUS
-    from gnnreg.experiments.runner import RunInterrupted, RunSettings, run_all, run_experiment
+    from gnnreg.experiments.runner import SIGTERM_STATUS, RunInterrupted, RunSettings, run_all, run_experiment
 
     settings = RunSettings(profile=args.profile, data_root=args.data_root, cache_dir=args.cache_dir,
                            results=args.results, wandb=not args.no_wandb, n_pairs=getattr(args, "n_pairs", None))

@@ -1,7 +1,8 @@
 """LightningCLI for gnnreg: ``fit``/``validate``/``test``/``predict`` with ``--config`` files.
 
 Beyond Lightning's own arguments there are three: ``--run_dir`` (the run folder: resolved config,
-``run_info.json``, ``checkpoints/last.ckpt`` and the best one, ``metrics.csv`` and the wandb run),
+``run_info.json``, ``checkpoints/last.ckpt`` and the best one, ``metrics.csv`` and the wandb run;
+Lightning's ``--trainer.default_root_dir`` names it too, see :meth:`GNNRegCLI.resolve_run_dir`),
 ``--wandb`` (log to wandb too; offline unless the user sets ``WANDB_MODE=online``) and
 ``--wandb_project``. The data spacing is linked into the model (``model.init_args.spacing_mm``),
 so a model can never be built for another resolution than its data.
@@ -13,6 +14,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 from importlib import metadata
 from pathlib import Path
 
@@ -61,14 +63,41 @@ class RunInfo(Callback):
                 tmp.write_text(json.dumps(run_info(self.seed) | {"stage": stage}, indent=2))
 
 
+DEFAULT_RUN_DIR = "runs/default"
+
+
 class GNNRegCLI(LightningCLI):
     def add_arguments_to_parser(self, parser):
-        parser.add_argument("--run_dir", type=str, default="runs/default", help="the run folder")
+        parser.add_argument("--run_dir", type=str, default=None,
+                            help=f"the run folder (default: --trainer.default_root_dir, else {DEFAULT_RUN_DIR})")
         parser.add_argument("--wandb", type=bool, default=True, help="also log to wandb (offline by default)")
         parser.add_argument("--wandb_project", type=str, default="gnnreg")
         parser.add_argument("--checkpoint_every_n_steps", type=int, default=50,
                             help="write checkpoints/last.ckpt every this many training steps (resume point)")
         parser.link_arguments("data.init_args.spacing", "model.init_args.spacing_mm")
+
+    def parse_arguments(self, parser, args) -> None:
+        typed = sys.argv[1:] if args is None else args
+        self._run_dir_typed = isinstance(typed, list | tuple) and any(
+            str(a) == "--run_dir" or str(a).startswith("--run_dir=") for a in typed)
+        super().parse_arguments(parser, args)
+
+    def before_instantiate_classes(self) -> None:
+        self.resolve_run_dir()
+
+    def resolve_run_dir(self) -> None:
+        """One run folder for gnnreg and Lightning. ``--trainer.default_root_dir DIR`` makes DIR the run
+        folder (over a config file's ``run_dir``) unless ``--run_dir`` is typed too with another
+        folder, which is refused with one line (exit 2); without either, ``runs/default``."""
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        run_dir, root = cfg.get("run_dir"), cfg["trainer"].get("default_root_dir")
+        if root is not None and run_dir is not None and self._run_dir_typed and Path(root) != Path(run_dir):
+            print(f"error: --trainer.default_root_dir {root} and --run_dir {run_dir} differ: gnnreg writes a run "
+                  "to --run_dir (give only one of them)", file=sys.stderr)
+            raise SystemExit(2)
+        if root is not None and not self._run_dir_typed:
+            run_dir = str(root)
+        cfg["run_dir"] = run_dir or DEFAULT_RUN_DIR
 
     def instantiate_trainer(self, **kwargs):
         cfg = self.config[self.subcommand] if self.subcommand else self.config
@@ -109,8 +138,6 @@ def _plain(cfg) -> dict:
 
 
 def run_lightning_cli(args: list[str]) -> GNNRegCLI:
-    import sys
-
     if list(args) == sys.argv[1:]:
         args = None  # LightningCLI reads sys.argv itself (and warns when given both)
     return GNNRegCLI(

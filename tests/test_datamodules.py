@@ -11,12 +11,12 @@ import pytest
 import SimpleITK as sitk
 import yaml
 
+from data_modules.config import build_datamodule
 from data_modules.datamodules import MixedSpineDataModule, check_sources
 from data_modules.datasets.spiseg import SPISEG_LABELS
 from data_modules.datasets.totalseg import class_file_name
 from data_modules.datasets.xvertseg import XVERTSEG_LABELS
 from data_modules.records import VERSE_LABELS
-from gnnreg.cli import build_datamodule
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SHAPE = (14, 14, 26)

@@ -52,6 +52,30 @@ def test_fit_writes_run_folder(trained):
     assert ckpt["module_class"] == "gnnreg.lightning_module.GNNRegModule"
 
 
+def test_default_root_dir_is_the_run_folder(phantom_root, tmp_path, monkeypatch, capsys):
+    """Lightning's ``--trainer.default_root_dir DIR`` holds the run (over the config's ``run_dir:
+    runs/smoke``) when ``--run_dir`` is not given; typed with another ``--run_dir`` it is refused."""
+    import yaml
+
+    monkeypatch.chdir(tmp_path)  # the smoke config's run_dir is relative: runs/smoke
+    args = fit_args(phantom_root, tmp_path, "unused", "--trainer.max_steps", "2")
+    i = args.index("--run_dir")
+    no_run_dir = args[:i] + args[i + 2:]
+    assert main([*no_run_dir, "--trainer.default_root_dir", str(tmp_path / "root")]) == 0
+    for name in ("config.yaml", "run_info.json", "metrics.csv", "checkpoints/last.ckpt"):
+        assert (tmp_path / "root" / name).is_file(), name
+    assert yaml.safe_load((tmp_path / "root" / "config.yaml").read_text())["run_dir"] == str(tmp_path / "root")
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "unused").exists()
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        main([*args, "--trainer.default_root_dir", str(tmp_path / "other")])
+    err = capsys.readouterr().err.strip()
+    assert exit_.value.code == 2 and len(err.splitlines()) == 1
+    assert err.startswith("error: --trainer.default_root_dir") and "--run_dir" in err
+    assert not (tmp_path / "other").exists() and not (tmp_path / "unused").exists()
+
+
 def _niftyreg_available() -> bool:
     from gnnreg.baselines.niftyreg import NiftyRegNotFound, find_binaries
 
@@ -176,8 +200,8 @@ def test_missing_and_incompatible_checkpoints(phantom_root, trained, tmp_path, c
 
 
 def test_nan_loss_names_term_and_step(phantom_root, trained):
-    from gnnreg.cli_evaluate import load_module
     from gnnreg.losses import LossNaNError
+    from gnnreg.registration.checkpoint import load_module
     from gnnreg.registration.ours import GNNRegMethod  # noqa: F401 -- the module imports cleanly
 
     _, run = trained

@@ -11,10 +11,12 @@ The run folder is both the LightningCLI run folder (``config.yaml``, ``run_info.
   at the same step and schedule position.
 
 The fit is ``gnnreg fit --config configs/<profile>.yaml [--config configs/experiments/<profile>.yaml]
---config <experiment overrides> --seed_everything <k> --run_dir <folder> --data.root <root>``; the
-evaluation is ``gnnreg evaluate --checkpoint <folder>/checkpoints/last.ckpt --config <folder>/config.yaml``
-(the resolved config the fit saved, so evaluation sees exactly the training's data settings), with the
-random test pairs drawn with seed 0 for every run so that all methods and seeds see the same pairs.
+--config <experiment overrides> --seed_everything <k> --run_dir <folder> --data.root <root>``, run
+through the LightningCLI class in this process (:func:`run_lightning`); the evaluation is what
+``gnnreg evaluate --checkpoint <folder>/checkpoints/last.ckpt --config <folder>/config.yaml`` runs
+(:func:`gnnreg.experiments.evaluate.run_evaluation`; the resolved config the fit saved, so evaluation
+sees exactly the training's data settings), with the random test pairs drawn with seed 0 for every
+run so that all methods and seeds see the same pairs.
 The seed varies network initialisation and training order only; the data split and the reference
 (``data.seed``) stay fixed so seeds can be pooled on one test set. NiftyReg rows have no fit:
 ``gnnreg evaluate --niftyreg ssd|nmi --config configs/<profile>.yaml``.
@@ -41,8 +43,8 @@ from pathlib import Path
 from gnnreg.atomic import atomic_dir, atomic_write
 from gnnreg.experiments.registry import ABLATIONS, BASELINES, Experiment, Profile, get, get_profile
 
-__all__ = ["RunInterrupted", "RunSettings", "add_location_arguments", "ensure_data", "evaluate_args", "fit_args",
-           "planned_runs", "run_all", "run_experiment", "run_folder"]
+__all__ = ["SIGTERM_STATUS", "RunInterrupted", "RunSettings", "add_location_arguments", "ensure_data",
+           "evaluate_options", "fit_args", "planned_runs", "run_all", "run_experiment", "run_folder", "run_lightning"]
 
 DONE, FIT_DONE = "DONE", "FIT_DONE"
 
@@ -123,38 +125,66 @@ def fit_args(exp: Experiment, settings: RunSettings, seed: int, folder: Path, re
     return args + (["--ckpt_path", "last"] if resume else [])
 
 
-def evaluate_args(exp: Experiment, settings: RunSettings, folder: Path) -> list[str]:
-    """The ``gnnreg evaluate`` argument list of one run."""
-    common = ["--out", str(folder), "--n-pairs", str(settings.n_pairs), "--seed", "0"]
+def evaluate_options(exp: Experiment, settings: RunSettings, folder: Path) -> dict:
+    """The :func:`gnnreg.experiments.evaluate.run_evaluation` arguments of one run (the options of
+    ``gnnreg evaluate``)."""
+    common = {"out": folder, "n_pairs": settings.n_pairs, "seed": 0}
     if exp.niftyreg is not None:
-        return ["evaluate", "--niftyreg", exp.niftyreg, "--config", str(settings.spec.config), *common,
-                *settings.data_args()]
+        return {"config": settings.spec.config, "niftyreg": [exp.niftyreg], **common,
+                "data_overrides": settings.data_args()}
     # the fit's resolved config already holds the data root and cache; no reference pool at test time
-    return ["evaluate", "--checkpoint", str(folder / "checkpoints" / "last.ckpt"), "--name", exp.label,
-            "--config", str(folder / "config.yaml"), *common, "--data.reference_pool", "false"]
+    return {"config": folder / "config.yaml", "checkpoints": [folder / "checkpoints" / "last.ckpt"],
+            "names": [exp.label], **common, "data_overrides": ["--data.reference_pool", "false"]}
+
+
+#: exit status of a command stopped by SIGTERM (128 + 15, as a shell reports it)
+SIGTERM_STATUS = 143
 
 
 class RunInterrupted(RuntimeError):
     """A fit stopped by SIGTERM: its folder holds the last periodic checkpoint to resume from."""
 
 
-def _cli(args: list[str]) -> None:
-    """Run a ``gnnreg`` command in this process; a non-zero status raises."""
-    from gnnreg.cli import SIGTERM_STATUS, main
+def run_lightning(args: list[str]) -> None:
+    """``gnnreg fit|validate|test|predict ...`` through :class:`gnnreg.lightning_cli.GNNRegCLI` in this
+    process. Raises :class:`RunInterrupted` when SIGTERM stopped it (Lightning itself ends the loop
+    with a SystemExit of status 0) and lets LightningCLI's SystemExit on bad arguments through."""
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    from gnnreg.lightning_cli import run_lightning_cli
 
     # sys.argv as if `gnnreg <args>` had been typed: LightningCLI reads it, and Lightning's DDP
     # launcher re-runs it in its child processes
     saved, sys.argv = sys.argv, [sys.argv[0], *args]
     try:
-        rc = main(args)
-    except SystemExit as exc:  # LightningCLI/argparse exit on bad arguments
-        rc = exc.code if isinstance(exc.code, int) else 2
+        run_lightning_cli(list(args))
+    except SIGTERMException:
+        raise RunInterrupted(f"gnnreg {args[0]} was stopped by SIGTERM: gnnreg {' '.join(args)}") from None
     finally:
         sys.argv = saved
-    if rc == SIGTERM_STATUS:
-        raise RunInterrupted(f"gnnreg {args[0]} was stopped by SIGTERM: gnnreg {' '.join(args)}")
-    if rc:
-        raise RuntimeError(f"gnnreg {args[0]} exited with status {rc}: gnnreg {' '.join(args)}")
+
+
+def _cli(args: list[str]) -> None:
+    """Run a ``gnnreg fit ...`` command line in this process; a non-zero status raises."""
+    try:
+        run_lightning(args)
+    except SystemExit as exc:  # LightningCLI/argparse exit on bad arguments
+        rc = exc.code if isinstance(exc.code, int) else 2
+        if rc:
+            raise RuntimeError(f"gnnreg {args[0]} exited with status {rc}: gnnreg {' '.join(args)}") from None
+
+
+def _evaluate(options: dict) -> None:
+    """:func:`gnnreg.experiments.evaluate.run_evaluation`, printing what ``gnnreg evaluate`` prints;
+    bad input raises a RuntimeError (a failed run, as a failed fit)."""
+    from data_modules.errors import DataError
+    from gnnreg.experiments.evaluate import print_report, run_evaluation
+
+    try:
+        print_report(run_evaluation(**options), options["out"])
+    except (DataError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise RuntimeError(f"evaluation of {options['out']} failed: {exc}") from exc
 
 
 def _json(path: Path) -> dict:
@@ -194,7 +224,7 @@ def run_experiment(name: str, seed: int, settings: RunSettings) -> str:
         find_binaries()  # NiftyRegNotFound names what is missing
     settings.log(f"[evaluate] {tag}")
     t0 = time.perf_counter()
-    _cli(evaluate_args(exp, settings, folder))
+    _evaluate(evaluate_options(exp, settings, folder))
     timings["evaluate_seconds"] = round(time.perf_counter() - t0, 1)
     fit_info, eval_info = _json(folder / "run_info.json"), _json(folder / "evaluation_info.json")
     _mark(folder / DONE, {

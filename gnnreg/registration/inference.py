@@ -41,6 +41,7 @@ from data_modules.preprocess import PreprocessConfig, crop_grid, normalise_hu, r
 from data_modules.records import VERSE_LABELS
 from gnnreg.mesh import frames
 from gnnreg.mesh.voxelize import mesh_to_mask
+from gnnreg.registration.checkpoint import load_module
 from gnnreg.registration.correspondence import pairwise_through_reference, reference_to_target
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, TransferResult
 
@@ -107,10 +108,8 @@ def _run_data_settings(checkpoint: Path, spacing: float) -> tuple[dict, str]:
 
 def load_model(checkpoint: str | Path, *, hu_window=None, image_order: int | None = None, margin: int | None = None,
                hu_offset: float = 0.0, device: str = "cpu") -> TrainedModel:
-    """Rebuild a trained model from its checkpoint (:func:`gnnreg.cli_evaluate.load_module`) and
-    settle its preprocessing; raises ``ValueError``/``FileNotFoundError`` naming the file."""
-    from gnnreg.cli_evaluate import load_module
-
+    """Rebuild a trained model from its checkpoint (:func:`gnnreg.registration.checkpoint.load_module`)
+    and settle its preprocessing; raises ``ValueError``/``FileNotFoundError`` naming the file."""
     checkpoint = Path(checkpoint)
     module = load_module(checkpoint)
     ref = getattr(module, "reference", None)

@@ -1,0 +1,46 @@
+"""``gnnreg phantom`` and ``gnnreg prepare``: write a synthetic data set, and prepare (and cache)
+every vertebra of a data set for training and evaluation."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+TOOLS = {
+    "phantom": "write a folder dataset of synthetic lumbar vertebra CT phantoms",
+    "prepare": "prepare (and cache) every vertebra of a dataset: crops, meshes, labels, reference",
+}
+
+
+def cmd_phantom(argv: list[str]) -> int:
+    from data_modules.phantoms import write_phantom_dataset
+
+    p = argparse.ArgumentParser(prog="gnnreg phantom", description=TOOLS["phantom"])
+    p.add_argument("--out", required=True, type=Path, help="output folder (must not exist or be empty)")
+    p.add_argument("--cases", type=int, default=20, help="number of cases (one subject each)")
+    p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files")
+    p.add_argument("--spacing", type=float, default=1.0, help="voxel size in mm")
+    p.add_argument("--orientation", default="RAS", help="axis codes of the stored arrays, e.g. RAS, PIR, LPS")
+    args = p.parse_args(argv)
+    if args.cases < 1:
+        p.error("--cases must be at least 1")
+    names = write_phantom_dataset(args.out, args.cases, args.seed, args.spacing,
+                                  orientation=args.orientation, progress=True)
+    print(f"wrote {len(names)} phantom cases to {args.out}")
+    return 0
+
+
+def cmd_prepare(argv: list[str]) -> int:
+    from data_modules.config import build_datamodule
+
+    dm = build_datamodule(argv, "gnnreg prepare", TOOLS["prepare"])
+    prepared = dm.prepare_data(progress=True)
+    dm.setup()
+    n = sum(len(v) for v in prepared.values())
+    ref = dm.reference_mesh
+    print(f"prepared {n} vertebrae from {len(prepared)} cases into {dm.cache.root}")
+    for split, paths in dm.samples.items():
+        print(f"  {split}: {len(paths)} vertebrae ({len(dm.splits[split])} subjects)")
+    print(f"  reference mesh: {ref.case} {ref.vertebra}, {len(ref.verts)} vertices, "
+          f"{len(ref.faces)} faces -> {dm.reference_path}")
+    return 0

@@ -1,0 +1,93 @@
+"""The paper's evaluation of trained models (and NiftyReg, and the centre-alignment floor) on one
+split of a config's data, written to a run folder: what ``gnnreg evaluate`` runs and what the
+experiment runner runs after each fit.
+
+The methods are built from checkpoints alone (:func:`gnnreg.registration.checkpoint.load_module`,
+each model's :meth:`registration_method`), evaluated by :func:`gnnreg.evaluation.runner.evaluate`
+(TRE-reference, TRE-pair on ``n_pairs`` random ordered pairs drawn with ``seed``, Dice/HD/ASSD) and
+written by :func:`gnnreg.evaluation.report.write_report`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["print_report", "run_evaluation"]
+
+
+def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence[str | Path] = (),
+                   names: Sequence[str] = (), niftyreg: Sequence[str] = (), niftyreg_threads: int = 1,
+                   niftyreg_affine_init: bool = False, centre_alignment: bool = False, split: str = "test",
+                   n_pairs: int = 100, seed: int = 0, wandb: bool = False,
+                   data_overrides: Sequence[str] = ()) -> dict:
+    """Evaluate each checkpoint (row name ``names[k]``, default: the model's own), NiftyReg with each
+    similarity in ``niftyreg`` and, with ``centre_alignment``, the no-registration floor on the
+    ``split`` of ``config``'s data (``data_overrides``: ``--data.KEY VALUE`` pairs); write the run
+    folder ``out`` and return :func:`~gnnreg.evaluation.report.write_report`'s dict. Raises
+    ``ValueError``/``FileNotFoundError`` naming the file on bad input."""
+    import numpy as np
+
+    from data_modules.config import build_datamodule
+    from gnnreg.evaluation.report import write_report
+    from gnnreg.evaluation.runner import Reference, evaluate
+    from gnnreg.lightning_cli import run_info
+    from gnnreg.registration.checkpoint import check_compatible, load_module
+
+    out = Path(out)
+    if names and len(names) != len(checkpoints):
+        raise ValueError("give one name per checkpoint")
+    dm = build_datamodule(["--config", str(config), *data_overrides], "gnnreg evaluate", "evaluation data")
+    dm.prepare_data(progress=True)
+    dm.setup()
+    items = [dm.dataset_for(split)[i] for i in range(len(dm.samples.get(split, [])))]
+    if len(items) == 0:
+        raise ValueError(f"{config}: the '{split}' split has no vertebrae")
+    methods, versions = [], {}
+    for k, ckpt in enumerate(checkpoints):
+        module = load_module(ckpt)
+        check_compatible(module, dm, ckpt)
+        methods.append(module.registration_method(dm, name=names[k] if names else None))
+    if niftyreg:
+        from gnnreg.baselines.methods import NiftyRegMethod
+
+        for sim in niftyreg:
+            m = NiftyRegMethod.from_datamodule(dm, similarity=sim, threads=niftyreg_threads,
+                                               affine_init=niftyreg_affine_init)
+            versions[m.name] = m.version()
+            methods.append(m)
+    ref = dm.reference_mesh
+    if centre_alignment:
+        from gnnreg.registration.identity import CentreAlignment
+
+        methods.append(CentreAlignment(ref.verts, ref.faces, ref.crop_to_world, dm.preprocess.crop_size,
+                                       dm.preprocess.spacing))
+    reference = Reference(np.asarray(ref.verts, np.float64), ref.subregion, ref.targets)
+    results = evaluate(methods, items, reference, n_pairs=n_pairs, seed=seed)
+    run = None
+    if wandb:
+        import wandb as wandb_lib
+
+        os.environ.setdefault("WANDB_MODE", "offline")
+        run = wandb_lib.init(project="gnnreg", name=f"evaluate-{out.name}", dir=str(out), job_type="evaluate")
+    info = run_info(seed) | {"checkpoints": [str(c) for c in checkpoints], "config": str(config), "split": split,
+                             "n_items": len(items), "method_versions": versions}
+    rep = write_report(results, out, items, reference, ref.faces, [m.name for m in methods], info, run)
+    if run is not None:
+        run.finish()
+    return rep
+
+
+def print_report(rep: dict, out: str | Path) -> None:
+    """The tables (Markdown) on stdout, the summary per method (JSON) on stderr."""
+    import numpy as np
+
+    for stem, table in rep["tables"].items():
+        print(f"\n## {stem}\n\n{table.caption}\n\n{table.to_markdown()}")
+    print(f"\nwrote {out}/(metrics, tables, figures, meshes)")
+    summ = rep["summary"].set_index("method")
+    print(json.dumps({m: {k: round(float(v), 3) for k, v in r.items() if np.isfinite(v)}
+                      for m, r in summ.iterrows()}, indent=1), file=sys.stderr)
