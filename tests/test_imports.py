@@ -19,7 +19,8 @@ def _module_name(path: Path, root: Path) -> str:
 
 
 def _is_command(module: str) -> bool:
-    return module.startswith("gnnreg.cli")
+    """``gnnreg/cli.py`` and ``gnnreg/cli_*.py``: the console commands."""
+    return module == "gnnreg.cli" or module.startswith("gnnreg.cli_")
 
 
 def _resolve(name: str, modules: set[str]) -> str | None:
@@ -74,10 +75,26 @@ def test_import_graph_has_no_cycle():
         f"{a} -> {b} (line {edges[a, b]})" for a, b in zip(cycle, cycle[1:], strict=False))
 
 
+def command_imports(edges) -> list[str]:
+    """Every import of a command by a module that is no command."""
+    return [f"{a} -> {b} (line {line})" for (a, b), line in edges.items() if _is_command(b) and not _is_command(a)]
+
+
 def test_no_library_module_imports_a_command():
-    edges = import_graph()
-    bad = [f"{a} -> {b} (line {line})" for (a, b), line in edges.items() if _is_command(b) and not _is_command(a)]
+    bad = command_imports(import_graph())
     assert not bad, "library modules importing a command: " + "; ".join(bad)
+
+
+def test_a_library_module_importing_a_command_is_found(tmp_path):
+    (tmp_path / "gnnreg").mkdir()
+    files = {"__init__": "", "cli": "from gnnreg import cli_tools\n", "cli_tools": "import gnnreg.lib\n",
+             "lib": "import gnnreg.client\ndef f():\n    from gnnreg.cli_tools import x\n", "client": ""}
+    for name, text in files.items():
+        (tmp_path / "gnnreg" / f"{name}.py").write_text(text)
+    edges = import_graph(tmp_path, ("gnnreg",))
+    assert command_imports(edges) == ["gnnreg.lib -> gnnreg.cli_tools (line 3)"]  # gnnreg.client is no command
+    assert find_cycle(edges) in (["gnnreg.lib", "gnnreg.cli_tools", "gnnreg.lib"],
+                                 ["gnnreg.cli_tools", "gnnreg.lib", "gnnreg.cli_tools"])
 
 
 @pytest.mark.parametrize("source, expected", [
