@@ -17,6 +17,7 @@ import torch
 from gnnreg.evaluation.metrics import dice, point_set_assd
 from gnnreg.losses import CompositeLoss
 from gnnreg.model import CNNGNN
+from gnnreg.model.pose_stage import PoseResult, PoseStage
 from gnnreg.model.reference import ReferenceState
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
 
@@ -42,6 +43,12 @@ class GNNRegModule(L.LightningModule):
 
     Loss (see :class:`gnnreg.losses.CompositeLoss`): ``lambda_*``, the three schedules,
     ``use_curvature``, ``kappa_max``, ``displacement_weighting``, ``disp_reg``.
+
+    Pose stage (our addition, :mod:`gnnreg.model.pose_stage`): ``pose_init`` ("none" = the paper;
+    "rigid" / "similarity" / "affine" = ICP of the reference to the target surface before the GNN);
+    ``pose_target``: the training-time target surface, "gt" (the ground-truth mesh) or
+    "predicted" (the U-Net's mask, as at inference, which always uses the prediction);
+    ``pose_trim``: the ICP's trimmed fraction.
 
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
@@ -74,9 +81,15 @@ class GNNRegModule(L.LightningModule):
         lr_gnn: float = 5e-5,
         weight_decay: float = 0.0,
         variable_reference: bool = False,
+        pose_init: str = "none",
+        pose_target: str = "gt",
+        pose_trim: float = 0.1,
     ):
         super().__init__()
         self.save_hyperparameters()
+        if pose_target not in ("gt", "predicted"):
+            raise ValueError(f"pose_target: expected 'gt' or 'predicted', got {pose_target!r}")
+        self.pose_stage = PoseStage(pose_init, None, spacing_mm, pose_trim)
         # the flat hyperparameters feed the network and the loss by name (one key per ablation)
         self.network = CNNGNN(**_arguments_of(CNNGNN, self.hparams))
         self.loss = CompositeLoss(**_arguments_of(CompositeLoss, self.hparams))
@@ -100,6 +113,7 @@ class GNNRegModule(L.LightningModule):
             raise ValueError(f"model spacing_mm={self.hparams.spacing_mm} differs from the data's spacing "
                              f"{spacing}: a checkpoint from an incompatible config")
         self.crop_size = tuple(dm.preprocess.crop_size)
+        self.pose_stage.crop_size = self.crop_size
         if self.reference is None:  # a checkpoint's reference wins over the data's
             self.reference = ReferenceState.from_mesh(dm.reference_mesh, self.crop_size, spacing)
         if self.hparams.variable_reference:
@@ -135,12 +149,30 @@ class GNNRegModule(L.LightningModule):
             self.reference = ReferenceState(**state)
         crop = checkpoint.get("crop_size")
         self.crop_size = None if crop is None else tuple(crop)
+        self.pose_stage.crop_size = self.crop_size
 
     # ----------------------------------------------------------------- forward / loss
-    def forward(self, image: torch.Tensor, reference: ReferenceState | None = None) -> dict:
+    def forward(self, image: torch.Tensor, reference: ReferenceState | None = None, batch: dict | None = None) -> dict:
+        """The network's output; with the pose stage on, ``out["pose_fits"]`` says per item which
+        stage was accepted (or why it fell back). ``batch`` gives the ground-truth surfaces for a
+        training step with ``pose_target: gt``; otherwise the pose is fitted to the U-Net's mask."""
         ref = reference or self.reference
-        return self.network(image, ref.verts_model.to(image.device), ref.faces.to(image.device),
-                            ref.edge_index.to(image.device))
+        verts = ref.verts_model.to(image.device)
+        result: list[PoseResult] = []
+        pose = None
+        if self.pose_stage.enabled:
+            def pose(logits):
+                if batch is not None and self.training and self.hparams.pose_target == "gt":
+                    targets = list(zip(batch["verts"], batch["normals"], strict=True))
+                else:
+                    targets = self.pose_stage.predicted_targets(logits)
+                result.append(self.pose_stage(verts, targets))
+                return result[-1].affine
+
+        out = self.network(image, verts, ref.faces.to(image.device), ref.edge_index.to(image.device), pose=pose)
+        if result:
+            out["pose_fits"] = result[-1].fits
+        return out
 
     def _input_reference(self) -> ReferenceState:
         if self.hparams.variable_reference and self.training and self.reference_pool:
@@ -152,16 +184,15 @@ class GNNRegModule(L.LightningModule):
         # kappa(u | kappa_max) = min(1 + |mean curvature|, kappa_max), as gnnreg.mesh.curvature.curvature_weights
         gt_weights = [torch.clamp(1.0 + k.abs(), max=self.hparams.kappa_max) for k in batch["curvature"]]
         meshes = out["meshes"]
-        # D_p regularised on the local (GNN) part: the global affine stage, when on, is smooth by
-        # construction and would otherwise be penalised by the graph Laplacian
-        start = meshes[0] if self.network.global_pose is not None else ref.verts_model[None].to(meshes[-1])
-        disp = meshes[-1] - start
+        # D_p regularised on the local (GNN) part: the pose and global affine stages, when on, are
+        # smooth by construction and would otherwise be penalised by the graph Laplacian
+        disp = meshes[-1] - out["gnn_start"]
         return self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
                          ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"], gt_weights)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         ref = self._input_reference()
-        out = self(batch["image"], ref)
+        out = self(batch["image"], ref, batch=batch)
         total, terms, weights = self.compute_loss(batch, ref, out)
         bs = batch["image"].shape[0]
         self.log("train/loss", total, prog_bar=True, batch_size=bs)

@@ -326,3 +326,57 @@ def test_similarity_parameters():
                                np.broadcast_to(np.eye(4), (2, 4, 4)), atol=1e-7)
     with pytest.raises(ValueError, match="similarity"):
         params_to_matrix(torch.zeros(1, 12), "similarity")
+
+
+# ---------------------------------------------------------------- classical pose stage (issue 11)
+
+
+def test_identity_pose_is_bit_for_bit_the_paper_path_and_a_pose_moves_the_gnn_start():
+    net = _tiny_net()
+    _randomise_heads(net)
+    v, f = _sphere(2)
+    image = _image()
+    plain = net(image, v, f)
+    same = net(image, v, f, pose=torch.eye(4)[None])
+    for a, b in zip(plain["meshes"], same["meshes"], strict=True):
+        assert torch.equal(a, b)
+    assert torch.equal(plain["displacements"], same["displacements"]) and plain["pose"] is None
+    pose = torch.eye(4)[None].clone()
+    pose[0, :3, :3] *= 1.2
+    pose[0, :3, 3] = torch.tensor([0.1, -0.05, 0.02])
+    seen = []
+    out = net(image, v, f, pose=lambda logits: seen.append(logits.shape) or pose)
+    assert seen == [plain["seg_logits"].shape]  # the callable gets the U-Net's logits
+    torch.testing.assert_close(out["gnn_start"], 1.2 * v[None] + pose[0, :3, 3])
+    # the correspondence is the composed map v -> A v + d(v)
+    torch.testing.assert_close(out["displacements"], out["meshes"][-1] - v[None])
+
+
+def _vertebra_like_mask(shape=(24, 24, 16), scale=(1.0, 1.0, 1.0), shift=(0.0, 0.0, 0.0)):
+    """A binary mask of an asymmetric blob (a body plus a posterior bar), crop voxels."""
+    i, j, k = np.meshgrid(*[np.arange(s, dtype=float) for s in shape], indexing="ij")
+    c = (np.asarray(shape) - 1) / 2 + np.asarray(shift)
+    x, y, z = ((i - c[0]) / scale[0], (j - c[1]) / scale[1], (k - c[2]) / scale[2])
+    body = (x / 6.0) ** 2 + ((y - 2.0) / 5.0) ** 2 + (z / 4.0) ** 2 <= 1.0
+    bar = (np.abs(x + 1.0) <= 1.6) & (y >= -9.0) & (y <= 0.0) & (np.abs(z - 1.0) <= 1.6)
+    return body | bar
+
+
+def test_pose_stage_fits_the_reference_to_a_predicted_surface_and_falls_back_on_an_empty_mask():
+    from gnnreg.model.pose_stage import PoseStage, surface_from_logits
+
+    crop, spacing = (24, 24, 16), 2.0
+    ref_v, _ = surface_from_logits(_vertebra_like_mask(crop).astype(float) * 2 - 1, crop, spacing)
+    target_mask = _vertebra_like_mask(crop, scale=(1.15, 1.15, 1.15), shift=(1.0, -0.5, 0.5))
+    tgt_v, tgt_n = surface_from_logits(target_mask.astype(float) * 2 - 1, crop, spacing)
+    stage = PoseStage("similarity", crop, spacing)
+    result = stage(torch.as_tensor(ref_v, dtype=torch.float32), [(tgt_v, tgt_n), None])
+    pose = result.affine.double().numpy()
+    scale = np.linalg.det(pose[0, :3, :3]) ** (1 / 3)
+    assert abs(scale - 1.15) < 0.05
+    half = 23 * spacing / 2  # model unit in mm
+    np.testing.assert_allclose(pose[0, :3, 3] * half, np.array([1.0, -0.5, 0.5]) * spacing, atol=0.6)
+    np.testing.assert_array_equal(pose[1], np.eye(4))  # no surface: centre alignment
+    assert result.describe()[0].startswith("pose similarity") and "no predicted surface" in result.describe()[1]
+    with pytest.raises(ValueError, match="pose_init"):
+        PoseStage("projective")

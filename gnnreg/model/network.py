@@ -50,15 +50,20 @@ class CNNGNN(nn.Module):
             features" of Eq. 2 are always the vertex coordinates.
         deep_supervision: also return the U-Net's coarser logits (``seg_logits_aux``).
 
-    ``forward(image, verts, faces, edge_index=None)`` takes the image (B, 1, D, H, W), the reference
-    mesh in the model frame -- ``verts`` (V, 3) or (B, V, 3) -- and its ``faces`` (F, 3); any
-    topology works (``edge_index`` (2, E) is built from ``faces`` when not given). It returns a dict:
+    ``forward(image, verts, faces, edge_index=None, pose=None)`` takes the image (B, 1, D, H, W),
+    the reference mesh in the model frame -- ``verts`` (V, 3) or (B, V, 3) -- and its ``faces`` (F, 3); any
+    topology works (``edge_index`` (2, E) is built from ``faces`` when not given). ``pose`` is the
+    classical pose stage (:mod:`gnnreg.model.pose_stage`): a (B, 4, 4) model-frame transform, or a
+    callable taking the segmentation logits and returning one, applied to the reference before
+    the GNN steps (and before the learnt global pose, when that is on too). It returns a dict:
 
     * ``seg_logits`` (B, 1, D, H, W);
     * ``meshes``: vertices (B, V, 3) after each stage -- the global pose (only when it is on), then
       each of the ``steps`` deformation steps; the last is the prediction M_p^tgt;
-    * ``displacements``: D_p = final - input vertices (B, V, 3), including the global stage;
-    * ``global_affine``: (B, 4, 4) or ``None``;
+    * ``displacements``: D_p = final - input vertices (B, V, 3), including the pose stages;
+    * ``global_affine``: (B, 4, 4) or ``None``; ``pose``: the pose stage's (B, 4, 4) or ``None``;
+    * ``gnn_start``: the vertices the GNN steps start from (after the pose stages; the pose
+      stage's own mesh is not in ``meshes``: it has no parameters to supervise);
     * ``seg_logits_aux`` (list) only with ``deep_supervision``.
     """
 
@@ -117,6 +122,7 @@ class CNNGNN(nn.Module):
         verts: torch.Tensor,
         faces: torch.Tensor,
         edge_index: torch.Tensor | None = None,
+        pose=None,
     ) -> dict:
         if image.dim() != 5 or image.shape[1] != 1:
             raise ValueError(f"image: expected (B, 1, D, H, W), got shape {tuple(image.shape)}")
@@ -142,11 +148,14 @@ class CNNGNN(nn.Module):
         alphas = alphas_to_model(self.alphas, shape, self.spacing_mm)
 
         v, meshes, affine = verts, [], None
+        if pose is not None:
+            pose = pose(logits) if callable(pose) else pose
+            v = transform_points(pose.to(v), v)
         if self.global_pose is not None:
             affine = self.global_pose(features[0])
             v = transform_points(affine, v)
             meshes.append(v)
-        f_gnn = v
+        f_gnn = gnn_start = v
         for step in self.steps:
             f_cnn = sample_features(maps, v, batched_vertex_normals(v, faces), alphas, model_to_norm)
             h, displacement = step(f_cnn, f_gnn, edge_index)
@@ -154,7 +163,8 @@ class CNNGNN(nn.Module):
             meshes.append(v)
             f_gnn = torch.cat([h, v], dim=-1) if self.propagate_coords else h
 
-        out = {"seg_logits": logits, "meshes": meshes, "displacements": v - verts, "global_affine": affine}
+        out = {"seg_logits": logits, "meshes": meshes, "displacements": v - verts, "global_affine": affine,
+               "pose": pose, "gnn_start": gnn_start}
         if aux:
             out["seg_logits_aux"] = aux[0]
         return out

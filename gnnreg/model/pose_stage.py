@@ -1,0 +1,113 @@
+"""The classical pose stage before the GNN steps (our addition, issue 11; ``pose_init`` in the
+configs): the reference mesh is fitted to the target surface by trimmed ICP
+(:func:`gnnreg.mesh.icp.fit_pose`, rigid -> similarity -> affine), and the GNN deforms the posed
+reference. The correspondence is the composed map v -> A v + d(v), so everything downstream (Phi,
+transfer, evaluation) carries it unchanged.
+
+The target surface is the U-Net's own mask at inference (the model still needs only the CT) and,
+in training, the ground-truth surface or the prediction (``pose_target``). All of it runs in the
+isotropic model frame (:mod:`gnnreg.mesh.frames`); the fit itself is done in millimetres so the
+plausibility checks (:class:`gnnreg.mesh.icp.PoseChecks`) read in mm. ``none`` skips the stage:
+exactly the paper's path.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from gnnreg.mesh import frames, icp
+from gnnreg.mesh.surface import mask_to_mesh
+
+log = logging.getLogger(__name__)
+
+MODES = icp.MODES
+TARGETS = ("gt", "predicted")
+
+
+@dataclass
+class PoseResult:
+    """Model-frame poses (B, 4, 4) and, per item, the :class:`gnnreg.mesh.icp.PoseFit` (or the
+    reason there was no surface to fit)."""
+
+    affine: torch.Tensor
+    fits: list
+
+    def describe(self) -> list[str]:
+        return [f.describe() if isinstance(f, icp.PoseFit) else str(f) for f in self.fits]
+
+
+def surface_from_logits(logits: np.ndarray, crop_size, spacing: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The predicted vertebra's surface (largest component of ``logits > 0``): model-frame
+    vertices and outward unit vertex normals, or ``None`` for an empty mask."""
+    mask = np.asarray(logits) > 0
+    if mask.sum() < 8:
+        return None
+    mesh = mask_to_mesh(mask, frames.model_frame(tuple(crop_size), spacing), smoothing_iterations=5,
+                        name="predicted mask")
+    return np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
+
+
+class PoseStage:
+    """Fits the reference (model frame) to target surfaces; ``mode`` is ``none`` | ``rigid`` |
+    ``similarity`` | ``affine``; ``trim`` the ICP's outlier fraction."""
+
+    def __init__(self, mode: str = "none", crop_size=None, spacing: float = 1.0, trim: float = 0.1,
+                 checks: icp.PoseChecks | None = None):
+        if mode not in MODES:
+            raise ValueError(f"pose_init: expected one of {MODES}, got {mode!r}")
+        self.mode = mode
+        self.crop_size = None if crop_size is None else tuple(int(c) for c in crop_size)
+        self.spacing = float(spacing)
+        self.trim = float(trim)
+        self.checks = checks or icp.PoseChecks()
+
+    @property
+    def enabled(self) -> bool:
+        return self.mode != "none"
+
+    def _half(self) -> float:
+        if self.crop_size is None:
+            raise RuntimeError("PoseStage: the crop size is not set (no DataModule or checkpoint)")
+        return frames.half_extent_mm(self.crop_size, self.spacing)
+
+    def fit(self, reference_model: np.ndarray, target_model: np.ndarray, target_normals: np.ndarray | None):
+        """One item: (4x4 model-frame pose, PoseFit). When no stage passes its checks the pose is
+        the identity: the crop is centred on the vertebra, so that is centre alignment, and it
+        does not trust the centroid of a surface that just failed every check."""
+        half = self._half()
+        fit = icp.fit_pose(np.asarray(reference_model, dtype=np.float64) * half,
+                           np.asarray(target_model, dtype=np.float64) * half, self.mode,
+                           target_normals=target_normals, trim=self.trim, checks=self.checks)
+        # model = mm / half: the linear part is unchanged, the translation scales
+        pose = fit.affine.copy() if fit.stage != "centroid" else np.eye(4)
+        pose[:3, 3] /= half
+        return pose, fit
+
+    def __call__(self, reference_model: torch.Tensor, targets: list) -> PoseResult:
+        """Poses for a batch: ``targets`` holds, per item, (vertices, normals) in the model frame
+        or ``None`` (no surface: the identity, which is centroid alignment of the crops)."""
+        ref = reference_model.detach().double().cpu().numpy()
+        poses, fits = [], []
+        for target in targets:
+            if target is None:
+                poses.append(np.eye(4))
+                fits.append("pose none (no predicted surface)")
+                continue
+            verts, normals = (np.asarray(t.detach().cpu() if torch.is_tensor(t) else t, dtype=np.float64)
+                              for t in target)
+            pose, fit = self.fit(ref, verts, normals)
+            if fit.fell_back:
+                log.info("pose stage fell back: %s", fit.describe())
+            poses.append(pose)
+            fits.append(fit)
+        affine = torch.as_tensor(np.stack(poses), dtype=reference_model.dtype, device=reference_model.device)
+        return PoseResult(affine, fits)
+
+    def predicted_targets(self, seg_logits: torch.Tensor) -> list:
+        """The U-Net's surfaces for a batch of logits (B, 1, D, H, W)."""
+        logits = seg_logits.detach().float().cpu().numpy()
+        return [surface_from_logits(logits[b, 0], self.crop_size, self.spacing) for b in range(len(logits))]
