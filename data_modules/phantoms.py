@@ -34,7 +34,9 @@ structure do not depend on how the array is stored.
 
 from __future__ import annotations
 
+import csv
 import json
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,15 +50,20 @@ from data_modules.io import save_nifti
 from gnnreg import SUBREGIONS
 from gnnreg.atomic import atomic_dir
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
+log = logging.getLogger(__name__)
 #: VerSe labels of the three vertebrae in a phantom: the central L3 and its partial neighbours.
 VERTEBRA_LABELS: dict[int, str] = {21: "L2", 22: "L3", 23: "L4"}
 CENTRAL_LABEL = 22
 #: physical field of view (x, y, z) in mm, the same at every spacing
-FOV_MM = (130.0, 130.0, 80.0)
+FOV_MM = (140.0, 140.0, 84.0)
 #: minimal distance (mm) between the central vertebra and the image border
 MARGIN_MM = 8.0
 BLEND_MM = 2.0
+#: blur (mm) of the analytic render; the scanner's kernel and slice profile are added on the voxel grid
+RENDER_BLUR_MM = 0.3
+#: padding (mm) of a part's evaluation box: more than the blend plus four render blurs at 5 mm
+PART_PAD_MM = 8.0
 _FAR = np.float32(1.0e3)
 _CHUNK = 1 << 20  # voxels evaluated at once (bounds memory at fine spacing)
 
@@ -155,7 +162,36 @@ def _segment_box(q: np.ndarray, p: dict) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# vertebra shape: parameters and the ten parts
+# vertebra shape: published morphometry, parameters and the ten parts
+
+#: Level means (mm) of lumbar morphometry, rounded: vertebral body width, depth and height
+#: (mean of the upper and lower endplates; Zhou et al. 2000, "Geometrical dimensions of the lower
+#: lumbar vertebrae", Eur Spine J 9:242), pedicle width and height, spinal-canal width and depth,
+#: transverse-process span (tip to tip) and spinous-process length (Panjabi et al. 1992, "Human
+#: lumbar vertebrae: quantitative three-dimensional anatomy", Spine 17:299). The spinous-process
+#: length here runs from the laminar junction to the tip; with the rest it reproduces the
+#: whole-vertebra extents measured on the real CTs (TotalSegmentator L1-L5, TPTBox L3).
+LUMBAR_MORPHOMETRY: dict[str, dict[str, float]] = {
+    "L1": {"body_width": 42.0, "body_depth": 32.5, "body_height": 25.5, "pedicle_width": 8.7,
+           "pedicle_height": 15.9, "canal_width": 21.6, "canal_depth": 17.4, "tp_span": 71.0, "sp_length": 30.0},
+    "L2": {"body_width": 44.0, "body_depth": 34.0, "body_height": 26.5, "pedicle_width": 8.9,
+           "pedicle_height": 15.0, "canal_width": 22.0, "canal_depth": 16.5, "tp_span": 79.0, "sp_length": 32.0},
+    "L3": {"body_width": 46.5, "body_depth": 35.0, "body_height": 27.0, "pedicle_width": 10.3,
+           "pedicle_height": 14.9, "canal_width": 22.5, "canal_depth": 15.8, "tp_span": 88.0, "sp_length": 33.0},
+    "L4": {"body_width": 48.5, "body_depth": 35.0, "body_height": 26.5, "pedicle_width": 12.9,
+           "pedicle_height": 14.8, "canal_width": 23.3, "canal_depth": 16.3, "tp_span": 86.0, "sp_length": 31.0},
+    "L5": {"body_width": 50.0, "body_depth": 34.5, "body_height": 26.0, "pedicle_width": 18.0,
+           "pedicle_height": 14.0, "canal_width": 26.0, "canal_depth": 17.7, "tp_span": 93.0, "sp_length": 26.0},
+}
+#: range of the subject's overall size factor (uniform): the same for the three vertebrae of a case
+SUBJECT_SCALE = (0.9, 1.1)
+#: ranges of the extra factors (uniform) of the transverse-process span and of the spinous-process length
+TP_SCALE = (0.9, 1.1)
+SP_SCALE = (0.85, 1.05)
+#: how far (mm, before the subject's scale) the superior articular processes rise above the upper
+#: endplate and the inferior ones reach below the lower one: with the body height they give the
+#: 42-54 mm superior-inferior extent of the real vertebrae
+FACET_REACH_MM = (9.0, 11.0)
 
 
 def _jitter(rng: np.random.Generator, sd: float, limit: float = 0.15) -> float:
@@ -163,52 +199,66 @@ def _jitter(rng: np.random.Generator, sd: float, limit: float = 0.15) -> float:
     return float(1.0 + np.clip(rng.normal(0.0, sd), -limit, limit))
 
 
-def _sample_vertebra(rng: np.random.Generator, sd: float, scale: float) -> dict:
-    """Sample one lumbar vertebra's part parameters (mm, local frame). ``sd`` is the relative
-    size spread of each part, ``scale`` the vertebra's overall size (1 = typical L3)."""
+def _sample_vertebra(rng: np.random.Generator, level: str, scale: float, sd: float) -> dict:
+    """Sample one lumbar vertebra's part parameters (mm, local frame) around the level's
+    :data:`LUMBAR_MORPHOMETRY` times the subject's ``scale``; ``sd`` is the relative spread of
+    each part. The record ``morphometry`` holds the measures actually used."""
+    m = {k: v * scale * _jitter(rng, sd) for k, v in LUMBAR_MORPHOMETRY[level].items()}
+    m["tp_span"] *= rng.uniform(*TP_SCALE)
+    m["sp_length"] *= rng.uniform(*SP_SCALE)
 
     def j(value: float) -> float:
         return value * scale * _jitter(rng, sd)
 
     def angle(mean_deg: float, sd_deg: float) -> float:
-        return math.radians(mean_deg + float(np.clip(rng.normal(0.0, sd_deg * sd / 0.08), -12, 12)))
+        return math.radians(mean_deg + float(np.clip(rng.normal(0.0, sd_deg), -2 * sd_deg, 2 * sd_deg)))
 
-    body = {"width": j(46.0), "depth": j(32.0), "height": j(25.0), "waist": 0.08 * _jitter(rng, 2 * sd, 0.4),
-            "exponent": 2.6 * _jitter(rng, sd / 2), "rim": 2.0}
+    height = m["body_height"]
+    body = {"width": m["body_width"], "depth": m["body_depth"], "height": height,
+            "waist": 0.08 * _jitter(rng, 2 * sd, 0.4), "exponent": 2.6 * _jitter(rng, sd / 2), "rim": 2.0}
     body["y"] = body["depth"] / 2.0  # origin on the posterior wall of the body
-    canal = {"half_width": j(11.0), "half_depth": j(8.5)}
+    canal = {"half_width": m["canal_width"] / 2.0, "half_depth": m["canal_depth"] / 2.0}
     canal["y"] = -canal["half_depth"]
-    back = -2.0 * canal["half_depth"]  # posterior border of the canal
-    parts: dict = {"body": body, "canal": canal}
-    lam_mid = (j(1.0), back - 3.0 * _jitter(rng, sd), -3.0 * _jitter(rng, sd))
+    back = -m["canal_depth"]  # posterior border of the canal
+    parts: dict = {"body": body, "canal": canal, "level": level, "morphometry": m}
+    ped_half_w, ped_half_h = m["pedicle_width"] / 2.0, m["pedicle_height"] / 2.0
+    px = canal["half_width"] + ped_half_w - 0.5  # pedicle axis: the pedicles are the canal's side walls
+    pz = height / 2.0 - ped_half_h - 1.0 + rng.uniform(-1.0, 1.0)  # pedicles leave the upper body
+    lam_mid = (0.0, back - j(5.0), pz - j(7.0))
+    sap_rise, iap_drop = j(FACET_REACH_MM[0]), j(FACET_REACH_MM[1])  # facets above / below the endplates
     for side, s in (("R", 1.0), ("L", -1.0)):
-        px = canal["half_width"] + j(4.5)
-        pz = 3.0 * _jitter(rng, sd)
         ped_end = back + 1.0
         parts[f"{side}P"] = {"a": (s * px, body["y"] * 0.6, pz), "b": (s * px, ped_end, pz), "up": (0, 0, 1),
-                             "half_up": j(7.0), "half_side": j(4.5), "round": 3.5}
-        parts[f"{side}L"] = {"a": (s * (px - 0.5), back, 0.0), "b": (s * lam_mid[0], lam_mid[1], lam_mid[2]),
-                             "up": (0, 0, 1), "half_up": j(9.0), "half_side": j(3.0), "round": 2.5}
-        sweep, elev, length = angle(10.0, 6.0), angle(5.0, 5.0), j(23.0)
-        base = np.array([s * (px + 1.5), back + 4.0, pz])
+                             "half_up": ped_half_h, "half_side": ped_half_w, "round": min(ped_half_w, 3.5)}
+        # laminae: from the pedicles' posterior ends to the midline behind the canal (a V roof)
+        parts[f"{side}L"] = {"a": (s * (px - 0.5), back + 3.0, pz - 2.0), "b": (s * lam_mid[0] + s * 1.0, lam_mid[1],
+                             lam_mid[2]), "up": (0, 0, 1), "half_up": j(10.0), "half_side": j(3.0), "round": 2.5}
+        # transverse process: from the pedicle-lamina junction, lateral and a little posterior
+        sweep, elev = angle(8.0, 5.0), angle(3.0, 4.0)
+        base = np.array([s * (px + ped_half_w - 1.0), back * 0.55, pz - 1.0])
+        length = max(m["tp_span"] / 2.0 - abs(base[0]), 8.0)
         tip = base + length * np.array([s * math.cos(sweep) * math.cos(elev), -math.sin(sweep), math.sin(elev)])
-        parts[f"{side}TP"] = {"a": tuple(base), "b": tuple(tip), "up": (0, 0, 1), "half_up": j(4.5),
-                              "half_side": j(2.8), "round": 2.2, "taper": 0.65}
-        sap_h, sap_tilt = j(14.0), angle(8.0, 5.0)
-        sap_a = np.array([s * (px + 1.0), back, 1.0])
-        parts[f"{side}SAP"] = {"a": tuple(sap_a), "b": tuple(sap_a + sap_h * np.array(
-            [s * math.sin(sap_tilt), -math.sin(sap_tilt), math.cos(sap_tilt)])), "up": (1, 0, 0),
-            "half_up": j(3.0), "half_side": j(5.0), "round": 2.5}
-        iap_h, iap_tilt = j(14.0), angle(8.0, 5.0)
-        iap_a = np.array([s * (px - 1.0), back - 2.5, 1.0])
-        parts[f"{side}IAP"] = {"a": tuple(iap_a), "b": tuple(iap_a + iap_h * np.array(
-            [-s * math.sin(iap_tilt), -0.5 * math.sin(iap_tilt), -math.cos(iap_tilt)])), "up": (1, 0, 0),
-            "half_up": j(3.0), "half_side": j(4.5), "round": 2.5}
-    sp_len, sp_down = j(29.0), angle(15.0, 6.0)
-    sp_a = np.array([0.0, lam_mid[1], lam_mid[2]])
-    sp_b = sp_a + sp_len * np.array([0.0, -math.cos(sp_down), -math.sin(sp_down)])
+        parts[f"{side}TP"] = {"a": tuple(base), "b": tuple(tip), "up": (0, 0, 1), "half_up": j(6.0),
+                              "half_side": j(3.5), "round": 3.0, "taper": 0.6}
+        # articular processes: the superior pair lateral, the inferior pair medial, so a vertebra's
+        # inferior processes sit inside the superior ones of the vertebra below (facet joints)
+        sap_tilt = angle(6.0, 4.0)
+        sap_a = np.array([s * (px + 1.5), back - 1.0, pz])
+        sap_top = height / 2.0 + sap_rise
+        parts[f"{side}SAP"] = {"a": tuple(sap_a), "b": tuple(sap_a + (sap_top - pz) * np.array(
+            [s * math.sin(sap_tilt), -math.sin(sap_tilt), 1.0])), "up": (1, 0, 0),
+            "half_up": j(3.5), "half_side": j(6.5), "round": 2.5}
+        iap_tilt = angle(6.0, 4.0)
+        iap_a = np.array([s * (px - 5.0), back - 4.0, lam_mid[2] + 2.0])
+        iap_bottom = -height / 2.0 - iap_drop
+        parts[f"{side}IAP"] = {"a": tuple(iap_a), "b": tuple(iap_a + (iap_a[2] - iap_bottom) * np.array(
+            [-s * math.sin(iap_tilt), -0.4 * math.sin(iap_tilt), -1.0])), "up": (1, 0, 0),
+            "half_up": j(3.5), "half_side": j(5.5), "round": 2.5}
+    sp_down = angle(12.0, 5.0)
+    sp_a = np.array([0.0, lam_mid[1] + 2.0, lam_mid[2]])
+    sp_b = sp_a + m["sp_length"] * np.array([0.0, -math.cos(sp_down), -math.sin(sp_down)])
     parts["SP"] = {"a": tuple(sp_a), "b": tuple(sp_b),
-                   "up": (0, 0, 1), "half_up": j(9.5), "half_side": j(4.0), "round": 2.5, "taper": 1.05}
+                   "up": (0, 0, 1), "half_up": j(10.5), "half_side": j(3.5), "round": 2.5, "taper": 1.05}
     return _plain(parts)
 
 
@@ -230,14 +280,30 @@ _REGION_PARTS = {"SP": ("SP",), "RL": ("RL",), "LL": ("LL",), "RTP": ("RTP",), "
                  "RAP": ("RSAP", "RIAP"), "LAP": ("LSAP", "LIAP"), "RP": ("RP",), "LP": ("LP",), "VB": ("body",)}
 
 
+def _part_bounds(part: str, p: dict, pad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned local box holding one part, padded by ``pad`` mm."""
+    if part == "body":
+        half = np.array([p["width"] / 2, p["depth"] / 2, p["height"] / 2])
+        centre = np.array([0.0, p["y"], 0.0])
+        return centre - half - pad, centre + half + pad
+    ends = np.array([p["a"], p["b"]])
+    reach = max(p["half_up"], p["half_side"]) * max(p.get("taper", 1.0), 1.0) + pad
+    return ends.min(0) - reach, ends.max(0) + reach
+
+
 def _vertebra(q: np.ndarray, shape: dict, *, regions: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Signed distance (mm, < 0 inside) of one vertebra at local points ``q``, and, when
-    ``regions``, the sub-region id (1..10) of the most-inside part at each point."""
+    ``regions``, the sub-region id (1..10) of the most-inside part at each point. A part is
+    evaluated only in its padded box (``PART_PAD_MM``: beyond the blend and the render's blur;
+    elsewhere its distance is far and changes neither the union nor the most-inside part)."""
     region_d, union = [], None
     for name in SUBREGIONS:
         region = None
         for part in _REGION_PARTS[name]:
-            d = _body(q, shape["body"]) if part == "body" else _segment_box(q, shape[part])
+            lo, hi = _part_bounds(part, shape[part], PART_PAD_MM)
+            near = np.flatnonzero(np.all((q >= lo.astype(np.float32)) & (q <= hi.astype(np.float32)), axis=1))
+            d = np.full(len(q), _FAR, np.float32)
+            d[near] = _body(q[near], shape["body"]) if part == "body" else _segment_box(q[near], shape[part])
             union = d if union is None else _smin(union, d, BLEND_MM)  # blend every part, facets too
             region = d if region is None else np.minimum(region, d)
         region_d.append(region)
@@ -248,7 +314,7 @@ def _vertebra(q: np.ndarray, shape: dict, *, regions: bool) -> tuple[np.ndarray,
 
 def _local_bounds(shape: dict, pad: float) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned local-frame box containing the vertebra, padded by ``pad`` mm."""
-    pts = [np.array(shape[k][e]) for k in shape if "a" in shape[k] for e in ("a", "b")]
+    pts = [np.array(part[e]) for part in shape.values() if isinstance(part, dict) and "a" in part for e in ("a", "b")]
     b = shape["body"]
     pts += [np.array([sx * b["width"] / 2, y, sz * b["height"] / 2])
             for sx in (-1, 1) for y in (0.0, b["depth"]) for sz in (-1, 1)]
@@ -299,14 +365,16 @@ def _warp_bound(modes: list[dict]) -> float:
 
 
 def _sample_scene(rng: np.random.Generator) -> dict:
-    """Sample shapes, poses (in the L3 frame), discs and tissue/intensity parameters."""
-    l3 = _sample_vertebra(rng, 0.08, 1.0)
-    scene = {"L3": {"shape": l3, "warp": _sample_warp(rng, 1.0), "rotation_deg": [0.0, 0.0, 0.0],
+    """Sample shapes, poses (in the L3 frame), discs, soft tissue and the scanner's appearance."""
+    subject = rng.uniform(*SUBJECT_SCALE)
+    l3 = _sample_vertebra(rng, "L3", subject, 0.05)
+    scene = {"subject_scale": subject,
+             "L3": {"shape": l3, "warp": _sample_warp(rng, 1.0), "rotation_deg": [0.0, 0.0, 0.0],
                     "offset": [0.0, 0.0, 0.0]}}
     discs = {}
-    for name, sign, scale in (("L2", 1.0, 0.97), ("L4", -1.0, 1.03)):
-        shape = _sample_vertebra(rng, 0.04, scale * _jitter(rng, 0.03))
-        gap = rng.uniform(9.0, 13.0)
+    for name, sign in (("L2", 1.0), ("L4", -1.0)):
+        shape = _sample_vertebra(rng, name, subject, 0.04)
+        gap = rng.uniform(2.5, 12.0)  # from degenerate discs (endplates nearly in contact) to healthy ones
         dz = l3["body"]["height"] / 2 + gap + shape["body"]["height"] / 2
         lordosis = sign * rng.uniform(2.0, 7.0)  # lumbar lordosis: neighbours tilt towards the back
         rel_rot = [float(lordosis + rng.normal(0, 2)), float(rng.normal(0, 2)), float(rng.normal(0, 2))]
@@ -319,13 +387,53 @@ def _sample_scene(rng: np.random.Generator) -> dict:
         discs[name] = {"center": mid, "rotation_deg": [r / 2 for r in rel_rot], "width": width, "depth": depth,
                        "height": gap + 2.0, "exponent": 2.4}
     scene["discs"] = discs
-    scene["tissue"] = {"center": [rng.normal(0, 3), rng.uniform(0, 10)], "half_width": rng.uniform(50, 60),
-                       "half_depth": rng.uniform(45, 55)}
-    scene["hu"] = {"cortical": rng.uniform(800, 1500), "cancellous": rng.uniform(150, 300),
-                   "disc": rng.uniform(80, 100), "tissue": rng.uniform(30, 50), "fat": rng.uniform(-120, -80),
-                   "csf": rng.uniform(5, 25), "cortical_mm": rng.uniform(0.8, 1.2), "blur_mm": rng.uniform(0.5, 0.8),
-                   "noise": rng.uniform(20, 40)}
+    scene["tissue"] = _sample_tissue(rng, l3)
+    scene["hu"] = {"cortical": rng.uniform(700, 1400), "cancellous": rng.uniform(40, 260),
+                   "texture": rng.uniform(40, 130), "texture_mm": rng.uniform(0.6, 1.2),
+                   "disc": rng.uniform(60, 110), "muscle": rng.uniform(30, 65), "fat": rng.uniform(-120, -70),
+                   "tissue": rng.uniform(-90, 20), "viscera": rng.uniform(15, 45),
+                   "vessel": rng.choice([rng.uniform(30, 60), rng.uniform(150, 320)]),
+                   "csf": rng.uniform(0, 25), "air": -1000.0, "cortical_mm": rng.uniform(0.6, 1.4),
+                   "posterior_cortical_mm": rng.uniform(2.0, 3.5)}
+    scene["scanner"] = _sample_scanner(rng)
     return _plain(scene)
+
+
+def _sample_tissue(rng: np.random.Generator, l3: dict) -> dict:
+    """Soft tissue around the vertebra (L3 frame, z-invariant elliptic cylinders): the skin
+    envelope behind the spinous process, psoas beside the body, erector spinae behind the laminae,
+    quadratus lumborum beyond the transverse processes, aorta and vena cava in front of the body,
+    viscera further forward; fat between them."""
+    body, m = l3["body"], l3["morphometry"]
+    sp_tip = min(l3["SP"]["b"][1], l3["SP"]["a"][1])
+    skin_y = sp_tip - rng.uniform(15.0, 60.0)
+    half_depth = rng.uniform(90.0, 140.0)
+    muscles = []
+    for s in (1.0, -1.0):
+        muscles.append({"center": [s * (body["width"] / 2 + rng.uniform(8, 16)), body["depth"] * rng.uniform(0.2, 0.6)],
+                        "half": [rng.uniform(12, 20), rng.uniform(15, 24)]})  # psoas
+        muscles.append({"center": [s * rng.uniform(20, 28), -m["canal_depth"] - rng.uniform(18, 28)],
+                        "half": [rng.uniform(19, 28), rng.uniform(17, 26)]})  # erector spinae
+        muscles.append({"center": [s * (m["tp_span"] / 2 + rng.uniform(0, 10)), rng.uniform(-12, 0)],
+                        "half": [rng.uniform(8, 15), rng.uniform(6, 10)]})  # quadratus lumborum
+    vessels = [{"center": [s * rng.uniform(10, 18), body["depth"] + rng.uniform(8, 14)],
+                "half": [r, r]} for s, r in ((1.0, rng.uniform(9, 13)), (-1.0, rng.uniform(8, 12)))]
+    return {"skin": {"center": [rng.normal(0, 5), skin_y + half_depth], "half_width": rng.uniform(120, 170),
+                     "half_depth": half_depth}, "fat_mm": rng.uniform(5.0, 25.0),
+            "muscles": muscles, "vessels": vessels, "viscera_y": body["depth"] + rng.uniform(20, 35)}
+
+
+def _sample_scanner(rng: np.random.Generator) -> dict:
+    """Where scanners differ: calibration (scale, offset), reconstruction kernel (in-plane blur),
+    slice thickness, acquisition grid (resampled to the output spacing), noise level and texture,
+    reconstruction field of view and its padding value."""
+    in_plane, slice_spacing = rng.uniform(0.5, 1.5), rng.uniform(0.5, 3.0)
+    return {"scale": rng.uniform(0.9, 1.1), "offset": rng.uniform(-30, 30),
+            "kernel_mm": rng.uniform(0.3, 0.9), "acquisition_mm": [in_plane, in_plane, slice_spacing],
+            "slice_thickness_mm": slice_spacing * rng.uniform(1.0, 1.5),
+            "noise": rng.uniform(10, 90), "noise_grain": rng.uniform(0.2, 0.8),
+            "fov_circle": bool(rng.random() < 0.5), "fov_radius_u": rng.uniform(0, 1),
+            "padding": float(rng.choice([-1024.0, -2048.0]))}
 
 
 def _frames(scene: dict, pose: np.ndarray, origin: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -340,14 +448,22 @@ def _frames(scene: dict, pose: np.ndarray, origin: np.ndarray) -> dict[str, tupl
     return frames
 
 
+def _transform(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``points @ matrix`` for (N, 3) points: einsum, since a multithreaded BLAS call on an
+    (N, 3) x (3, 3) product is ten times slower on a busy machine."""
+    return np.einsum("ij,jk->ik", points, matrix)
+
+
 def _local(points: np.ndarray, frame: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     rot, c = frame
-    return (points.astype(np.float32, copy=False) - c.astype(np.float32)) @ rot.astype(np.float32)
+    return _transform(points.astype(np.float32, copy=False) - c.astype(np.float32), rot.astype(np.float32))
 
 
 def _vertebra_world(points: np.ndarray, vert: dict, frame, *, regions: bool):
-    """Distance (far value outside its bounding box) and regions of one vertebra at world points."""
+    """Distance (far value outside its bounding box), regions and local y (anterior; far
+    posterior outside the box) of one vertebra at world points."""
     d = np.full(len(points), _FAR, np.float32)
+    y = np.full(len(points), -_FAR, np.float32)
     reg = np.zeros(len(points), np.uint8) if regions else None
     q = _local(points, frame)
     lo, hi = _local_bounds(vert["shape"], _warp_bound(vert["warp"]) + 4.0)
@@ -355,37 +471,58 @@ def _vertebra_world(points: np.ndarray, vert: dict, frame, *, regions: bool):
     if inside.size:
         dv, rv = _vertebra(_warp(q[inside], vert["warp"]), vert["shape"], regions=regions)
         d[inside] = dv
+        y[inside] = q[inside, 1]
         if regions:
             reg[inside] = rv
-    return d, reg
+    return d, reg, y
+
+
+def _ellipse_weight(q: np.ndarray, item: dict, sigma: float) -> np.ndarray:
+    """Blurred indicator of an elliptic cylinder ``item`` (centre, half axes in the xy plane)."""
+    d = _superellipse(q[:, 0] - item["center"][0], q[:, 1] - item["center"][1], *item["half"], 2.0)
+    return ndtr(-d / sigma)
 
 
 def _render(points: np.ndarray, scene: dict, frames: dict, sigma: float):
-    """HU (float32, noise-free), vertebra labels and central sub-regions at world ``points``."""
+    """HU (float32, noise-free, before the scanner), the cancellous-bone weight (where the
+    trabecular texture goes), vertebra labels and central sub-regions at world ``points``."""
     hu = scene["hu"]
     tissue = scene["tissue"]
     q3 = _local(points, frames["L3"])
-    d_env = _superellipse(q3[:, 0] - tissue["center"][0], q3[:, 1] - tissue["center"][1],
-                          tissue["half_width"], tissue["half_depth"], 2.0)
-    image = hu["fat"] + (hu["tissue"] - hu["fat"]) * ndtr(-d_env / sigma)
+    skin = tissue["skin"]
+    d_skin = _superellipse(q3[:, 0] - skin["center"][0], q3[:, 1] - skin["center"][1],
+                           skin["half_width"], skin["half_depth"], 2.0)
+    image = hu["air"] + (hu["fat"] - hu["air"]) * ndtr(-d_skin / sigma)
+    image += (hu["tissue"] - image) * ndtr(-(d_skin + tissue["fat_mm"]) / (sigma + 2.0))  # under subcutaneous fat
+    image += (hu["viscera"] - image) * ndtr((q3[:, 1] - tissue["viscera_y"]) / (sigma + 4.0))
+    for muscle in tissue["muscles"]:
+        image += (hu["muscle"] - image) * _ellipse_weight(q3, muscle, sigma)
+    for vessel in tissue["vessels"]:
+        image += (hu["vessel"] - image) * _ellipse_weight(q3, vessel, sigma)
     d_canal = _canal(q3, scene["L3"]["shape"]["canal"])
     image += (hu["csf"] - image) * ndtr(-d_canal / sigma)
     for name in ("L2", "L4"):
         d_disc = _disc(_local(points, frames[f"disc_{name}"]), scene["discs"][name])
         image += (hu["disc"] - image) * ndtr(-d_disc / sigma)
-    dists, regions = [], None
+    dists, ys, regions = [], [], None
     for name in ("L2", "L3", "L4"):
-        d, reg = _vertebra_world(points, scene[name], frames[name], regions=name == "L3")
+        d, reg, y = _vertebra_world(points, scene[name], frames[name], regions=name == "L3")
         dists.append(d)
+        ys.append(y)
         regions = reg if reg is not None else regions
     dists = np.stack(dists)
     owner = np.argmin(dists, axis=0)
-    d_bone = dists[owner, np.arange(len(points))]
+    every = np.arange(len(points))
+    d_bone = dists[owner, every]
     image += (hu["cortical"] - image) * ndtr(-d_bone / sigma)
-    image += (hu["cancellous"] - hu["cortical"]) * ndtr((-d_bone - hu["cortical_mm"]) / sigma)
+    # cortex ~1 mm over the body, thicker over the slender posterior elements (behind the body)
+    behind = ndtr(-np.stack(ys)[owner, every] / 3.0)
+    cortex = hu["cortical_mm"] + (hu["posterior_cortical_mm"] - hu["cortical_mm"]) * behind
+    cancellous = ndtr((-d_bone - cortex) / sigma)
+    image += (hu["cancellous"] - hu["cortical"]) * cancellous
     labels = np.where(d_bone < 0, owner + 21, 0).astype(np.uint8)
     subregions = np.where(labels == CENTRAL_LABEL, regions, 0).astype(np.uint8)
-    return image.astype(np.float32), labels, subregions
+    return image.astype(np.float32), cancellous.astype(np.float32), labels, subregions
 
 
 def _central_bounds(scene: dict, frames: dict, step: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
@@ -397,7 +534,7 @@ def _central_bounds(scene: dict, frames: dict, step: float = 1.5) -> tuple[np.nd
     corners = corners @ rot.T + c
     axes = [np.arange(a, b + step, step) for a, b in zip(corners.min(0), corners.max(0), strict=True)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    d, _ = _vertebra_world(grid, scene["L3"], frames["L3"], regions=False)
+    d, _, _ = _vertebra_world(grid, scene["L3"], frames["L3"], regions=False)
     inside = grid[d < 0]
     return inside.min(0) - step, inside.max(0) + step
 
@@ -441,7 +578,7 @@ def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", o
     fov = np.asarray(FOV_MM)
     # pose: resample until L3 fits inside the field of view with the margin
     for attempts in range(1, 101):  # noqa: B007 -- the count is reported in params
-        rotation_deg = [rng.uniform(-12, 12), rng.uniform(-12, 12), rng.uniform(-15, 15)]
+        rotation_deg = [rng.uniform(-8, 8), rng.uniform(-6, 6), rng.uniform(-10, 10)]
         frames = _frames(scene, _rotation(rotation_deg), origin)
         lo, hi = _central_bounds(scene, frames)
         slack = (fov - (hi - lo)) / 2 - MARGIN_MM
@@ -458,24 +595,22 @@ def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", o
     affine[:3, :3] = direction
     affine[:3, 3] = centre - direction @ ((shape - 1) / 2.0)
 
-    hu = scene["hu"]
-    sigma = math.sqrt(hu["blur_mm"] ** 2 + spacing**2 / 12.0)
+    sigma = math.sqrt(RENDER_BLUR_MM**2 + spacing**2 / 12.0)
     n = int(np.prod(shape))
     image = np.empty(n, np.float32)
+    cancellous = np.empty(n, np.float32)
     labels = np.empty(n, np.uint8)
     subregions = np.empty(n, np.uint8)
     ii, jj, kk = np.indices(tuple(shape), dtype=np.float32).reshape(3, -1)
     for start in range(0, n, _CHUNK):
         sl = slice(start, start + _CHUNK)
         ijk = np.stack([ii[sl], jj[sl], kk[sl]], 1)
-        points = (ijk @ affine[:3, :3].T.astype(np.float32) + affine[:3, 3].astype(np.float32))
-        image[sl], labels[sl], subregions[sl] = _render(points, scene, frames, sigma)
-    image = image.reshape(shape)
-    noise = np.random.default_rng(noise_seed).standard_normal(tuple(shape), dtype=np.float32)
-    noise = ndimage.gaussian_filter(noise, 0.5 * hu["blur_mm"] / spacing)
-    image += noise * np.float32(hu["noise"] / max(float(noise.std()), 1e-6))
-    image = np.clip(np.rint(image), -1024, 3071).astype(np.int16)
-    arrays = [image, labels.reshape(shape), subregions.reshape(shape)]
+        points = _transform(ijk, affine[:3, :3].T.astype(np.float32)) + affine[:3, 3].astype(np.float32)
+        image[sl], cancellous[sl], labels[sl], subregions[sl] = _render(points, scene, frames, sigma)
+    labels, subregions = labels.reshape(shape), subregions.reshape(shape)
+    image = _scan(image.reshape(shape), cancellous.reshape(shape), labels, scene, spacing,
+                  np.random.default_rng(noise_seed))
+    arrays = [image, labels, subregions]
 
     ornt = nib.orientations.ornt_transform(nib.orientations.io_orientation(affine), target)
     arrays = [np.ascontiguousarray(nib.orientations.apply_orientation(a, ornt)) for a in arrays]
@@ -485,8 +620,74 @@ def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", o
                      "version": GENERATOR_VERSION, "pose": {"rotation_deg": rotation_deg, "attempts": attempts,
                      "l3_rotation": _rotation(rotation_deg), "l3_origin": origin, "fov_centre": centre},
                      **scene})
+    params["sizes"] = vertebra_sizes(arrays[1] == CENTRAL_LABEL, affine, scene["L3"]["shape"]["morphometry"])
     return PhantomCase(name=name or f"phantom_{seed:03d}", image=arrays[0], labels=arrays[1],
                        subregions=arrays[2], affine=affine, params=params)
+
+
+def _scan(image: np.ndarray, cancellous: np.ndarray, labels: np.ndarray, scene: dict, spacing: float,
+          rng: np.random.Generator) -> np.ndarray:
+    """The scanner applied to the ideal HU volume (voxel axes = scanner axes, axis 2 = slices):
+    trabecular texture in the cancellous bone, calibration, anisotropic blur (kernel and slice
+    thickness), sampling on the acquisition grid with correlated noise, resampling (linear) to the
+    output grid, the reconstruction field of view; int16 HU."""
+    hu, sc = scene["hu"], scene["scanner"]
+    # trabecular texture: band-pass noise of grain ``texture_mm``, fading where voxels average it out
+    grain = hu["texture_mm"] / spacing
+    texture = ndimage.gaussian_filter(rng.standard_normal(image.shape, dtype=np.float32), max(grain, 0.35))
+    texture = np.tanh(1.5 * texture / max(float(texture.std()), 1e-6))
+    image += texture * cancellous * np.float32(hu["texture"] * min(1.0, grain) ** 1.5)
+    image = image * np.float32(sc["scale"]) + np.float32(sc["offset"])
+    acquisition = np.asarray(sc["acquisition_mm"], float)
+    # blur beyond the render's own: kernel in plane, slice profile (FWHM = thickness) along axis 2
+    # (a kernel no sharper than the acquisition grid, as reconstruction filters are)
+    in_plane = max(sc["kernel_mm"], 0.42 * acquisition[0])
+    kernel = np.array([in_plane, in_plane, math.hypot(in_plane, sc["slice_thickness_mm"] / 2.355)])
+    extra = np.sqrt(np.maximum(kernel**2 - RENDER_BLUR_MM**2, 0.0))
+    image = ndimage.gaussian_filter(image, extra / spacing, truncate=3.0)
+    # sample on the acquisition grid (where coarser than the output), add noise there, resample back
+    coarse = np.maximum(np.round(np.asarray(image.shape) * spacing / np.maximum(acquisition, spacing)), 2).astype(int)
+    resampled = not np.array_equal(coarse, image.shape)
+    if resampled:
+        image = ndimage.zoom(image, coarse / np.asarray(image.shape), order=1, grid_mode=False)
+    noise = ndimage.gaussian_filter(rng.standard_normal(image.shape, dtype=np.float32), sc["noise_grain"])
+    image += noise * np.float32(sc["noise"] / max(float(noise.std()), 1e-6))
+    if resampled:
+        image = ndimage.zoom(image, np.asarray(labels.shape) / np.asarray(image.shape), order=1, grid_mode=False)
+        image = image[tuple(slice(0, s) for s in labels.shape)]
+    image = np.clip(np.rint(image), -1024, 3071).astype(np.int16)
+    if sc["fov_circle"]:  # circular reconstruction FOV (in the slice plane) clear of the central vertebra
+        ij = np.argwhere((labels == CENTRAL_LABEL).any(axis=2))
+        centre = (np.asarray(image.shape[:2]) - 1) / 2.0
+        near = np.sqrt(((ij - centre) ** 2).sum(1)).max() + MARGIN_MM / spacing
+        far = np.linalg.norm(centre)
+        if near < far:
+            radius = near + sc["fov_radius_u"] * (far - near)
+            gi, gj = np.ogrid[: image.shape[0], : image.shape[1]]
+            outside = (gi - centre[0]) ** 2 + (gj - centre[1]) ** 2 > radius**2
+            image[outside] = np.int16(sc["padding"])
+    return image
+
+
+def vertebra_sizes(mask: np.ndarray, affine: np.ndarray, morphometry: dict | None = None) -> dict:
+    """Measured size of one vertebra mask (mm, world axes as the affine gives them, voxel
+    extents): left-right / anterior-posterior / superior-inferior extents, how far the most
+    posterior voxel (spinous-process tip) lies behind the mask centroid and the most lateral one
+    (transverse-process tip) beside it; ``morphometry`` (the sampled measures) is added as is."""
+    ijk = np.argwhere(mask).astype(float)
+    world = ijk @ np.asarray(affine)[:3, :3].T + np.asarray(affine)[:3, 3]
+    voxel = np.linalg.norm(np.asarray(affine)[:3, :3], axis=0)
+    ras = nib.orientations.io_orientation(affine)  # world axis of each voxel axis
+    step = np.zeros(3)
+    step[ras[:, 0].astype(int)] = voxel
+    extent = world.max(0) - world.min(0) + step
+    centroid = world.mean(0)
+    out = {"width_lr": extent[0], "depth_ap": extent[1], "height_si": extent[2],
+           "sp_tip_posterior": centroid[1] - world[:, 1].min(),
+           "tp_tip_lateral": np.abs(world[:, 0] - centroid[0]).max()}
+    if morphometry is not None:
+        out.update({f"morphometry_{k}": v for k, v in morphometry.items()})
+    return _plain({k: round(float(v), 2) for k, v in out.items()})
 
 
 def dataset_metadata(seed: int, spacing: float, orientation: str, cases: list[str]) -> dict:
@@ -507,7 +708,9 @@ def case_seed(seed: int, index: int) -> int:
 def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float = 2.0, *,
                           orientation: str = "RAS", progress: bool = False) -> list[str]:
     """Write ``cases`` phantoms as a folder dataset (``dataset.json``, ``images/``, ``labels/``,
-    ``subregions/``; see :mod:`data_modules.datasets.folder`) atomically: everything is built in
+    ``subregions/``; see :mod:`data_modules.datasets.folder`; plus ``params.json``, every case's
+    generator parameters, and ``sizes.csv``, the measured size of each L3 (:func:`vertebra_sizes`),
+    also logged per case) atomically: everything is built in
     a temporary sibling folder renamed to ``out`` at the end. Case i uses seed
     :func:`case_seed` (seed, i). Returns the case names. Refuses an existing non-empty ``out``."""
     out = Path(out)
@@ -524,14 +727,25 @@ def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float
     with atomic_dir(out) as tmp:
         for sub in ("images", "labels", "subregions"):
             (tmp / sub).mkdir()
-        all_params = {}
+        all_params, sizes = {}, []
         for i in iterator:
             case = make_phantom(case_seed(seed, i), spacing, orientation=orientation, name=names[i])
             save_nifti(case.image, case.affine, tmp / "images" / f"{case.name}.nii.gz")
             save_nifti(case.labels, case.affine, tmp / "labels" / f"{case.name}.nii.gz")
             save_nifti(case.subregions, case.affine, tmp / "subregions" / f"{case.name}.nii.gz")
             all_params[case.name] = case.params
+            size = case.params["sizes"]
+            sizes.append({"case": case.name, **size})
+            log.info("%s: L3 %.0f x %.0f x %.0f mm (LR x AP x SI), spinous tip %.0f mm behind the centroid, "
+                     "transverse tip %.0f mm beside it", case.name, size["width_lr"], size["depth_ap"],
+                     size["height_si"], size["sp_tip_posterior"], size["tp_tip_lateral"])
+            if progress:
+                iterator.set_postfix_str(f"L3 {size['width_lr']:.0f}x{size['depth_ap']:.0f}x{size['height_si']:.0f} mm")
         meta = dataset_metadata(seed, spacing, orientation, names)
         (tmp / "dataset.json").write_text(json.dumps(meta, indent=1) + "\n")
         (tmp / "params.json").write_text(json.dumps(all_params) + "\n")
+        with open(tmp / "sizes.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(sizes[0]))
+            writer.writeheader()
+            writer.writerows(sizes)
     return names

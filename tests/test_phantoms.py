@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import nibabel as nib
@@ -12,7 +13,19 @@ from scipy import ndimage
 from skimage.measure import euler_number, marching_cubes
 
 from data_modules.datasets.folder import read_folder_dataset
-from data_modules.phantoms import FOV_MM, MARGIN_MM, case_seed, make_phantom, write_phantom_dataset
+from data_modules.phantoms import (
+    FOV_MM,
+    LUMBAR_MORPHOMETRY,
+    MARGIN_MM,
+    SP_SCALE,
+    SUBJECT_SCALE,
+    TP_SCALE,
+    _sample_scene,
+    case_seed,
+    make_phantom,
+    vertebra_sizes,
+    write_phantom_dataset,
+)
 from gnnreg import SUBREGIONS
 
 ID = {name: i + 1 for i, name in enumerate(SUBREGIONS)}
@@ -83,16 +96,52 @@ def test_sides_and_anteroposterior_order_in_world(case):
     assert c["SP"][2] < c["VB"][2]  # the spinous process points a little inferiorly
 
 
-def test_sizes_in_lumbar_range(case):
+def test_sizes_follow_the_morphometry(case):
+    """The body, transverse-process span and spinous process measured on the voxels match the
+    sampled morphometry (published level means times the subject's scale)."""
+    m = case.params["L3"]["shape"]["morphometry"]
+    extra = {"tp_span": TP_SCALE, "sp_length": SP_SCALE}
+    for key, mean in LUMBAR_MORPHOMETRY["L3"].items():
+        low, high = extra.get(key, (1.0, 1.0))
+        assert mean * SUBJECT_SCALE[0] * low * 0.85 <= m[key] <= mean * SUBJECT_SCALE[1] * high * 1.15, key
     vb = _local(case, case.subregions == ID["VB"])
     width, depth, height = vb.max(0) - vb.min(0) + 2.0  # + one voxel: extents of voxel centres
-    assert 38 <= width <= 56 and 25 <= depth <= 40 and 19 <= height <= 32
+    assert width == pytest.approx(m["body_width"], abs=4.5)
+    assert depth == pytest.approx(m["body_depth"], abs=4.5)
+    assert height == pytest.approx(m["body_height"], abs=4.5)
     right, left = _local(case, case.subregions == ID["RTP"]), _local(case, case.subregions == ID["LTP"])
-    span = right[:, 0].max() - left[:, 0].min()
-    assert 65 <= span + 2.0 <= 95
+    assert right[:, 0].max() - left[:, 0].min() + 2.0 == pytest.approx(m["tp_span"], abs=6.0)
     sp = _local(case, case.subregions == ID["SP"])
-    assert 20 <= sp[:, 1].max() - sp[:, 1].min() <= 40
-    assert 5 <= sp[:, 0].max() - sp[:, 0].min() + 2.0 <= 13  # about 8 mm thick
+    assert 4 <= sp[:, 0].max() - sp[:, 0].min() + 2.0 <= 13  # about 7 mm thick
+
+
+def test_sizes_cover_the_real_lumbar_range():
+    """Whole-vertebra extents over ten seeds span the range measured on the real CTs
+    (TotalSegmentator L1-L5, TPTBox L3: 72-99 x 78-93 x 42-54 mm, spinous tip 47-61 mm behind the
+    centroid, transverse tips up to 54 mm beside it), large vertebrae included, and are logged."""
+    sizes = [make_phantom(seed, 3.0).params["sizes"] for seed in range(10)]
+    get = {k: np.array([s[k] for s in sizes]) for k in sizes[0]}
+    lr, ap, si = get["width_lr"], get["depth_ap"], get["height_si"]
+    assert lr.min() <= 78 and lr.max() >= 95  # small to large (>= 95 mm transverse span)
+    assert 70 <= lr.min() and lr.max() <= 106
+    assert ap.min() <= 82 and ap.max() >= 90 and 74 <= ap.min() and ap.max() <= 100
+    assert si.min() <= 45 and si.max() >= 52 and 39 <= si.min() and si.max() <= 60
+    assert 44 <= get["sp_tip_posterior"].min() and get["sp_tip_posterior"].max() <= 64
+    assert get["sp_tip_posterior"].max() >= 55
+    assert 35 <= get["tp_tip_lateral"].min() and get["tp_tip_lateral"].max() <= 56
+    # the measured width is the sampled transverse span (plus rotation and rounding)
+    np.testing.assert_allclose(lr, get["morphometry_tp_span"], atol=9.0)
+
+
+def test_vertebra_sizes_of_a_known_box():
+    mask = np.zeros((20, 30, 10), bool)
+    mask[2:12, 5:25, 3:8] = True  # 10 x 20 x 5 voxels
+    affine = np.diag([2.0, 1.0, 3.0, 1.0])
+    s = vertebra_sizes(mask, affine)
+    assert (s["width_lr"], s["depth_ap"], s["height_si"]) == (20.0, 20.0, 15.0)
+    assert s["sp_tip_posterior"] == pytest.approx(9.5) and s["tp_tip_lateral"] == pytest.approx(9.0)
+    lps = vertebra_sizes(mask[::-1], np.diag([-2.0, 1.0, 3.0, 1.0]))  # same box, flipped axis
+    assert lps["width_lr"] == 20.0
 
 
 def test_neighbours_partial_and_l3_inside_with_margin(case):
@@ -118,10 +167,56 @@ def test_intensities_cortex_cancellous_soft_tissue(case):
     dist = ndimage.distance_transform_edt(case.labels == 0) * 2.0
     soft = (dist > 6) & (dist < 14)
     cortex, cancellous, tissue = np.median(img[shell]), np.median(img[inner]), np.median(img[soft])
-    assert cortex > cancellous + 100 > tissue + 150
-    assert 120 <= cancellous <= 330 and -20 <= tissue <= 110
-    assert np.median(img[:4, :4, :]) < -50  # fat in the corners of the field of view
-    assert np.isfinite(img).all() and 15 <= np.std(img[:4, :4, :]) <= 50  # CT-like noise
+    assert cortex > cancellous + 75 and cancellous > tissue
+    assert 20 <= cancellous <= 330 and -130 <= tissue <= 80
+    assert np.isfinite(img).all() and img.min() >= -2048 and img.max() <= 3071
+
+
+@pytest.fixture(scope="module")
+def fine():
+    return make_phantom(5, 1.0)
+
+
+def test_thin_bright_cortex_over_textured_cancellous_bone(fine):
+    """Real CT shows vertebral bodies as a ~1 mm bright shell over darker, textured cancellous
+    bone: the brightest layer of the body is its outer millimetre, 3-4 mm deep the HU are back at
+    the interior's, and the interior varies more than the fluid in the canal (texture + noise
+    against noise alone)."""
+    img = fine.image.astype(float)
+    vb = fine.subregions == ID["VB"]
+    depth = ndimage.distance_transform_edt(vb)  # mm at 1 mm spacing
+    layers = [np.median(img[(depth > a) & (depth <= a + 1)]) for a in range(6)]
+    interior = np.median(img[depth > 6])
+    assert int(np.argmax(layers)) == 0 and layers[0] > interior + 200
+    assert abs(layers[3] - interior) < 0.15 * (layers[0] - interior)  # the shell is thin
+    canal = fine.params["L3"]["shape"]["canal"]
+    q = _local(fine, np.ones(fine.image.shape, bool)).reshape(*fine.image.shape, 3)
+    height = fine.params["L3"]["shape"]["body"]["height"]
+    csf = ((q[..., 0] / canal["half_width"]) ** 2 + ((q[..., 1] - canal["y"]) / canal["half_depth"]) ** 2 < 0.35) \
+        & (np.abs(q[..., 2]) < height / 3) & (fine.labels == 0)
+    assert csf.sum() > 1000
+    assert np.std(img[depth > 6]) > 1.3 * np.std(img[csf])
+
+
+def test_scanner_appearance_varies_between_cases():
+    cases = [make_phantom(seed, 3.0) for seed in range(6)]
+    scanners = [c.params["scanner"] for c in cases]
+    for sc in scanners:
+        assert 0.5 <= sc["acquisition_mm"][0] <= 1.5 and 0.5 <= sc["acquisition_mm"][2] <= 3.0
+        assert sc["slice_thickness_mm"] >= sc["acquisition_mm"][2]
+        assert 0.9 <= sc["scale"] <= 1.1 and -30 <= sc["offset"] <= 30
+    padded = [bool((c.image[:2, :2] <= -1024).all()) for c in cases]  # circular FOV: padded corners
+    assert any(padded) and not all(padded)
+    noise = []
+    for c in cases:  # robust high-pass amplitude in soft tissue away from bone and padding
+        img = c.image.astype(float)
+        away = (ndimage.distance_transform_edt(c.labels == 0) * 3.0 > 12) & (img > -900)
+        noise.append(np.median(np.abs(img - ndimage.uniform_filter(img, 3))[away]))
+    assert max(noise) > 2 * min(noise)  # noise levels differ
+    # disc spaces from narrow (endplates almost in contact) to healthy: the sampled scenes of 40 seeds
+    gaps = [_sample_scene(np.random.default_rng(seed))["discs"][n]["height"] - 2.0 for seed in range(40)
+            for n in ("L2", "L4")]
+    assert 2.5 <= min(gaps) < 4.0 and 10.0 < max(gaps) <= 12.0
 
 
 @pytest.mark.parametrize(("orientation", "oblique", "spacing"), [("PIR", 0.0, 3.0), ("LPS", 0.0, 3.0),
@@ -176,6 +271,14 @@ def test_write_phantom_dataset_layout(tmp_path):
         assert np.array_equal(np.asanyarray(imgs["images"].dataobj), expected.image)
         assert np.array_equal(np.asanyarray(imgs["labels"].dataobj), expected.labels)
         assert np.array_equal(np.asanyarray(imgs["subregions"].dataobj), expected.subregions)
+    with open(out / "sizes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["case"] for r in rows] == names
+    for row, name in zip(rows, names, strict=True):
+        expected = make_phantom(case_seed(4, names.index(name)), 3.0, orientation="PIR").params["sizes"]
+        assert {k: float(v) for k, v in row.items() if k != "case"} == expected
+        assert 60 <= expected["width_lr"] <= 110
+    assert set(json.loads((out / "params.json").read_text())) == set(names)
     records = read_folder_dataset(out)
     assert [r.case for r in records] == names and all(r.subregions is not None for r in records)
 
