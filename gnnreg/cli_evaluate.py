@@ -37,6 +37,9 @@ def parser() -> argparse.ArgumentParser:
                    help="also run NiftyReg reg_f3d with these similarities (NiftyReg-SSD, NiftyReg-NMI)")
     p.add_argument("--niftyreg-threads", type=int, default=1)
     p.add_argument("--niftyreg-affine-init", action="store_true", help="reg_aladin affine initialisation first")
+    p.add_argument("--affine-icp", nargs="*", default=[], choices=["unet", "gt"],
+                   help="also run Affine ICP of the two surfaces: 'unet' from the first checkpoint's U-Net masks "
+                        "(image-only), 'gt' from the label masks (uses the ground truth)")
     p.add_argument("--centre-alignment", action="store_true",
                    help="also report the no-registration floor: the reference placed at each vertebra centre")
     p.add_argument("--split", default="test", help="which split to evaluate (default: test)")
@@ -51,13 +54,14 @@ def cmd_evaluate(argv: list[str]) -> int:
 
     data_overrides, rest = split_data_overrides(argv)
     args = parser().parse_args(rest)
-    if not args.checkpoint and not args.niftyreg and not args.centre_alignment:
-        parser().error("give at least one --checkpoint, --niftyreg or --centre-alignment")
+    if not args.checkpoint and not args.niftyreg and not args.centre_alignment and not args.affine_icp:
+        parser().error("give at least one --checkpoint, --niftyreg, --affine-icp or --centre-alignment")
     if args.name and len(args.name) != len(args.checkpoint):
         parser().error("--name must be given once per --checkpoint")
     rep = run_evaluation(args.config, args.out, checkpoints=args.checkpoint, names=args.name,
                          niftyreg=args.niftyreg, niftyreg_threads=args.niftyreg_threads,
                          niftyreg_affine_init=args.niftyreg_affine_init, centre_alignment=args.centre_alignment,
+                         affine_icp=args.affine_icp,
                          split=args.split, n_pairs=args.n_pairs, seed=args.seed, wandb=args.wandb,
                          data_overrides=data_overrides)
     print_report(rep, args.out)

@@ -14,6 +14,7 @@ from scipy.spatial import cKDTree
 from gnnreg.atomic import atomic_write
 from gnnreg.evaluation import figures
 from gnnreg.evaluation.runner import EvaluationResults, Reference, item_world
+from gnnreg.evaluation.stats import paired_tests
 from gnnreg.evaluation.tables import table_subregion_hd, table_tre, table_vertebra_segmentation, write_table
 from gnnreg.mesh.io import labels_to_colors, write_ply
 
@@ -59,6 +60,42 @@ def summary(results: EvaluationResults) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def tre_comparisons(results: EvaluationResults, alpha: float = 0.001) -> pd.DataFrame:
+    """Paired t-tests of every "Ours..." row against every other row, on the mean TRE over the
+    sub-regions of each target vertebra (TRE-reference) and of each ordered pair (TRE-pair),
+    Bonferroni-corrected over all the comparisons made (:func:`gnnreg.evaluation.stats.paired_tests`).
+
+    One row per (task, Ours row, other row): ``n``, both means, ``mean_diff`` (other - Ours; > 0:
+    Ours is better), ``t``, ``p``, ``p_bonferroni``, ``significant`` and ``ours_better`` (the
+    fraction of vertebrae or pairs where Ours' TRE is lower)."""
+    cols = ["task", "ours", "other", "n", "ours_mean", "other_mean", "mean_diff", "t", "p", "p_bonferroni",
+            "significant", "ours_better"]
+    rows = []
+    for task, df in (("TRE-reference", results.tre_reference), ("TRE-pair", results.tre_pair)):
+        if df.empty:
+            continue
+        per_case = df.groupby(["method", "case"], sort=False)["value"].mean().reset_index()
+        per_case["metric"] = task
+        wide = per_case.pivot(index="case", columns="method", values="value")
+        methods = list(pd.unique(per_case["method"]))
+        for ours in (m for m in methods if m.startswith("Ours")):
+            others = [m for m in methods if m != ours and not m.startswith("Ours")]
+            if not others:
+                continue
+            keep = per_case[per_case["method"].isin([ours, *others])]
+            tests = paired_tests(keep, reference=ours, alpha=alpha)
+            for _, t in tests.iterrows():
+                pair = wide[[ours, t["method"]]].dropna()
+                rows.append({"task": task, "ours": ours, "other": t["method"], "n": int(t["n"]),
+                             "ours_mean": float(pair[ours].mean()), "other_mean": float(pair[t["method"]].mean()),
+                             "mean_diff": float(t["mean_diff"]), "t": float(t["t"]), "p": float(t["p"]),
+                             "ours_better": float((pair[ours] < pair[t["method"]]).mean())})
+    out = pd.DataFrame(rows, columns=[c for c in cols if c not in ("p_bonferroni", "significant")])
+    out["p_bonferroni"] = np.minimum(1.0, out["p"] * len(out))
+    out["significant"] = out["p_bonferroni"] < alpha
+    return out[cols]
+
+
 def write_report(results: EvaluationResults, out_dir: str | Path, items: list[dict], reference: Reference,
                  faces: np.ndarray, methods: list[str], info: dict | None = None,
                  wandb_run=None) -> dict:
@@ -70,6 +107,11 @@ def write_report(results: EvaluationResults, out_dir: str | Path, items: list[di
     tables = build_tables(results, methods)
     for stem, table in tables.items():
         write_table(table, out / "tables", stem)
+    comparisons = tre_comparisons(results)
+    if not comparisons.empty:
+        _csv(comparisons, out / "tables" / "tre_tests.csv")
+        with atomic_write(out / "tables" / "tre_tests.md") as tmp:
+            tmp.write_text(comparisons.to_markdown(index=False, floatfmt=".3g") + "\n")
     figs = []
     if not results.tre_reference.empty:
         figs.append(figures.tre_boxplot(results.tre_reference, out / "figures" / "tre_reference_boxplot.png",
@@ -104,4 +146,4 @@ def write_report(results: EvaluationResults, out_dir: str | Path, items: list[di
         wandb_run.log({f"eval/{stem}": wandb.Table(dataframe=t.cells().reset_index()) for stem, t in tables.items()}
                       | {"eval/summary": wandb.Table(dataframe=summ)}
                       | {f"eval/{p.stem}": wandb.Image(str(p)) for p in figs})
-    return {"tables": tables, "summary": summ, "figures": figs}
+    return {"tables": tables, "summary": summ, "figures": figs, "tre_tests": comparisons}

@@ -1,4 +1,4 @@
-"""The paper's evaluation of trained models (and NiftyReg, and the centre-alignment floor) on one
+"""The paper's evaluation of trained models (and NiftyReg, Affine ICP, and the centre-alignment floor) on one
 split of a config's data, written to a run folder: what ``gnnreg evaluate`` runs and what the
 experiment runner runs after each fit.
 
@@ -21,11 +21,14 @@ __all__ = ["print_report", "run_evaluation"]
 
 def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence[str | Path] = (),
                    names: Sequence[str] = (), niftyreg: Sequence[str] = (), niftyreg_threads: int = 1,
-                   niftyreg_affine_init: bool = False, centre_alignment: bool = False, split: str = "test",
+                   niftyreg_affine_init: bool = False, centre_alignment: bool = False,
+                   affine_icp: Sequence[str] = (), split: str = "test",
                    n_pairs: int = 100, seed: int = 0, wandb: bool = False,
                    data_overrides: Sequence[str] = ()) -> dict:
     """Evaluate each checkpoint (row name ``names[k]``, default: the model's own), NiftyReg with each
-    similarity in ``niftyreg`` and, with ``centre_alignment``, the no-registration floor on the
+    similarity in ``niftyreg``, Affine ICP on each surface in ``affine_icp`` (``unet``: the first
+    checkpoint's U-Net masks; ``gt``: the label masks; :mod:`gnnreg.registration.affine_icp`) and,
+    with ``centre_alignment``, the no-registration floor on the
     ``split`` of ``config``'s data (``data_overrides``: ``--data.KEY VALUE`` pairs); write the run
     folder ``out`` and return :func:`~gnnreg.evaluation.report.write_report`'s dict. Raises
     ``ValueError``/``FileNotFoundError`` naming the file on bad input."""
@@ -46,11 +49,13 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
     items = [dm.dataset_for(split)[i] for i in range(len(dm.samples.get(split, [])))]
     if len(items) == 0:
         raise ValueError(f"{config}: the '{split}' split has no vertebrae")
-    methods, versions = [], {}
+    methods, versions, segmenters = [], {}, []
     for k, ckpt in enumerate(checkpoints):
         module = load_module(ckpt)
         check_compatible(module, dm, ckpt)
         methods.append(module.registration_method(dm, name=names[k] if names else None))
+        if hasattr(module, "pose_stage"):  # a CNN-GNN: its U-Net segments for Affine ICP
+            segmenters.append(module)
     if niftyreg:
         from gnnreg.baselines.methods import NiftyRegMethod
 
@@ -60,6 +65,13 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
             versions[m.name] = m.version()
             methods.append(m)
     ref = dm.reference_mesh
+    for surface in affine_icp:
+        from gnnreg.registration.affine_icp import AffineICPMethod
+
+        if surface == "unet" and not segmenters:
+            raise ValueError("--affine-icp unet needs a --checkpoint of Ours (its U-Net gives the masks)")
+        methods.append(AffineICPMethod(ref.verts, ref.faces, dm.preprocess.crop_size, dm.preprocess.spacing,
+                                       surface, module=segmenters[0] if segmenters else None))
     if centre_alignment:
         from gnnreg.registration.identity import CentreAlignment
 
@@ -87,6 +99,11 @@ def print_report(rep: dict, out: str | Path) -> None:
 
     for stem, table in rep["tables"].items():
         print(f"\n## {stem}\n\n{table.caption}\n\n{table.to_markdown()}")
+    tests = rep.get("tre_tests")
+    if tests is not None and not tests.empty:
+        print("\n## tre_tests\n\nPaired t-tests (Bonferroni, alpha = 0.001) of each Ours row against each other row, "
+              "on the mean TRE per vertebra / pair; mean_diff = other - Ours (> 0: Ours better).\n")
+        print(tests.to_markdown(index=False, floatfmt=".3g"))
     print(f"\nwrote {out}/(metrics, tables, figures, meshes)")
     summ = rep["summary"].set_index("method")
     print(json.dumps({m: {k: round(float(v), 3) for k, v in r.items() if np.isfinite(v)}
