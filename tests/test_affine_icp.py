@@ -6,12 +6,12 @@ import pandas as pd
 import pytest
 import torch
 from scipy import stats
+from test_icp import _bumpy_mesh
 
 from gnnreg.evaluation.report import tre_comparisons
 from gnnreg.evaluation.runner import EvaluationResults
 from gnnreg.mesh import frames, icp
 from gnnreg.registration.affine_icp import AffineICPMethod
-from test_icp import _bumpy_mesh
 
 CROP, SPACING = (40, 40, 28), 2.0
 
@@ -64,7 +64,8 @@ def test_tre_comparisons_test_each_ours_row_against_each_baseline_on_case_means(
     nifty, icp_ = ours + rng.normal(0.5, 0.3, 12), ours + rng.normal(-0.2, 0.3, 12)
     out = tre_comparisons(_results({"Ours": ours, "Ours + pose": pose, "NiftyReg-SSD": nifty, "Affine ICP": icp_}))
     assert list(zip(out["ours"], out["other"], strict=True)) == [
-        ("Ours", "NiftyReg-SSD"), ("Ours", "Affine ICP"), ("Ours + pose", "NiftyReg-SSD"), ("Ours + pose", "Affine ICP")]
+        ("Ours", "NiftyReg-SSD"), ("Ours", "Affine ICP"),
+        ("Ours + pose", "NiftyReg-SSD"), ("Ours + pose", "Affine ICP")]
     row = out.iloc[2]
     # case mean = value + 0.5 (the two sub-regions), the same shift for both: the test is on the raw values
     expected = stats.ttest_rel(nifty, pose)
