@@ -26,9 +26,9 @@ STEP = 100  # cpu-profile schedules: delay, voxel and edge weights all well insi
 
 def _reference_state(verts, faces):
     try:
+        from gnnreg.model.reference import ReferenceState
+    except ImportError:  # older checkouts kept it in the LightningModule
         from gnnreg.lightning_module import ReferenceState
-    except ImportError:  # moved out of the LightningModule (issue 14)
-        from gnnreg.registration.reference import ReferenceState
     return ReferenceState(verts, faces)
 
 

@@ -21,6 +21,7 @@ from gnnreg.model import (
     params_to_matrix,
     sample_features,
 )
+from gnnreg.model.sampling import trilinear
 from gnnreg.model.unet import ResidualBlock3D
 
 torch.set_num_threads(2)
@@ -157,6 +158,30 @@ def test_sampling_border_padding_and_errors():
         sample_features([_index_map()], far, far, [], m2n)
     with pytest.raises(ValueError, match="feature_maps"):
         sample_features([_index_map()[0]], far, far, [0.0], m2n)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_sampling_split_over_threads_matches_one_grid_sample(threads):
+    """One crop's points are split into a chunk per thread (the CPU kernel parallelises over the
+    batch only): the same values, and the same gradients for the map and the points."""
+    gen = torch.Generator().manual_seed(0)
+    fmap = torch.randn((1, 3, 7, 6, 5), generator=gen, dtype=torch.float64, requires_grad=True)
+    grid = (torch.rand((1, 1, 301, 3, 3), generator=gen, dtype=torch.float64) * 2.4 - 1.2).requires_grad_()
+    ref = torch.nn.functional.grid_sample(fmap, grid, mode="bilinear", padding_mode="border",
+                                          align_corners=True)[:, :, 0].permute(0, 2, 3, 1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        out = trilinear(fmap, grid)
+    finally:
+        torch.set_num_threads(before)
+    assert out.shape == ref.shape == (1, 301, 3, 3)
+    torch.testing.assert_close(out, ref, rtol=0, atol=0)
+    weights = torch.randn(ref.shape, generator=gen, dtype=torch.float64)
+    expected = torch.autograd.grad((ref * weights).sum(), [fmap, grid])
+    got = torch.autograd.grad((out * weights).sum(), [fmap, grid])
+    for g, e in zip(got, expected, strict=True):
+        torch.testing.assert_close(g, e, rtol=1e-12, atol=1e-12)
 
 
 # ---------------------------------------------------------------- graph convolution (Eq. 1)

@@ -75,10 +75,34 @@ def sample_features(
             raise ValueError(
                 f"feature_maps: expected (B={batch}, C, D, H, W) maps, got shape {tuple(fmap.shape)}"
             )
-        out = F.grid_sample(
-            fmap, grid.to(fmap.dtype), mode="bilinear", padding_mode="border",
-            align_corners=frames.ALIGN_CORNERS,
-        )  # (B, C, 1, V, K)
-        sampled.append(out[:, :, 0].permute(0, 2, 3, 1))  # (B, V, K, C)
+        sampled.append(trilinear(fmap, grid.to(fmap.dtype)))  # (B, V, K, C)
     feats = torch.cat(sampled, dim=-1)
     return feats.reshape(batch, verts_model.shape[1], -1)
+
+
+def trilinear(fmap: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """``phi`` of Eq. 3: ``grid_sample`` of ``fmap`` (B, C, D, H, W) at ``grid`` (B, 1, V, K, 3)
+    (normalised (x, y, z), trilinear, border padding), returned as (B, V, K, C).
+
+    The CPU kernel of 3-D ``grid_sample`` (forward and backward) parallelises over the batch
+    only, so a single crop would use one core. On the CPU a batch of one is therefore split into
+    one chunk of points per thread, sampled from the map expanded (a view) to that many batch
+    entries: every point's value is computed exactly as before, and the gradient of the map is
+    the sum of the chunks' (the same terms, summed in another order).
+    """
+    batch, _, n_verts, n_alpha, _ = grid.shape
+    chunks = torch.get_num_threads() if fmap.device.type == "cpu" and batch == 1 else 1
+    points = n_verts * n_alpha
+    chunks = max(1, min(chunks, points // 256))  # each chunk keeps enough points to pay its way
+    if chunks == 1:
+        out = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="border", align_corners=frames.ALIGN_CORNERS)
+        return out[:, :, 0].permute(0, 2, 3, 1)
+    per_chunk = -(-points // chunks)
+    flat = grid.reshape(points, 3)
+    flat = torch.cat([flat, flat.new_zeros(per_chunk * chunks - points, 3)])  # padding points, dropped below
+    out = F.grid_sample(
+        fmap.expand(chunks, *fmap.shape[1:]), flat.reshape(chunks, 1, per_chunk, 1, 3), mode="bilinear",
+        padding_mode="border", align_corners=frames.ALIGN_CORNERS,
+    )  # (chunks, C, 1, per_chunk, 1)
+    out = out[:, :, 0, :, 0].permute(0, 2, 1).reshape(chunks * per_chunk, -1)[:points]
+    return out.reshape(1, n_verts, n_alpha, -1)
