@@ -2,7 +2,10 @@
 ordered pairs of N test vertebrae (N = 5, 10, 20).
 
 "Ours" needs N network passes and then N^2 interpolators (Phi over the deformed meshes); NiftyReg
-needs N^2 reg_f3d runs; VoxelMorph N^2 forward passes. Network weights do not change the cost, so
+needs N^2 reg_f3d runs; VoxelMorph N^2 forward passes; Affine ICP N surfaces and N^2 ICP fits.
+"Ours" is timed as the paper's method (``pose_init: none``); the classical pose stage it may add
+(issue 11) is timed on its own per vertebra: marching cubes of the mask plus the ICP, which is
+what a trained model adds to each network pass. Network weights do not change the cost, so
 untrained models with the profile's architecture are timed on real prepared phantom crops.
 
     python benchmarks/registration_speed.py --data data/phantoms [--profile cpu] [--n 5 10 20]
@@ -35,6 +38,8 @@ def main() -> None:
     from gnnreg.baselines.methods import NiftyRegMethod
     from gnnreg.baselines.voxelmorph import VoxelMorphModule
     from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.model.pose_stage import PoseStage, surface_from_logits
+    from gnnreg.registration.affine_icp import AffineICPMethod
     from gnnreg.registration.ours import GNNRegMethod
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -55,13 +60,15 @@ def main() -> None:
     items = [ds[i] for i in range(n_max)]
     spacing = dm.preprocess.spacing
     ours = GNNRegModule(spacing_mm=spacing, **{k: v for k, v in cfg["model"]["init_args"].items()
-                                                if k != "spacing_mm"})
+                                                if k not in ("spacing_mm", "pose_init")})
     ours.set_data(dm)
     vxm_cfg = yaml.safe_load((ROOT / "configs" / "baselines" / "voxelmorph_bce_ssd.yaml").read_text())
     vxm = VoxelMorphModule(spacing_mm=spacing, **vxm_cfg["model"]["init_args"])
     vxm.set_data(dm)
     methods = {"Ours": GNNRegMethod(ours, dm.preprocess.crop_size, spacing),
                "VoxelMorph": vxm.registration_method(dm)}
+    ref = dm.reference_mesh
+    methods["Affine ICP (GT masks)"] = AffineICPMethod(ref.verts, ref.faces, dm.preprocess.crop_size, spacing, "gt")
     if not args.skip_niftyreg:
         methods["NiftyReg-SSD"] = NiftyRegMethod.from_datamodule(dm)
     print(f"profile {args.profile}: crop {tuple(dm.preprocess.crop_size)} at {spacing} mm, "
@@ -91,6 +98,16 @@ def main() -> None:
             per_pair.append(mean)
             totals[n] = (mean * len(pairs), limit < len(pairs))
         rows.append((name, min(per_pair), _rss_gib(), rss0, totals))
+    # the pose stage per vertebra: the mask's surface (marching cubes) + ICP, as in a network pass
+    mode = cfg["model"]["init_args"].get("pose_init", "none")
+    stage = PoseStage(mode if mode != "none" else "affine", dm.preprocess.crop_size, spacing)
+    ref_model = ours.reference.verts_model
+    pose_times = []
+    for item in items:
+        logits = item["mask"][0].numpy() * 2.0 - 1.0
+        t = time.perf_counter()
+        stage(ref_model, [surface_from_logits(logits, dm.preprocess.crop_size, spacing)])
+        pose_times.append(time.perf_counter() - t)
     header = " | ".join(f"all pairs N={n} (s)" for n in args.n)
     # peak RSS is the process's high-water mark after the method ran (methods run in this order)
     print(f"\n| method | time per pair (s) | process peak RSS (GiB) | {header} |")
@@ -98,6 +115,9 @@ def main() -> None:
     for name, pp, rss, _, totals in rows:
         cells = [f"{totals[n][0]:.1f}{' est.' if totals[n][1] else ''}" if n in totals else "-" for n in args.n]
         print(f"| {name} | {pp:.3f} | {rss:.2f} | " + " | ".join(cells) + " |")
+    median = sorted(pose_times)[len(pose_times) // 2]
+    print(f"\npose stage ({stage.mode}: surface of the mask + ICP) per vertebra: median {median:.3f} s, "
+          f"max {max(pose_times):.3f} s over {len(pose_times)} vertebrae")
 
 
 if __name__ == "__main__":

@@ -1,9 +1,12 @@
 """``gnnreg demo``: the main job on embedded data, end to end.
 
-generate phantom CTs -> prepare -> train "Ours" (the chosen profile) -> train one learning baseline
--> evaluate Ours, the baseline, NiftyReg-SSD (when its binaries are installed) and the
-centre-alignment floor on the held-out phantoms -> print the paper's tables. Re-running resumes:
-finished trainings are not repeated (``--ckpt_path last``) and existing phantoms are reused.
+generate phantom CTs -> prepare -> train "Ours" twice: the paper's method (no pose stage) and the
+profile's default with the classical pose stage ("Ours + pose init", issue 11) -> train one
+learning baseline -> evaluate them, NiftyReg-SSD and -NMI (when the binaries are installed), Affine
+ICP on the U-Net's masks and on the label masks, and the centre-alignment floor, on the same
+held-out phantoms and pairs -> print the paper's tables and the paired t-tests of each Ours row
+against every other row. Re-running resumes: finished trainings are not repeated
+(``--ckpt_path last``) and existing phantoms are reused.
 """
 
 from __future__ import annotations
@@ -29,6 +32,12 @@ def _fit(config_args: list[str], data: list[str], run_dir: Path, extra: list[str
         args += ["--ckpt_path", "last"]  # resume, or return at once when it had finished
     run_lightning(args)
     return run_dir / "checkpoints" / "last.ckpt"
+
+
+def _pose_on(config: Path) -> bool:
+    import yaml
+
+    return yaml.safe_load(config.read_text())["model"]["init_args"].get("pose_init", "none") != "none"
 
 
 def cmd_demo(argv: list[str]) -> int:
@@ -58,10 +67,16 @@ def cmd_demo(argv: list[str]) -> int:
     t = _step("preparing vertebrae (crops, meshes, sub-regions, reference mesh)")
     cmd_prepare(["--config", str(config), *data])
     print(f"    {time.perf_counter() - t:.0f} s")
-    t = _step(f"training Ours ({args.profile} profile)")
-    ours = _fit(["--config", str(config)], data, args.out / "ours", ["--trainer.enable_progress_bar", "true", *extra])
-    print(f"    {time.perf_counter() - t:.0f} s")
-    checkpoints, names = [ours], ["Ours"]
+    paper = ROOT / "configs" / "ablations" / "paper_method.yaml"
+    checkpoints, names = [], []
+    for label, configs, run in (("Ours", [config, paper], "ours"), ("Ours + pose init", [config], "ours_pose")):
+        if label != "Ours" and not _pose_on(config):
+            continue  # a profile without the pose stage: its default is the paper's method
+        t = _step(f"training {label} ({args.profile} profile)")
+        checkpoints.append(_fit([a for c in configs for a in ("--config", str(c))], data, args.out / run,
+                                ["--trainer.enable_progress_bar", "true", *extra]))
+        names.append(label)
+        print(f"    {time.perf_counter() - t:.0f} s")
     if args.baseline != "none":
         from gnnreg.experiments.registry import get as experiment
 
@@ -78,12 +93,13 @@ def cmd_demo(argv: list[str]) -> int:
         from gnnreg.baselines.niftyreg import find_binaries
 
         find_binaries()
-        niftyreg = ["ssd"]
+        niftyreg = ["ssd", "nmi"]
     except Exception as exc:  # noqa: BLE001 -- NiftyReg is optional: say why it is skipped
         print(f"    NiftyReg skipped: {str(exc).splitlines()[0]}")
     t = _step("evaluating on the held-out phantoms (reference->target and pairwise TRE, Dice/HD/ASSD)")
     rep = run_evaluation(config, args.out / "evaluation", checkpoints=checkpoints, names=names, niftyreg=niftyreg,
-                         centre_alignment=True, n_pairs=args.n_pairs, data_overrides=data)
+                         affine_icp=["unet", "gt"], centre_alignment=True, n_pairs=args.n_pairs,
+                         data_overrides=data)
     print_report(rep, args.out / "evaluation")
     print(f"    {time.perf_counter() - t:.0f} s")
     print(f"\ndemo finished in {(time.perf_counter() - t0) / 60:.1f} min; results in {args.out}/evaluation/")

@@ -1,4 +1,4 @@
-# wandb sweep over Table 3: every ablation row x seeds 0 and 1 (grid, 18 runs).
+# wandb sweep over Table 3: every ablation row x seeds 0 and 1 (grid, 20 runs).
 #   wandb sweep sweeps/ablations.yaml        # prints the sweep id
 #   wandb agent <entity>/<project>/<id>      # run from the repository root with the venv active
 # Each run is `gnnreg experiment sweep-agent --name=<name> --seed=<seed>` (python -m gnnreg.cli_experiments
@@ -21,6 +21,6 @@ command:
 parameters:
   name:
     values: [ours, variable_ref, no_normal_features, constant_lambda_vox, classical_chamfer, laplacian,
-             no_disp_reg, constant_lambda_edge, ours_global]
+             no_disp_reg, constant_lambda_edge, ours_global, ours_pose]
   seed:
     values: [0, 1]

@@ -39,6 +39,7 @@ EXPECTED_CHANGES = {
     "constant_lambda_edge": {"model.init_args.edge_schedule": 1.0},
     "ours_global": {"model.init_args.global_pose": "similarity", "data.init_args.augment_rotation_deg": 10.0,
                     "data.init_args.augment_scale": 0.05},
+    "ours_pose": {"model.init_args.pose_init": "affine"},
 }
 
 
@@ -76,7 +77,7 @@ def test_registry_rows_match_the_tables_and_files_exist():
         for path in exp.config_paths():
             assert path.is_file(), path
     for exp in registry.ABLATIONS:
-        first = exp.config_paths()[0].read_text().splitlines()[0]
+        first = exp.config_paths()[-1].read_text().splitlines()[0]  # the row's own override
         assert first.startswith("# ") and "Table 3 row" in first, exp.name
     with pytest.raises(ValueError, match="unknown experiment 'nope'.*ours"):
         registry.get("nope")
@@ -86,7 +87,11 @@ def test_registry_rows_match_the_tables_and_files_exist():
 def test_each_ablation_changes_exactly_its_keys(profile):
     spec = registry.get_profile(profile)
     base = flatten(resolved(spec.base_configs() + registry.get("ours").config_paths()))
-    assert base == flatten(resolved(spec.base_configs()))  # "ours" is the profile itself
+    profile_cfg = flatten(resolved(spec.base_configs()))
+    # "ours" is the profile itself with the paper's method (no pose stage, whatever the default)
+    assert base["model.init_args.pose_init"] == "none"
+    changed = {k for k in set(base) | set(profile_cfg) if base.get(k) != profile_cfg.get(k)}
+    assert changed <= {"model.init_args.pose_init"}
     for exp in registry.ABLATIONS:
         cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
         assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}

@@ -45,8 +45,8 @@ __all__ = [
     "write_table",
 ]
 
-#: Row order of Table 3 (the paper's), then our extra row "Ours + global" (ours with a learnt
-#: global pre-alignment), which is optional.
+#: Row order of Table 3 (the paper's), then our extra rows "Ours + global" (ours with a learnt
+#: global pre-alignment) and "Ours + pose init" (the classical ICP pose stage), which are optional.
 ABLATION_METHODS: tuple[str, ...] = (
     "Ours",
     "Variable ref.",
@@ -57,6 +57,7 @@ ABLATION_METHODS: tuple[str, ...] = (
     "w/o disp. reg.",
     "Constant λ_edge",
     "Ours + global",
+    "Ours + pose init",
 )
 
 #: Metrics where a larger value is better; every other metric is a distance.

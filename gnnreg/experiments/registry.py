@@ -42,15 +42,19 @@ class Experiment:
         return [ROOT / c for c in self.configs]
 
 
-def _ablation(name: str, label: str) -> Experiment:
-    return Experiment(name, label, (f"configs/ablations/{name}.yaml",))
+def _ablation(name: str, label: str, paper_method: bool = True) -> Experiment:
+    """A Table 3 row: the paper's method (``configs/ablations/paper_method.yaml``: no pose stage,
+    whatever the profile's default) then the row's own override; ``paper_method=False`` for our
+    rows that set the pose stage themselves."""
+    base = ("configs/ablations/paper_method.yaml",) if paper_method else ()
+    return Experiment(name, label, (*base, f"configs/ablations/{name}.yaml"))
 
 
 def _baseline(name: str, label: str) -> Experiment:
     return Experiment(name, label, (f"configs/baselines/{name}.yaml",), group="baseline")
 
 
-#: Table 3, in the paper's row order, then our extra row "Ours + global".
+#: Table 3, in the paper's row order, then our extra rows "Ours + global" and "Ours + pose init".
 ABLATIONS: tuple[Experiment, ...] = (
     _ablation("ours", "Ours"),
     _ablation("variable_ref", "Variable ref."),
@@ -61,6 +65,7 @@ ABLATIONS: tuple[Experiment, ...] = (
     _ablation("no_disp_reg", "w/o disp. reg."),
     _ablation("constant_lambda_edge", "Constant λ_edge"),
     _ablation("ours_global", "Ours + global"),
+    _ablation("ours_pose", "Ours + pose init", paper_method=False),
 )
 
 #: The appendix TRE tables' baselines, in the paper's row order (after "Ours").
