@@ -14,17 +14,36 @@ pedicles), combined by a polynomial smooth-min (blend ``BLEND_MM``) and with the
 A voxel's sub-region is the part whose primitive is the most inside (smallest distance; ties go
 to the part listed first in :data:`gnnreg.SUBREGIONS`), so the ten labels partition the mask.
 
+Size. The parts' dimensions come from published lumbar morphometry
+(:data:`LUMBAR_MORPHOMETRY`: vertebral body width/depth/height, pedicle width/height, canal
+width/depth, transverse-process span, spinous-process length for L1-L5) times a subject scale
+(:data:`SUBJECT_SCALE`, shared by the three vertebrae of a case), with extra spread of the
+transverse and spinous processes (:data:`TP_SCALE`, :data:`SP_SCALE`). Over seeds the L3's
+whole-vertebra extents cover those measured on the real CTs (72-99 mm left-right, 78-93 mm
+anterior-posterior, 42-54 mm superior-inferior), large vertebrae (>= 95 mm span) included; each
+case's measured size (:func:`vertebra_sizes`) is in its ``params["sizes"]`` and in the dataset's
+``sizes.csv``.
+
 Variability. Every part has its own size and angle jitter (left and right sampled separately),
 the vertebra is posed (rotation about each axis, offset inside the field of view) and warped by a
-smooth random displacement of a few low-frequency sine modes (:func:`_warp`).
+smooth random displacement of a few low-frequency sine modes (:func:`_warp`). Disc spaces range
+from narrow (endplates nearly in contact) to healthy; the inferior articular processes sit inside
+the superior ones of the vertebra below (facet joints in contact).
 
-Intensities (HU). Fat outside a soft-tissue cylinder, CSF in the canal, discs between the bodies,
-bone with a ~1 mm cortical shell over cancellous bone. The Gaussian blur of the scanner (sigma
-``blur_mm``) plus the partial-volume box of a voxel are applied analytically on the signed
-distance d: a layer boundary at depth t contributes ``(I_in - I_out) * Phi((-d - t) / sigma)``
-with ``sigma^2 = blur^2 + spacing^2 / 12`` (exact for a locally flat surface), so a 2 mm
-phantom shows the same anatomy as a 0.5 mm one without staircase aliasing. Spatially correlated
-Gaussian noise is added last.
+Intensities (HU), as real CT shows them. Soft tissue (subcutaneous fat, then a fat/muscle mix
+with psoas, erector spinae and quadratus lumborum muscles, aorta and vena cava, plain or
+contrast-enhanced, viscera in front, air behind the skin), CSF in the canal, discs, and bone: a
+thin bright cortex (0.6-1.4 mm over the body, 1.2-2.5 mm over the slender posterior elements) over
+cancellous bone of lower density with a trabecular-like texture (band-pass noise of 0.6-1.2 mm
+grain). The anatomy is rendered analytically on the signed distance d: a layer boundary at depth
+t contributes ``(I_in - I_out) * Phi((-d - t) / sigma)`` with ``sigma^2 = RENDER_BLUR_MM^2 +
+spacing^2 / 12`` (exact for a locally flat surface), so a 2 mm phantom shows the same anatomy as a
+0.5 mm one without staircase aliasing. Then the scanner (:func:`_scan`), randomised where real
+scanners differ: calibration scale and offset, in-plane reconstruction kernel and slice thickness
+(anisotropic blur), an acquisition grid of 0.5-1.5 mm in plane and 0.5-3 mm between slices with
+spatially correlated noise of random level and grain added there, linear resampling to the output
+spacing, and (half the cases) a circular reconstruction field of view with padding outside it,
+always clear of L3 by :data:`MARGIN_MM`.
 
 Orientation. The scene is defined in world (RAS mm) coordinates; the voxel grid is a box of
 :data:`FOV_MM` around the central vertebra, optionally tilted (``oblique_deg``) and stored in any
@@ -394,7 +413,7 @@ def _sample_scene(rng: np.random.Generator) -> dict:
                    "tissue": rng.uniform(-90, 20), "viscera": rng.uniform(15, 45),
                    "vessel": rng.choice([rng.uniform(30, 60), rng.uniform(150, 320)]),
                    "csf": rng.uniform(0, 25), "air": -1000.0, "cortical_mm": rng.uniform(0.6, 1.4),
-                   "posterior_cortical_mm": rng.uniform(2.0, 3.5)}
+                   "posterior_cortical_mm": rng.uniform(1.2, 2.5)}
     scene["scanner"] = _sample_scanner(rng)
     return _plain(scene)
 
