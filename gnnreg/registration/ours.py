@@ -94,3 +94,20 @@ class DirectPairwiseMethod(GNNRegMethod):
         moved, _ = self.deform(target, torch.as_tensor(src_model, dtype=torch.float32),
                                torch.as_tensor(np.asarray(mesh.faces), dtype=torch.long))
         return PiecewiseLinearInterpolator(src_world, moved)
+
+
+class PredictedSurfacePairwiseMethod(GNNRegMethod):
+    """Pairwise registration without the fixed reference in between, image-only (our variant,
+    issue 11): the source's own predicted surface -- the reference deformed onto the source image
+    -- is the network's input mesh for the target image (posed onto the target's U-Net mask first
+    when the model has the pose stage), so a pair costs one network pass and carries one
+    correspondence error instead of the two of the path through the reference."""
+
+    def __init__(self, module, crop_size, spacing: float, name: str = "Ours (predicted-surface pairwise)"):
+        super().__init__(module, crop_size, spacing, name)
+
+    def pairwise(self, source: dict, target: dict) -> PointTransfer:
+        src_world = self._predict(source)[0]
+        src_model = frames.apply_affine(np.linalg.inv(source["model_to_world"].double().numpy()), src_world)
+        moved, _ = self.deform(target, torch.as_tensor(src_model, dtype=torch.float32), self.reference.faces.cpu())
+        return PiecewiseLinearInterpolator(src_world, moved)
