@@ -260,6 +260,10 @@ def _fit_step_time(cfg, module, batch, steps: int) -> float:
                             log_every_n_steps=tr.get("log_every_n_steps", 50), logger=loggers,
                             callbacks=[times], enable_checkpointing=False, enable_model_summary=False,
                             enable_progress_bar=False, num_sanity_val_steps=0, default_root_dir=tmp)
+        with contextlib.suppress(ImportError):  # what gnnreg fit sets after creating its Trainer
+            from gnnreg.lightning_cli import torch_settings
+
+            torch_settings()
         loader = torch.utils.data.DataLoader(Repeat(), batch_size=1, collate_fn=collate)
         module.setup = lambda stage: None  # the reference is set already
         trainer.fit(module, train_dataloaders=loader)

@@ -19,6 +19,7 @@ from importlib import metadata
 from pathlib import Path
 
 import lightning as L
+import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.loggers import CSVLogger
@@ -127,7 +128,16 @@ class GNNRegCLI(LightningCLI):
         configured = trainer_cfg.get("callbacks") or []
         configured = [configured] if isinstance(configured, Callback) else list(configured)
         kwargs["callbacks"] = configured + callbacks
-        return super().instantiate_trainer(**kwargs)
+        trainer = super().instantiate_trainer(**kwargs)
+        torch_settings()
+        return trainer
+
+
+def torch_settings() -> None:
+    """Torch settings of every fit, applied after the Trainer set its deterministic mode:
+    that mode also makes torch fill every new tensor with NaN (to expose reads of uninitialised
+    memory, which no op here makes), about 5 % of a cpu-profile training step."""
+    torch.utils.deterministic.fill_uninitialized_memory = False
 
 
 def _plain(cfg) -> dict:
