@@ -44,7 +44,7 @@ class GNNRegMethod(RegistrationMethod):
         self.name = name
         self._cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def deform(self, item: dict, verts_model=None, faces=None) -> tuple[np.ndarray, np.ndarray]:
         """(deformed vertices in world mm, segmentation logits) for one item."""
         image = item["image"][None].to(self.module.device)
