@@ -1,6 +1,7 @@
-# CPU profile: 2 mm, 48x48x32 crops (the paper's 96 x 96 x 64 mm field of view), small networks and
-# the paper's schedules compressed in time (same arctan shapes, step constants /25), so a 2-core run
-# of a few minutes trains. Differs from configs/paper.yaml only in values.
+# CPU profile: 2 mm, 56x56x32 crops (112 x 112 x 64 mm: the largest real lumbar vertebra, 99 x 93 x
+# 54 mm on the real CTs, plus the 2-voxel random offset on every side), small networks and the
+# paper's schedules compressed in time (same arctan shapes, step constants /25), so a 2-core run of
+# a few minutes trains. Differs from configs/paper.yaml only in values.
 seed_everything: 0
 run_dir: runs/cpu
 trainer:
@@ -43,8 +44,9 @@ data:
     root: data/phantoms
     cache_dir: .cache/gnnreg
     spacing: 2.0
-    crop_size: [48, 48, 32]
+    crop_size: [56, 56, 32]
     margin: 2
+    crop_centre: bbox   # the vertebra's bounding-box centre (or: centroid)
     reference_vertices: 1500
     reference_smoothing: 30
     split: {train: 0.7, val: 0.1, test: 0.2}

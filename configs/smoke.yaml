@@ -44,6 +44,7 @@ data:
     spacing: 3.0
     crop_size: [32, 32, 22]
     margin: 1
+    crop_centre: bbox   # the vertebra's bounding-box centre (or: centroid)
     reference_vertices: 0   # no decimation: 3 mm surfaces are small already
     reference_smoothing: 30
     split: {train: 3, val: 1, test: 2}   # subject counts, normalised: 6 phantoms -> 3/1/2

@@ -56,11 +56,17 @@ class SampleCache:
     def _index_path(self, record: CaseRecord, key: str) -> Path:
         return self.root / "cases" / f"{record.case}.{key}.json"
 
-    def get(self, record: CaseRecord, key: str) -> list[Path] | None:
+    def index(self, record: CaseRecord, key: str) -> dict | None:
+        """A case's index entry: ``samples`` (file names), ``skipped`` (the problem of every
+        vertebra that could not be prepared) and ``cut`` (vertebra -> fraction outside the crop)."""
         index = self._index_path(record, key)
-        if not index.is_file():
+        return json.loads(index.read_text()) if index.is_file() else None
+
+    def get(self, record: CaseRecord, key: str) -> list[Path] | None:
+        index = self.index(record, key)
+        if index is None:
             return None
-        files = [self.root / "samples" / f for f in json.loads(index.read_text())["samples"]]
+        files = [self.root / "samples" / f for f in index["samples"]]
         return files if all(f.is_file() for f in files) else None
 
     def put(self, record: CaseRecord, key: str, samples: list[VertebraSample]) -> list[Path]:
@@ -73,7 +79,10 @@ class SampleCache:
             paths.append(path)
         index = self._index_path(record, key)
         with atomic_write(index) as tmp:
-            tmp.write_text(json.dumps({"case": record.case, "samples": [p.name for p in paths]}))
+            tmp.write_text(json.dumps({
+                "case": record.case, "samples": [p.name for p in paths],
+                "skipped": [str(err) for err in getattr(samples, "skipped", [])],
+                "cut": {s.vertebra: s.cut_fraction for s in samples if s.cut_fraction > 0}}))
         return paths
 
 

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 from data_modules.cache import SampleCache, case_key, digest, load_sample
 from data_modules.dataset import VertebraDataset, collate, crop_item
 from data_modules.errors import DataError
-from data_modules.preprocess import PreprocessConfig, prepare_case
+from data_modules.preprocess import SKIP_WARNING, PreprocessConfig, cut_warning, prepare_case
 from data_modules.records import CaseRecord
 from data_modules.reference import ReferenceMesh, build_reference
 from data_modules.splits import split_subjects
@@ -37,6 +37,10 @@ class VertebraDataModule(L.LightningDataModule):
         crop_size: crop in voxels, (R, A, S) axis order (paper's 128x192x192 = [192, 192, 128]).
         margin: extra voxels stored around the crop; training crops are offset by up to this
             many voxels from the vertebral centre (the paper's random crop).
+        crop_centre: where crops are centred: ``bbox`` (the vertebra's world bounding-box
+            centre) or ``centroid`` (its voxel centroid); see :mod:`data_modules.preprocess`.
+        strict: fail the dataset (:class:`DataError`) for a vertebra that cannot be prepared,
+            instead of skipping it with a warning.
         vertebrae: names to use (e.g. ``[L1, L2, L3, L4, L5]``); ``None`` = every complete one.
         reference_case / reference_vertebra: the training vertebra whose surface becomes the
             reference mesh; ``None`` = drawn from the training split with ``seed``.
@@ -61,6 +65,8 @@ class VertebraDataModule(L.LightningDataModule):
         hu_window: list[float] = (-1000.0, 2000.0),
         image_order: int = 1,
         mesh_smoothing: int = 10,
+        crop_centre: str = "bbox",
+        strict: bool = False,
         vertebrae: list[str] | None = None,
         reference_case: str | None = None,
         reference_vertebra: str | None = None,
@@ -82,7 +88,8 @@ class VertebraDataModule(L.LightningDataModule):
         self.preprocess = PreprocessConfig(
             spacing=float(spacing), crop_size=tuple(int(c) for c in crop_size), margin=int(margin),
             hu_window=tuple(float(h) for h in hu_window), image_order=int(image_order),
-            mesh_smoothing=int(mesh_smoothing))
+            mesh_smoothing=int(mesh_smoothing), crop_centre=str(crop_centre))
+        self.strict = bool(strict)
         self.vertebrae = list(vertebrae) if vertebrae else None
         self.reference_case = reference_case
         self.reference_vertebra = reference_vertebra
@@ -122,11 +129,24 @@ class VertebraDataModule(L.LightningDataModule):
             paths = self.cache.get(rec, key)
             if paths is None:
                 bar.set_postfix_str(rec.case)
-                paths = self.cache.put(rec, key, prepare_case(rec, self.preprocess, self.vertebrae))
+                prepared = prepare_case(rec, self.preprocess, self.vertebrae, strict=self.strict)
+                paths = self.cache.put(rec, key, prepared)
+            else:
+                self._repeat_warnings(rec, self.cache.index(rec, key))
             out[rec.case] = paths
         self._records = {r.case: r for r in records}
         self._prepared_paths = out
         return out
+
+    def _repeat_warnings(self, record: CaseRecord, index: dict) -> None:
+        """A cached case says again what preparing it said: its cut and skipped vertebrae (and a
+        strict run fails on a skipped one, as preparing it would have)."""
+        for vertebra, cut in index.get("cut", {}).items():
+            log.warning(cut_warning(record.labels, vertebra, cut, self.preprocess))
+        for problem in index.get("skipped", []):
+            if self.strict:
+                raise DataError(None, problem)
+            log.warning(SKIP_WARNING, problem)
 
     def setup(self, stage: str | None = None) -> None:
         if self.samples:

@@ -2,11 +2,23 @@
 
 Reorientation, resampling and cropping happen in ONE interpolation: the crop is a RAS-aligned
 isotropic grid (``spacing`` mm, ``crop_size`` voxels in (R, A, S) axis order) centred on the
-vertebra's centroid, and every crop voxel is sampled from the source volume at its world
-position (``scipy.ndimage.map_coordinates``). Any source orientation or oblique direction cosines
+vertebra (``crop_centre``: the centre of its world bounding box by default, or its voxel centroid),
+and every crop voxel is sampled from the source volume at its world position
+(``scipy.ndimage.affine_transform``). Any source orientation or oblique direction cosines
 therefore land in the same canonical frame. The crop is stored ``margin`` voxels larger on every
 side so training can draw the paper's random offset "from the vertebral center" without going
 back to the source.
+
+Crop centre. A lumbar vertebra's posterior elements (spinous process 47-61 mm behind the mask
+centroid on the real CTs) pull its bounding box 9-15 mm posterior of the centroid, so a crop centred
+on the centroid wastes its anterior part and cuts the spinous process; the bounding-box centre
+balances the crop around the anatomy. A vertebra larger than the crop is still prepared: marching
+cubes closes its surface at the crop boundary, sub-region labels are looked up with clamping, and
+one warning names the file, the vertebra and the fraction of its voxels outside the network's crop
+(``VertebraSample.cut_fraction``). A vertebra that cannot be prepared at all (absent, cut off by
+the image border, empty after resampling, no surface, no sub-region label) is skipped with a
+warning naming it, or, with ``strict``, fails the case with a :class:`DataError` naming the file
+and the vertebra.
 
 The ground-truth surface is marching cubes + Laplacian smoothing of the resampled mask, kept in
 world mm (``crop_to_world`` maps crop voxels to world); vertex sub-region labels come from a voxel
@@ -34,7 +46,11 @@ from gnnreg.mesh.surface import mask_to_mesh
 log = logging.getLogger(__name__)
 
 #: bump when the output of this module changes, so cached entries are rebuilt
-PREPROCESS_VERSION = 1
+PREPROCESS_VERSION = 2
+#: where a crop is centred: the vertebra's world bounding-box centre or its voxel centroid
+CROP_CENTRES = ("bbox", "centroid")
+#: the warning of a vertebra that cannot be prepared (its DataError, then this)
+SKIP_WARNING = "%s; vertebra skipped (with --strict this fails the dataset)"
 
 
 @dataclass(frozen=True)
@@ -45,7 +61,12 @@ class PreprocessConfig:
     hu_window: tuple[float, float] = (-1000.0, 2000.0)
     image_order: int = 1
     mesh_smoothing: int = 10
+    crop_centre: str = "bbox"
     version: int = PREPROCESS_VERSION
+
+    def __post_init__(self):
+        if self.crop_centre not in CROP_CENTRES:
+            raise ValueError(f"crop_centre: expected one of {CROP_CENTRES}, got {self.crop_centre!r}")
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -74,6 +95,13 @@ class VertebraSample:
     targets: dict[str, np.ndarray] = field(default_factory=dict)  # name -> world xyz
     source_affine: np.ndarray | None = None
     source_shape: tuple[int, int, int] | None = None
+    #: fraction of the vertebra's source voxels outside the (centred) network crop
+    cut_fraction: float = 0.0
+
+    @property
+    def crop_centre(self) -> np.ndarray:
+        """World centre (mm) of the crop: the vertebra centre it was prepared around."""
+        return frames.apply_affine(self.crop_to_world, (np.asarray(self.image.shape) - 1) / 2.0)
 
     def to_npz_dict(self) -> dict[str, np.ndarray]:
         d = {k: np.asarray(v) for k, v in self.__dict__.items()
@@ -94,6 +122,7 @@ class VertebraSample:
             kw[k] = str(kw[k])
         kw["label"] = int(kw["label"])
         kw["margin"] = int(kw["margin"])
+        kw["cut_fraction"] = float(kw.get("cut_fraction", 0.0))
         kw["source_shape"] = tuple(int(x) for x in kw["source_shape"])
         kw.setdefault("subregion", None)
         return cls(targets=targets, **kw)
@@ -141,14 +170,19 @@ def check_pair(image: Volume, labels: Volume) -> None:
         raise DataError(labels.path, f"label map affine differs from the image's ({image.path})")
 
 
-def select_vertebrae(record: CaseRecord, labels: Volume, requested: list[str] | None) -> list[tuple[str, int]]:
-    """The vertebrae of a case to prepare: the requested names (each must be present and
-    complete) or every labelled vertebra not cut off by the image border (skipped ones are
-    logged by name)."""
+def select_vertebrae(record: CaseRecord, labels: Volume,
+                     requested: list[str] | None) -> tuple[list[tuple[str, int]], list[DataError]]:
+    """The vertebrae of a case to prepare and the problems of those that cannot be.
+
+    With ``requested`` names, each must be present and not cut off by the image border; an absent
+    or cut-off one is returned as a :class:`DataError` naming the file and the vertebra (an
+    unknown name is a configuration error and raises at once). Without, every labelled vertebra
+    not cut off by the image border is chosen (the others are logged by name: partial neighbours
+    at an image's edge are normal)."""
     present = {int(v) for v in np.unique(labels.array) if v != 0}
     if not present:
         raise DataError(labels.path, "empty mask: the label map has no labelled voxel")
-    chosen = []
+    chosen, problems = [], []
     if requested:
         for name in requested:
             try:
@@ -156,11 +190,12 @@ def select_vertebrae(record: CaseRecord, labels: Volume, requested: list[str] | 
             except KeyError:
                 raise DataError(labels.path, f"unknown vertebra name {name!r} for this dataset's labels") from None
             if value not in present:
-                raise DataError(labels.path, f"requested vertebra {name} (label {value}) is absent")
-            if touches_border(labels.array == value):
-                raise DataError(labels.path, f"requested vertebra {name} is cut off by the image border")
-            chosen.append((name, value))
-        return chosen
+                problems.append(DataError(labels.path, f"vertebra {name} (label {value}) is absent"))
+            elif touches_border(labels.array == value):
+                problems.append(DataError(labels.path, f"vertebra {name} is cut off by the image border"))
+            else:
+                chosen.append((name, value))
+        return chosen, problems
     for value in sorted(present):
         name = record.label_names.get(value)
         if name is None:
@@ -170,7 +205,26 @@ def select_vertebrae(record: CaseRecord, labels: Volume, requested: list[str] | 
             log.warning("%s: vertebra %s is cut off by the image border; skipped", labels.path, name)
             continue
         chosen.append((name, value))
-    return chosen
+    return chosen, problems
+
+
+def crop_centre_world(affine: np.ndarray, ijk: np.ndarray, how: str = "bbox") -> np.ndarray:
+    """World centre (mm) of a vertebra given its voxel indices ``ijk`` (N, 3) in a volume with
+    voxel -> world ``affine``: the centre of the world (RAS-aligned, like the crop) bounding box of
+    its voxel centres (``how="bbox"``) or their mean (``"centroid"``)."""
+    if how not in CROP_CENTRES:
+        raise ValueError(f"crop_centre: expected one of {CROP_CENTRES}, got {how!r}")
+    world = frames.apply_affine(affine, np.asarray(ijk, dtype=np.float64))
+    return (world.min(axis=0) + world.max(axis=0)) / 2.0 if how == "bbox" else world.mean(axis=0)
+
+
+def outside_fraction(world: np.ndarray, centre: np.ndarray, crop_size: tuple[int, int, int],
+                     spacing: float) -> float:
+    """Fraction of the world points (N, 3) outside the crop of ``crop_size`` voxels of
+    ``spacing`` mm centred on ``centre`` (the union of its voxel boxes)."""
+    vox = frames.world_to_voxel(crop_grid(centre, crop_size, spacing), np.asarray(world, dtype=np.float64))
+    outside = np.any((vox < -0.5) | (vox > np.asarray(crop_size) - 0.5), axis=1)
+    return float(outside.mean())
 
 
 def available_targets(verts: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]:
@@ -203,9 +257,29 @@ def _subregion_ids(record: CaseRecord, subregions: Volume) -> np.ndarray:
     return lut[subregions.array]
 
 
-def prepare_case(record: CaseRecord, cfg: PreprocessConfig,
-                 vertebrae: list[str] | None = None) -> list[VertebraSample]:
-    """Prepare every selected vertebra of one case (see module docstring)."""
+def cut_warning(path, vertebra: str, cut: float, cfg: PreprocessConfig) -> str:
+    """The one warning about a vertebra that leaves the network's crop (file, vertebra, fraction)."""
+    crop_mm = " x ".join(f"{c * cfg.spacing:g}" for c in cfg.crop_size)
+    return (f"{path}: vertebra {vertebra}: {cut:.2%} of its voxels lie outside the {crop_mm} mm crop "
+            f"(centred on its {cfg.crop_centre}); prepared with its surface closed at the crop boundary")
+
+
+class PreparedCase(list):
+    """The prepared vertebrae of one case (a list of :class:`VertebraSample`); ``skipped`` holds
+    the :class:`DataError` of every requested vertebra that could not be prepared."""
+
+    def __init__(self, samples=(), skipped=()):
+        super().__init__(samples)
+        self.skipped: list[DataError] = list(skipped)
+
+
+def prepare_case(record: CaseRecord, cfg: PreprocessConfig, vertebrae: list[str] | None = None,
+                 strict: bool = False) -> PreparedCase:
+    """Prepare every selected vertebra of one case (see module docstring).
+
+    A bad file fails the case (:class:`DataError`). A vertebra that cannot be prepared is skipped
+    with a warning naming the file, the vertebra and the problem, or with ``strict`` raises that
+    :class:`DataError`."""
     from data_modules.hu import detect_hu_offset
 
     image = load_volume(record.image)
@@ -220,24 +294,42 @@ def prepare_case(record: CaseRecord, cfg: PreprocessConfig,
         check_pair(image, subreg)
         subreg = Volume(_subregion_ids(record, subreg), subreg.affine, subreg.path)
     planes = read_planes(record.planes) if record.planes is not None else None
-    out = []
-    for name, value in select_vertebrae(record, labels, vertebrae):
+    out = PreparedCase()
+
+    def skip(err: DataError) -> None:
+        if strict:
+            raise err
+        log.warning(SKIP_WARNING, err)
+        out.skipped.append(err)
+
+    chosen, problems = select_vertebrae(record, labels, vertebrae)
+    for err in problems:
+        skip(err)
+    for name, value in chosen:
         binary = Volume((labels.array == value).astype(np.float32), labels.affine, labels.path)
-        out.append(_prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value))
+        try:
+            out.append(_prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value))
+        except DataError as err:
+            skip(err)
+        except ValueError as err:  # geometry failures (surface, labels): name the file and the vertebra
+            skip(DataError(labels.path, f"vertebra {name}: {err}"))
     return out
 
 
 def _prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value) -> VertebraSample:
     ijk = np.argwhere(binary.array > 0)
-    center = frames.apply_affine(binary.affine, ijk.mean(axis=0))
+    center = crop_centre_world(binary.affine, ijk, cfg.crop_centre)
+    cut = outside_fraction(frames.apply_affine(binary.affine, ijk), center, cfg.crop_size, cfg.spacing)
+    if cut > 0:
+        log.warning(cut_warning(binary.path, name, cut, cfg))
     shape = tuple(int(s) + 2 * cfg.margin for s in cfg.crop_size)
     crop_to_world = crop_grid(center, shape, cfg.spacing)
     img = resample_to_grid(image, crop_to_world, shape, cfg.image_order, cval=cfg.hu_window[0])
     mask = resample_to_grid(binary, crop_to_world, shape, order=1) > 0.5
     if not mask.any():
         raise DataError(binary.path, f"vertebra {name}: empty mask after resampling to {cfg.spacing} mm")
-    mesh = mask_to_mesh(mask, crop_to_world, smoothing_iterations=cfg.mesh_smoothing,
-                        name=f"{binary.path} [{name}]")
+    # marching cubes on the one-voxel-padded mask closes a surface cut by the crop at its boundary
+    mesh = mask_to_mesh(mask, crop_to_world, smoothing_iterations=cfg.mesh_smoothing, name="surface")
     verts = np.asarray(mesh.vertices)
     labels = None
     if planes is not None:
@@ -249,7 +341,9 @@ def _prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value) -
         sub[~mask] = 0
         if not sub.any():
             raise DataError(subreg.path, f"vertebra {name}: no sub-region label inside its mask")
-        labels = vertex_labels_from_volume(frames.world_to_voxel(crop_to_world, verts), sub)
+        # a surface closed at the crop boundary may be smoothed beyond it: clamp into the crop
+        labels = vertex_labels_from_volume(frames.world_to_voxel(crop_to_world, verts), sub,
+                                           clamp=cut > 0 or touches_border(mask))
     targets = available_targets(verts, labels) if labels is not None else {}
     return VertebraSample(
         case=record.case, subject=record.subject, vertebra=name, label=value,
@@ -258,5 +352,5 @@ def _prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value) -
         faces=np.asarray(mesh.faces, dtype=np.int64),
         normals=np.asarray(mesh.vertex_normals, dtype=np.float32),
         curvature=mean_curvature(mesh).astype(np.float32), subregion=labels, targets=targets,
-        source_affine=image.affine, source_shape=tuple(image.array.shape),
+        source_affine=image.affine, source_shape=tuple(image.array.shape), cut_fraction=cut,
     )

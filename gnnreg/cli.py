@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     command, rest = argv[0], argv[1:]
+    from data_modules.errors import DataError
     from gnnreg.experiments.runner import SIGTERM_STATUS, RunInterrupted
 
     if command in LIGHTNING_SUBCOMMANDS:
@@ -55,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             run_lightning([command, *rest])
+        except DataError as exc:  # bad data found while preparing or loading: one line, no traceback
+            return _fail(exc)
         except RunInterrupted:
             print(f"error: gnnreg {command} interrupted by SIGTERM; resume a fit from its last periodic "
                   "checkpoint with --ckpt_path last", file=sys.stderr)
@@ -74,8 +77,6 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage(), file=sys.stderr)
         print(f"\nerror: unknown command {command!r}", file=sys.stderr)
         return 2
-    from data_modules.errors import DataError
-
     try:
         return handlers[command](rest)
     except RunInterrupted as exc:  # a fit inside 'gnnreg demo' stopped by SIGTERM

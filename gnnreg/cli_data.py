@@ -8,7 +8,8 @@ from pathlib import Path
 
 TOOLS = {
     "phantom": "write a folder dataset of synthetic lumbar vertebra CT phantoms",
-    "prepare": "prepare (and cache) every vertebra of a dataset: crops, meshes, labels, reference",
+    "prepare": "prepare (and cache) every vertebra of a dataset: crops, meshes, labels, reference "
+               "(--strict: fail on a vertebra that cannot be prepared instead of skipping it)",
 }
 
 
@@ -33,7 +34,9 @@ def cmd_phantom(argv: list[str]) -> int:
 def cmd_prepare(argv: list[str]) -> int:
     from data_modules.config import build_datamodule
 
-    dm = build_datamodule(argv, "gnnreg prepare", TOOLS["prepare"])
+    strict = "--strict" in argv  # the data.strict of any DataModule (a VertebraDataModule)
+    dm = build_datamodule([a for a in argv if a != "--strict"], "gnnreg prepare", TOOLS["prepare"])
+    dm.strict = dm.strict or strict
     prepared = dm.prepare_data(progress=True)
     dm.setup()
     n = sum(len(v) for v in prepared.values())

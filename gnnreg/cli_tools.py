@@ -80,9 +80,10 @@ def _load_model(args):
 
 
 def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str | None, label_names: str,
-            prefix: str):
+            prefix: str, crop_centre: str):
     """(image volume, vertebra centre world mm, how it was found) for one image's arguments;
-    ``prefix`` names the options ('' or 'source-'/'target-')."""
+    ``prefix`` names the options ('' or 'source-'/'target-'); a labelled vertebra is centred as the
+    model's crops were (``crop_centre``: bbox or centroid)."""
     from data_modules.io import load_volume
     from data_modules.preprocess import check_pair
     from gnnreg.registration.inference import inside_image, vertebra_centre, vertebra_label
@@ -107,7 +108,7 @@ def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str 
         return volume, xyz, "given centre"
     label_map = load_volume(labels, labels=True)
     check_pair(volume, label_map)
-    return volume, vertebra_centre(label_map, vertebra, label_names), f"{vertebra} of {labels.name}"
+    return volume, vertebra_centre(label_map, vertebra, label_names, crop_centre), f"{vertebra} of {labels.name}"
 
 
 def _stem(path: Path) -> str:
@@ -146,8 +147,9 @@ def cmd_segment(argv: list[str]) -> int:
     args = segment_parser().parse_args(_glue(argv))
     if not args.checkpoint.is_file():
         raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
-    volume, centre, how = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "")
     model = _load_model(args)
+    volume, centre, how = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "",
+                                  model.config.crop_centre)
     seg = segment(model, volume, centre)
     mask = seg.mask(volume)
     stem = _stem(args.image)
@@ -200,6 +202,7 @@ def cmd_transfer(argv: list[str]) -> int:
     if not args.checkpoint.is_file():
         raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
     points = read_points(args.points)
+    model = _load_model(args)
     source = None
     if from_reference:
         given = [o for o in ("source_labels", "source_vertebra", "source_center") if getattr(args, o) is not None]
@@ -207,15 +210,16 @@ def cmd_transfer(argv: list[str]) -> int:
             raise ValueError(f"--{given[0].replace('_', '-')}: not used with --source reference")
     else:
         src_volume, src_centre, src_how = _locate(Path(args.source), args.source_labels, args.source_vertebra,
-                                                  args.source_center, args.label_names, "source-")
+                                                  args.source_center, args.label_names, "source-",
+                                                  model.config.crop_centre)
         outside = ~inside_image(points.points, src_volume)
         if outside.any():
             names = [points.names[i] for i in np.flatnonzero(outside)]
             raise PointsFileError(args.points, f"{len(names)} point(s) lie outside the source image {args.source} "
                                                f"({', '.join(names[:10])}); are they in world mm RAS of that image?")
     tgt_volume, tgt_centre, tgt_how = _locate(args.target, args.target_labels, args.target_vertebra,
-                                              args.target_center, args.label_names, "target-")
-    model = _load_model(args)
+                                              args.target_center, args.label_names, "target-",
+                                              model.config.crop_centre)
     reference_world = model.reference.verts_world
     target = segment(model, tgt_volume, tgt_centre)
     if not from_reference:

@@ -299,6 +299,18 @@ def test_vertex_labels_from_two_label_box():
         vertex_labels_from_volume(mesh.vertices, np.zeros_like(volume))
 
 
+def test_vertex_labels_clamped_beyond_the_volume():
+    # a surface cut by the volume's boundary and smoothed may bulge out by more than a voxel:
+    # clamped, a vertex far past the high-i face takes the label of the border voxel it faces
+    volume = np.zeros((12, 10, 10), dtype=np.int16)
+    volume[2:6, 2:8, 2:8] = 1
+    volume[6:12, 2:8, 2:8] = 2
+    verts = np.array([[14.0, 5.0, 5.0], [-3.0, 5.0, 5.0], [8.0, 5.0, 5.0]])
+    with pytest.raises(ValueError, match="outside"):
+        vertex_labels_from_volume(verts, volume)
+    np.testing.assert_array_equal(vertex_labels_from_volume(verts, volume, clamp=True), [2, 1, 2])
+
+
 def test_target_points_are_category_centroids():
     verts = np.array([[0, 0, 0], [2, 0, 0], [0, 4, 0], [1, 1, 1], [3, 3, 3], [9, 9, 9.0]])
     labels = np.array([1, 1, 1, 2, 2, 0])

@@ -117,7 +117,7 @@ def test_cache_key_tracks_config_and_source(tmp_path):
 # ---------------------------------------------------------------------------------- bad input
 def _expect(rec, match, vertebrae=None):
     with pytest.raises(DataError, match=match) as err:
-        prepare_case(rec, CFG, vertebrae)
+        prepare_case(rec, CFG, vertebrae, strict=True)
     return str(err.value)
 
 

@@ -105,8 +105,12 @@ def test_segment_mask_on_original_grid_and_mesh_in_world(ckpt, two_grids, tmp_pa
     assert np.linalg.norm(ply["verts"].mean(axis=0) - c_true) < 10.0
     assert set(np.unique(ply["labels"])) == set(range(1, 11))
     np.testing.assert_array_equal(ply["colors"], labels_to_colors(ply["labels"]))
-    # the same vertebra located by its centre (negative value first: argparse must take it) -> same mask
-    centre = ",".join(f"{v:.6f}" for v in c_true)
+    # the same vertebra located by its centre (negative value first: argparse must take it) -> same
+    # mask; the labelled vertebra was centred as the model's crops are (bounding-box centre)
+    from gnnreg.registration.inference import vertebra_centre
+
+    c_crop = vertebra_centre(load_volume(case["labels"], labels=True), "L3", crop_centre="bbox")
+    centre = ",".join(f"{v:.6f}" for v in c_crop)
     assert _glue(["--center", "-1,2,3"]) == ["--center=-1,2,3"]
     assert cmd_segment(["--checkpoint", ckpt, "--image", str(case["image"]), "--center", centre,
                         "--out", str(tmp_path / "seg2")]) == 0

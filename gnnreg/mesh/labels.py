@@ -61,13 +61,19 @@ PLANE_NAMES: tuple[str, ...] = tuple(PLANE_DIRECTIONS)
 _ID = {name: i + 1 for i, name in enumerate(SUBREGIONS)}
 
 
-def vertex_labels_from_volume(verts_voxel: np.ndarray, label_volume: np.ndarray) -> np.ndarray:
+def vertex_labels_from_volume(verts_voxel: np.ndarray, label_volume: np.ndarray, *,
+                              clamp: bool = False) -> np.ndarray:
     """Label of the nearest labelled (non-zero) voxel for each vertex (V,) int64.
 
     Vertices lie on the label's boundary, so their rounded voxel is either labelled itself or
     background next to it; the Euclidean distance transform's feature transform
     (``scipy.ndimage.distance_transform_edt(..., return_indices=True)``) gives, for every voxel,
     the nearest labelled voxel. ``verts_voxel`` are (i, j, k) voxel coordinates of the volume.
+
+    A vertex up to one voxel outside the volume takes the label of the nearest border voxel; one
+    farther out is an error (usually coordinates of another frame) unless ``clamp`` is set: a
+    surface closed at the boundary of a crop that cuts the object, then smoothed, may bulge
+    beyond it, and such a vertex is looked up at its nearest voxel inside the volume.
     """
     label_volume = np.asarray(label_volume)
     verts_voxel = np.asarray(verts_voxel, dtype=np.float64)
@@ -81,7 +87,7 @@ def vertex_labels_from_volume(verts_voxel: np.ndarray, label_volume: np.ndarray)
     ijk = np.rint(verts_voxel).astype(np.int64)
     shape = np.array(label_volume.shape)
     outside = np.any((ijk < -1) | (ijk > shape), axis=1)
-    if outside.any():
+    if outside.any() and not clamp:
         raise ValueError(
             f"{int(outside.sum())} vertices lie more than one voxel outside the label volume "
             f"{tuple(shape)} (are they in voxel coordinates of this volume?)"

@@ -4,15 +4,16 @@ the project).
 
 Crop. Exactly what :func:`data_modules.preprocess.prepare_case` plus the evaluation crop of
 :func:`data_modules.dataset.crop_item` give a network: a RAS-aligned isotropic grid of the
-checkpoint's ``spacing_mm`` and ``crop_size`` centred on the vertebra (the centroid of its label
-voxels, or a world point the user gives), sampled from the source in one interpolation (any
-orientation, spacing or oblique direction cosines), padded by ``margin`` voxels and cut back as the
-dataset does (so a cubic ``image_order`` prefilters the same block), HU clipped to ``hu_window``
-and scaled to [0, 1]. The checkpoint stores spacing and crop size; the HU window, interpolation
-order and margin belong to the data config, so they are read from the run folder's
-``config.yaml`` next to the checkpoint (``<run>/checkpoints/x.ckpt`` -> ``<run>/config.yaml``)
-when it is there, else :class:`~data_modules.preprocess.PreprocessConfig`'s defaults; explicit
-arguments override both.
+checkpoint's ``spacing_mm`` and ``crop_size`` centred on the vertebra (its label voxels' bounding-box
+centre or centroid, as the model's data were centred, or a world point the user gives), sampled from
+the source in one interpolation (any orientation, spacing or oblique direction cosines), padded by
+``margin`` voxels and cut back as the dataset does (so a cubic ``image_order`` prefilters the same
+block), HU clipped to ``hu_window`` and scaled to [0, 1]. The checkpoint stores spacing and crop
+size; the HU window, interpolation order, margin and crop centre belong to the data config, so they
+are read from the run folder's ``config.yaml`` next to the checkpoint (``<run>/checkpoints/x.ckpt``
+-> ``<run>/config.yaml``) when it is there, else :class:`~data_modules.preprocess.PreprocessConfig`'s
+defaults; explicit arguments override both. A run config without ``crop_centre`` predates that key,
+when crops were centred on the centroid.
 
 Mask. The predicted vertebra mask is the deformed reference mesh voxelised DIRECTLY on the
 original image grid (:func:`mesh_mask`: a voxel is in the mask when its centre lies inside the
@@ -37,7 +38,14 @@ import torch
 from data_modules.datasets.totalseg import TOTALSEG_V1_SPINE, TOTALSEG_V2_SPINE
 from data_modules.errors import DataError
 from data_modules.io import Volume
-from data_modules.preprocess import PreprocessConfig, crop_grid, normalise_hu, resample_to_grid, touches_border
+from data_modules.preprocess import (
+    PreprocessConfig,
+    crop_centre_world,
+    crop_grid,
+    normalise_hu,
+    resample_to_grid,
+    touches_border,
+)
 from data_modules.records import VERSE_LABELS
 from gnnreg.mesh import frames
 from gnnreg.mesh.voxelize import mesh_to_mask
@@ -69,8 +77,16 @@ class InferenceConfig:
     margin: int = _DEFAULTS.margin
     #: added to the stored intensities to obtain HU (0: the CT is in HU)
     hu_offset: float = 0.0
-    #: where hu_window/image_order/margin came from ("run config <path>" or "defaults")
+    #: where hu_window/image_order/margin/crop_centre came from ("run config <path>" or "defaults")
     source: str = "defaults"
+    #: how the model's crops were centred on a vertebra ("bbox" or "centroid")
+    crop_centre: str = _DEFAULTS.crop_centre
+
+    def preprocess(self) -> PreprocessConfig:
+        """The preprocessing that prepares ground truth exactly as the model's data were."""
+        return PreprocessConfig(spacing=self.spacing, crop_size=self.crop_size, margin=self.margin,
+                                hu_window=self.hu_window, image_order=self.image_order,
+                                crop_centre=self.crop_centre)
 
 
 @dataclass
@@ -102,6 +118,7 @@ def _run_data_settings(checkpoint: Path, spacing: float) -> tuple[dict, str]:
         if not isinstance(data, dict) or abs(float(data.get("spacing", spacing)) - spacing) > 1e-9:
             continue
         keys = {k: data[k] for k in ("hu_window", "image_order", "margin") if data.get(k) is not None}
+        keys["crop_centre"] = data.get("crop_centre") or "centroid"  # runs before the key: centroid
         return keys, f"run config {config}"
     return {}, "defaults"
 
@@ -130,7 +147,8 @@ def load_model(checkpoint: str | Path, *, hu_window=None, image_order: int | Non
     if any(v is not None for v in chosen.values()):
         source = f"{source} + overrides"
     config = InferenceConfig(spacing, tuple(int(c) for c in module.crop_size), (lo, hi),
-                             int(settings["image_order"]), int(settings["margin"]), float(hu_offset), source)
+                             int(settings["image_order"]), int(settings["margin"]), float(hu_offset), source,
+                             str(found.get("crop_centre", _DEFAULTS.crop_centre)))
     module = module.to(device).eval()
     module.reference.to(device)
     return TrainedModel(module, config, checkpoint)
@@ -151,17 +169,18 @@ def vertebra_label(vertebra: str, label_names: str = "verse") -> int:
                      f"(known: {', '.join(names.values())})")
 
 
-def vertebra_centre(labels: Volume, vertebra: str, label_names: str = "verse") -> np.ndarray:
-    """World centre (mm RAS) of ``vertebra`` in a label map: the centroid of its voxels, as
-    preprocessing centres its crops. Raises ``ValueError`` for an unknown name and
-    :class:`DataError` (naming the label file) for an absent or cut-off vertebra."""
+def vertebra_centre(labels: Volume, vertebra: str, label_names: str = "verse", crop_centre: str = "bbox") -> np.ndarray:
+    """World centre (mm RAS) of ``vertebra`` in a label map, as preprocessing centres its crops
+    (``crop_centre``: its voxels' bounding-box centre or centroid,
+    :func:`data_modules.preprocess.crop_centre_world`). Raises ``ValueError`` for an unknown name
+    and :class:`DataError` (naming the label file) for an absent or cut-off vertebra."""
     value = vertebra_label(vertebra, label_names)
     mask = labels.array == value
     if not mask.any():
         raise DataError(labels.path, f"vertebra {vertebra} (label {value}) is absent from the label map")
     if touches_border(mask):
         raise DataError(labels.path, f"vertebra {vertebra} is cut off by the image border (its centre is unknown)")
-    return frames.apply_affine(labels.affine, np.argwhere(mask).mean(axis=0))
+    return crop_centre_world(labels.affine, np.argwhere(mask), crop_centre)
 
 
 def inside_image(points: np.ndarray, volume: Volume, margin_mm: float = 0.0) -> np.ndarray:
