@@ -318,6 +318,27 @@ def test_dense_field_method_with_a_hand_set_field():
                                frames.voxel_to_world(tgt_c2w, frames.world_to_voxel(ref_c2w, points) + u), atol=1e-6)
 
 
+def test_validation_scores_centre_alignment_with_the_zero_field():
+    """``evaluate_item(centre=True)`` scores no registration (the same voxel of both centred crops),
+    whatever the network predicts: the floor the convergence figure draws."""
+    u = np.array([2.0, 0.0, 0.0])
+    ref_c2w, tgt_c2w = affine(np.eye(3) * 2.0, [10.0, 20.0, 30.0]), affine(np.eye(3) * 2.0, [-6.0, 4.0, 12.0])
+    ref_mask, tgt_mask = np.zeros(SHAPE), np.zeros(SHAPE)
+    ref_mask[4:9, 3:8, 2:7] = 1
+    tgt_mask[2:7, 3:8, 2:7] = 1  # the reference box moved by -u: the field u registers it exactly
+    ref_item, target = item(np.zeros(SHAPE), ref_c2w, ref_mask), item(np.zeros(SHAPE), tgt_c2w, tgt_mask)
+    ref_vox = np.array([[5.0, 5.0, 4.0], [7.0, 4.0, 3.0]])
+    module = constant_field_module(u)
+    module.reference = ReferenceImage(ref_item["image"], ref_item["mask"], ref_c2w, ["SP", "VB"],
+                                      frames.voxel_to_world(ref_c2w, ref_vox), None, None, None)
+    target["targets"] = torch.from_numpy(frames.voxel_to_world(tgt_c2w, ref_vox - u))
+    target["target_names"] = ["SP", "VB"]
+    registered, centre = module.evaluate_item(target), module.evaluate_item(target, centre=True)
+    assert registered["dice"] == pytest.approx(1.0) and registered["tre_reference"] == pytest.approx(0.0, abs=1e-3)
+    assert centre["dice"] == pytest.approx(dice(ref_mask > 0.5, tgt_mask > 0.5))
+    assert centre["tre_reference"] == pytest.approx(2.0 * np.linalg.norm(u))  # 2 mm voxels
+
+
 @pytest.fixture(scope="module")
 def datamodule(phantom_root, tmp_path_factory):
     from data_modules import VertebraDataModule

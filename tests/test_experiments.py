@@ -347,3 +347,28 @@ def test_cpu_profile_ours_learns_beyond_centre_alignment(tmp_path, capsys, monke
     assert ours < 0.8 * centre, (ours, centre)
     assert mean(run, "tre_pair") < 0.85 * mean(floor, "tre_pair")
     assert mean(run, "vertebra", "Dice") > 0.85
+
+
+def test_aggregate_draws_each_learning_baselines_validation_curve(tmp_path):
+    """Issue 15: one convergence figure per learning baseline from its runs' CSVLogger metrics.csv
+    (training rows, without validation values, are dropped), centre alignment as the floor."""
+    from gnnreg.experiments.aggregate import convergence_figures, finished_runs, validation_curves
+
+    rng = np.random.default_rng(0)
+    prof = tmp_path / "results" / "cpu"
+    for name in ("ours", "weaklysup_bce"):
+        fake_run(prof, name, 0, rng)
+    rows = [{"step": s, "train/loss": 1.0 / (s + 1)} for s in range(0, 60, 10)]
+    rows += [{"step": s, "val/dice": d, "val/tre_reference": t, "val/dice_centre": 0.6, "val/tre_reference_centre": 8.0}
+             for s, d, t in ((19, 0.7, 6.0), (39, 0.8, 5.0), (59, 0.85, 4.0))]
+    pd.DataFrame(rows).to_csv(prof / "weaklysup_bce" / "seed0" / "metrics.csv", index=False)
+    runs = finished_runs(prof)
+    curves, reference = validation_curves(next(r for r in runs if r.name == "weaklysup_bce"))
+    assert list(curves["step"]) == [19, 39, 59] and list(curves["dice"]) == [0.7, 0.8, 0.85]
+    assert list(curves["tre_reference"]) == [6.0, 5.0, 4.0] and reference == {"centre alignment": (0.6, 8.0)}
+    # Ours is no learning baseline and has no metrics.csv: no figure for it
+    assert convergence_figures(runs, prof / "figures") == [prof / "figures" / "convergence_weaklysup_bce.png"]
+    aggregate("cpu", tmp_path / "results", wandb=False, log=lambda *_: None)
+    png = prof / "figures" / "convergence_weaklysup_bce.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads((prof / "runs_used.json").read_text())["figures"] == ["figures/convergence_weaklysup_bce.png"]

@@ -18,7 +18,8 @@ The reference crop and the reference mesh's world vertices, sub-region labels an
 travel inside the checkpoint, so :func:`load_dense_module` rebuilds a method from a checkpoint alone.
 Validation logs ``val/tre_reference`` (reference targets carried to the target vs the target's
 true targets, mean over sub-regions, mm) and ``val/dice`` (warped reference mask vs target mask),
-the keys "Ours" logs.
+the keys "Ours" logs, and the same two for centre alignment (``val/dice_centre``,
+``val/tre_reference_centre``) as the floor of the convergence figure.
 """
 
 from __future__ import annotations
@@ -227,10 +228,15 @@ class DenseRegistrationModule(L.LightningModule):
         u = self(m, f)[0]
         return DenseField(u, item_crop_to_world(fixed), item_crop_to_world(moving))
 
-    def evaluate_item(self, item: dict) -> dict:
-        """Dice of the warped reference mask and the mean TRE-reference for one target crop."""
+    def evaluate_item(self, item: dict, centre: bool = False) -> dict:
+        """Dice of the warped reference mask and the mean TRE-reference for one target crop; with
+        ``centre``, those of the zero field instead (centre alignment: both crops are cut around their
+        vertebra, so no displacement matches the centres)."""
         ref = self.reference
-        fld = self.register(ref.item(), item)
+        if centre:
+            fld = DenseField(torch.zeros(3, *ref.image.shape[1:]), item_crop_to_world(item), ref.crop_to_world)
+        else:
+            fld = self.register(ref.item(), item)
         warped = fld.warp(ref.mask, mode="bilinear")[0].numpy() > 0.5
         row = {"dice": dice(warped, item["mask"][0].cpu().numpy() > 0.5)}
         if ref.targets_world is not None and "targets" in item:
@@ -247,6 +253,9 @@ class DenseRegistrationModule(L.LightningModule):
                 item["targets"], item["target_names"] = batch["targets"][b], batch["target_names"][b]
             for key, value in self.evaluate_item(item).items():
                 self.log(f"{prefix}/{key}", float(value), batch_size=1, prog_bar=True)
+            if prefix == "val":  # the floor the convergence figure draws (gnnreg experiment aggregate)
+                for key, value in self.evaluate_item(item, centre=True).items():
+                    self.log(f"val/{key}_centre", float(value), batch_size=1)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, "val")

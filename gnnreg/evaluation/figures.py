@@ -83,3 +83,28 @@ def mesh_error(verts, faces, errors, path, title="Surface distance error (mm)", 
     mappable = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
     return render_mesh(np.asarray(verts), np.asarray(faces), cmap(norm(face_err)), path, title,
                        colorbar=(mappable, "mm"))
+
+
+def convergence(curves: pd.DataFrame, path: str | Path, title: str,
+                reference: dict[str, float] | None = None) -> Path:
+    """Validation Dice (%) and TRE-reference (mm) against the training step, one line per ``seed``
+    (``curves``: columns ``seed``, ``step``, ``dice`` (a fraction), ``tre_reference``);
+    ``reference`` = ``{label: (dice, tre)}`` draws a dashed horizontal line in each panel (e.g. centre
+    alignment on the same validation crops)."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for seed, df in curves.groupby("seed"):
+        df = df.sort_values("step")
+        for ax, key, scale in ((axes[0], "dice", 100.0), (axes[1], "tre_reference", 1.0)):
+            if key in df and df[key].notna().any():
+                ok = df[key].notna()
+                ax.plot(df["step"][ok], scale * df[key][ok], marker="o", ms=3, label=f"seed {seed}")
+    for label, (ref_dice, ref_tre) in (reference or {}).items():
+        axes[0].axhline(100.0 * ref_dice, color="grey", ls="--", lw=1, label=label)
+        axes[1].axhline(ref_tre, color="grey", ls="--", lw=1, label=label)
+    for ax, ylabel in ((axes[0], "validation Dice (%)"), (axes[1], "validation TRE-reference (mm)")):
+        ax.set_xlabel("training step")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    return _save(fig, Path(path))

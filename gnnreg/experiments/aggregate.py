@@ -9,6 +9,10 @@ paper's tables, under ``<results>/<profile>/tables/`` as Markdown, LaTeX and CSV
 * ``appendix_tre_reference`` / ``appendix_tre_pair``: the appendix TRE tables per sub-region over
   "Ours" and the baselines, pooled over seeds, best bold.
 
+``<results>/<profile>/figures/convergence_<name>.png`` plots each learning baseline's validation
+Dice and TRE-reference against the training step (from its runs' ``metrics.csv``, one line per seed,
+centre alignment on the same validation crops dashed): the evidence its step budget converged.
+
 ``runs_used.json`` lists every run folder used (experiment, label, seed, git commits) and every
 planned run that had no ``DONE``. The tables are also logged to a wandb run (``aggregate-<profile>``,
 offline unless ``WANDB_MODE`` says otherwise) as ``wandb.Table``s, formatted and numeric, with one
@@ -29,7 +33,8 @@ from gnnreg.evaluation.tables import Table, build_table, table_ablation, table_t
 from gnnreg.experiments.registry import ABLATIONS, BASELINES, EXPERIMENTS, PROFILES, get_profile
 from gnnreg.experiments.runner import DONE, planned_runs
 
-__all__ = ["FinishedRun", "aggregate", "build_tables", "finished_runs", "load_metrics"]
+__all__ = ["FinishedRun", "aggregate", "build_tables", "convergence_figures", "finished_runs", "load_metrics",
+           "validation_curves"]
 
 _TABLE3_KEYS = ("tre_reference", "tre_pair", "HD", "ASSD", "Dice")
 _COLUMNS = {"tre_reference": "TRE-reference", "tre_pair": "TRE-pair", "HD": "HD", "ASSD": "ASSD", "Dice": "Dice"}
@@ -120,6 +125,42 @@ def build_tables(metrics: dict[str, pd.DataFrame]) -> dict[str, Table]:
     return tables
 
 
+def validation_curves(run: FinishedRun) -> tuple[pd.DataFrame, dict[str, tuple[float, float]]]:
+    """The validation rows of a run's ``metrics.csv`` (CSVLogger) as columns ``seed``, ``step``,
+    ``dice``, ``tre_reference``, and centre alignment's ``(dice, tre)`` on the same crops where the run
+    logged it (``val/dice_centre``, ``val/tre_reference_centre``); empty without a ``metrics.csv``."""
+    path = run.folder / "metrics.csv"
+    cols = ["seed", "step", "dice", "tre_reference"]
+    if not path.is_file():
+        return pd.DataFrame(columns=cols), {}
+    df = pd.read_csv(path)
+    if "val/dice" not in df:
+        return pd.DataFrame(columns=cols), {}
+    df = df[df["val/dice"].notna()]
+    curves = pd.DataFrame({"seed": run.seed, "step": df["step"], "dice": df["val/dice"],
+                           "tre_reference": df.get("val/tre_reference", pd.Series(float("nan"), index=df.index))})
+    reference = {}
+    if {"val/dice_centre", "val/tre_reference_centre"} <= set(df.columns):
+        reference["centre alignment"] = (float(df["val/dice_centre"].mean()),
+                                         float(df["val/tre_reference_centre"].mean()))
+    return curves, reference
+
+
+def convergence_figures(runs: list[FinishedRun], out: Path) -> list[Path]:
+    """One ``convergence_<name>.png`` per learning baseline with a logged validation curve."""
+    from gnnreg.evaluation.figures import convergence
+
+    paths = []
+    for exp in BASELINES:
+        parts = [validation_curves(r) for r in runs if r.name == exp.name and exp.trains]
+        curves = [c for c, _ in parts if not c.empty]
+        if curves:
+            reference = next((ref for _, ref in parts if ref), {})
+            paths.append(convergence(pd.concat(curves, ignore_index=True), out / f"convergence_{exp.name}.png",
+                                     f"{exp.label}: validation during training", reference))
+    return paths
+
+
 def _planned_missing(profile: str, runs: list[FinishedRun]) -> list[str]:
     """Runs ``all`` plans for the seeds seen that have no ``DONE``."""
     have = {(r.name, r.seed) for r in runs}
@@ -140,6 +181,7 @@ def aggregate(profile: str, results: str | Path = "results", wandb: bool = True,
     out = profile_dir / "tables"
     for stem, table in tables.items():
         write_table(table, out, stem)
+    figures = convergence_figures(runs, profile_dir / "figures")
     used = {
         "profile": profile,
         "runs": [{"experiment": r.name, "label": r.label, "seed": r.seed,
@@ -149,6 +191,7 @@ def aggregate(profile: str, results: str | Path = "results", wandb: bool = True,
                   "configs": r.done.get("configs")} for r in runs],
         "missing": _planned_missing(profile, runs),
         "tables": sorted(tables),
+        "figures": [str(p.relative_to(profile_dir)) for p in figures],
     }
     with atomic_write(profile_dir / "runs_used.json") as tmp:
         tmp.write_text(json.dumps(used, indent=2))
@@ -158,6 +201,8 @@ def aggregate(profile: str, results: str | Path = "results", wandb: bool = True,
         log(f"missing runs (not in the tables): {', '.join(used['missing'])}")
     if wandb:
         _log_wandb(profile, profile_dir, tables, used)
+    if figures:
+        log(f"wrote {len(figures)} convergence figures to {profile_dir / 'figures'}/")
     log(f"wrote {out}/ ({', '.join(sorted(tables))}) and {profile_dir / 'runs_used.json'}")
     return tables
 
