@@ -299,6 +299,15 @@ _REGION_PARTS = {"SP": ("SP",), "RL": ("RL",), "LL": ("LL",), "RTP": ("RTP",), "
                  "RAP": ("RSAP", "RIAP"), "LAP": ("LSAP", "LIAP"), "RP": ("RP",), "LP": ("LP",), "VB": ("body",)}
 
 
+def _in_box(q: np.ndarray, lo, hi) -> np.ndarray:
+    """Indices of the points ``q`` whose first ``len(lo)`` coordinates lie in the box ``[lo, hi]`` (column by
+    column: ``np.all(..., axis=1)`` over an (N, D) mask is several times slower)."""
+    keep = (q[:, 0] >= lo[0]) & (q[:, 0] <= hi[0])
+    for axis in range(1, len(lo)):
+        keep &= (q[:, axis] >= lo[axis]) & (q[:, axis] <= hi[axis])
+    return np.flatnonzero(keep)
+
+
 def _part_bounds(part: str, p: dict, pad: float) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned local box holding one part, padded by ``pad`` mm."""
     if part == "body":
@@ -319,8 +328,7 @@ def _vertebra(q: np.ndarray, shape: dict, *, regions: bool) -> tuple[np.ndarray,
     for name in SUBREGIONS:
         region = None
         for part in _REGION_PARTS[name]:
-            lo, hi = _part_bounds(part, shape[part], PART_PAD_MM)
-            near = np.flatnonzero(np.all((q >= lo.astype(np.float32)) & (q <= hi.astype(np.float32)), axis=1))
+            near = _in_box(q, *_part_bounds(part, shape[part], PART_PAD_MM))
             d = np.full(len(q), _FAR, np.float32)
             d[near] = _body(q[near], shape["body"]) if part == "body" else _segment_box(q[near], shape[part])
             union = d if union is None else _smin(union, d, BLEND_MM)  # blend every part, facets too
@@ -486,7 +494,7 @@ def _vertebra_world(points: np.ndarray, vert: dict, frame, *, regions: bool):
     reg = np.zeros(len(points), np.uint8) if regions else None
     q = _local(points, frame)
     lo, hi = _local_bounds(vert["shape"], _warp_bound(vert["warp"]) + 4.0)
-    inside = np.flatnonzero(np.all((q >= lo) & (q <= hi), axis=1))
+    inside = _in_box(q, lo, hi)
     if inside.size:
         dv, rv = _vertebra(_warp(q[inside], vert["warp"]), vert["shape"], regions=regions)
         d[inside] = dv
@@ -497,9 +505,14 @@ def _vertebra_world(points: np.ndarray, vert: dict, frame, *, regions: bool):
 
 
 def _ellipse_weight(q: np.ndarray, item: dict, sigma: float) -> np.ndarray:
-    """Blurred indicator of an elliptic cylinder ``item`` (centre, half axes in the xy plane)."""
-    d = _superellipse(q[:, 0] - item["center"][0], q[:, 1] - item["center"][1], *item["half"], 2.0)
-    return ndtr(-d / sigma)
+    """Blurred indicator of an elliptic cylinder ``item`` (centre, half axes in the xy plane),
+    evaluated within 6 sigma of its bounding box (0 beyond)."""
+    centre, half = np.asarray(item["center"]), np.asarray(item["half"])
+    near = _in_box(q, centre - half - 6 * sigma, centre + half + 6 * sigma)
+    weight = np.zeros(len(q), np.float32)
+    d = _superellipse(q[near, 0] - centre[0], q[near, 1] - centre[1], *half, 2.0)
+    weight[near] = ndtr(-d / sigma)
+    return weight
 
 
 def _render(points: np.ndarray, scene: dict, frames: dict, sigma: float):
