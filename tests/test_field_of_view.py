@@ -252,3 +252,14 @@ def test_prepare_skips_by_name_and_strict_fails_the_dataset(tmp_path, capsys, ca
     assert status == 2 and err[-1] == (f"error: {root / 'labels' / 'c.nii.gz'}: vertebra L4: empty mask after "
                                        "resampling to 2.0 mm")
     assert [line for line in err if "error" in line] == [err[-1]]  # the progress bar, then one line
+
+
+def test_real_ct_benchmark_skips_cleanly_without_the_real_data(tmp_path, capsys):
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from real_ct import main, real_cases
+
+    assert real_cases(tmp_path) == []
+    assert main([str(tmp_path / "no.ckpt"), "--real", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.startswith(f"skipped: no real CTs under {tmp_path}")
