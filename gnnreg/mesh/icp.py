@@ -196,7 +196,7 @@ def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: cKDTree, t
     """Symmetric trimmed closest-point pairs: (indices into the source, target points, target
     normals or None, trimmed Chamfer distance)."""
     d_fwd, i_fwd = tgt_tree.query(moved)
-    d_bwd, i_bwd = cKDTree(moved).query(tgt)
+    d_bwd, i_bwd = cKDTree(moved, balanced_tree=False, compact_nodes=False).query(tgt)
     keep_f = d_fwd <= np.quantile(d_fwd, 1.0 - trim)
     keep_b = d_bwd <= np.quantile(d_bwd, 1.0 - trim)
     src_idx = np.concatenate([np.flatnonzero(keep_f), i_bwd[keep_b]])
@@ -205,8 +205,8 @@ def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: cKDTree, t
     return src_idx, tgt[tgt_idx], normals, 0.5 * (d_fwd[keep_f].mean() + d_bwd[keep_b].mean())
 
 
-def _icp(src, tgt, tgt_normals, tgt_tree, affine, stage, iterations, trim, tol=1e-9):
-    prev = np.inf
+def _icp(src, tgt, tgt_normals, tgt_tree, affine, stage, iterations, trim, tol=1e-4):
+    prev = np.inf  # stops when the trimmed Chamfer distance changes by less than tol (relative)
     for _ in range(int(iterations)):
         moved = apply(affine, src)
         idx, y, n, cost = _pairs(moved, tgt, tgt_normals, tgt_tree, trim)
@@ -246,7 +246,7 @@ def rotation_starts(angle_deg: float) -> list[np.ndarray]:
 
 def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
              target_normals: np.ndarray | None = None, trim: float = 0.1,
-             iterations: Sequence[int] = (15, 15, 15), start_angle_deg: float = 15.0, start_iterations: int = 8,
+             iterations: Sequence[int] = (15, 15, 15), start_angle_deg: float = 15.0, start_iterations: int = 5,
              max_points: int = 2000, checks: PoseChecks | None = None, seed: int = 0) -> PoseFit:
     """Fit ``source`` points (N, 3) onto ``target`` points (M, 3) (any order, any counts) by
     centroid alignment, then trimmed symmetric ICP through the stages up to ``mode``
