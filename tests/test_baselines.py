@@ -6,6 +6,7 @@ binaries)."""
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -240,6 +241,43 @@ def test_modules_reduce_their_loss_on_a_shifted_pair(make):
         opt.step()
         history.append(float(terms["label"].detach()))
     assert history[-1] < 0.7 * history[0], history
+
+
+def test_voxelmorph_as_configured_recovers_a_known_translation_in_a_few_dozen_steps():
+    """Issue 15: VoxelMorph-Dice with the cpu profile's settings (configs/baselines/voxelmorph_dice.yaml:
+    network, lr, integration, regulariser), trained on one pair whose fixed image is the moving one
+    translated by t voxels, predicts u = -t (warped(x) = moving(x + u)) to within one voxel over the
+    fixed object after 40 steps; at the start the field is the identity, |t| = 3 voxels off."""
+    import yaml
+
+    config = Path(__file__).resolve().parents[1] / "configs" / "baselines" / "voxelmorph_dice.yaml"
+    init = yaml.safe_load(config.read_text())["model"]["init_args"]
+    shape, t = (24, 24, 16), torch.tensor([2.0, -2.0, 1.0])
+    x = identity_grid(shape, dtype=torch.float32)
+    c = torch.tensor([(n - 1) / 2 for n in shape]).reshape(3, 1, 1, 1)
+
+    def ball(centre):  # radius 5 voxels, a 1-voxel soft edge
+        return torch.sigmoid(2.0 * (5.0 - ((x - centre) ** 2).sum(0).sqrt()))[None, None]
+
+    moving, fixed = ball(c), ball(c + t.reshape(3, 1, 1, 1))
+    moving_mask, fixed_mask = (moving > 0.5).float(), (fixed > 0.5).float()
+    inside = fixed_mask[0, 0] > 0.5
+    torch.manual_seed(0)
+    module = VoxelMorphModule(spacing_mm=2.0, **init)
+
+    def error() -> torch.Tensor:
+        with torch.no_grad():
+            return (module(moving, fixed)[0][:, inside] + t[:, None]).norm(dim=0)
+
+    assert float(error().mean()) == pytest.approx(float(t.norm()), abs=0.01)
+    opt = module.configure_optimizers()
+    for _ in range(40):
+        loss, _ = module.loss_terms(moving, moving_mask, fixed, fixed_mask)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    err = error()
+    assert float(err.mean()) < 1.0 and float(err.quantile(0.9)) < 1.5, (float(err.mean()), float(err.max()))
 
 
 def test_network_input_is_rescaled_to_the_unit_range_per_image():
