@@ -29,6 +29,7 @@ import argparse
 import contextlib
 import functools
 import importlib
+import inspect
 import json
 import os
 import resource
@@ -45,6 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: (stage, module, attribute): the functions timed by the breakdown, where the code has them.
 STAGES = [
     ("U-Net", "gnnreg.model.unet", "ResidualUNet3D.forward"),
+    ("pose stage: mask surface", "gnnreg.model.pose_stage", "PoseStage.predicted_targets"),
+    ("pose stage: ICP", "gnnreg.model.pose_stage", "PoseStage.__call__"),
     ("normals (model)", "gnnreg.model.network", "batched_vertex_normals"),
     ("feature sampling", "gnnreg.model.network", "sample_features"),
     ("GNN steps", "gnnreg.model.deformation", "DeformationStep.forward"),
@@ -71,7 +74,7 @@ def _reference_state(verts, faces):
     return ReferenceState(verts, faces)
 
 
-def _setup(name: str, device: str, crop_override):
+def _setup(name: str, device: str, crop_override, overrides=()):
     import numpy as np
     import torch
     import trimesh
@@ -80,11 +83,18 @@ def _setup(name: str, device: str, crop_override):
     from gnnreg.mesh import frames
 
     cfg = _profile(name)
+    for item in overrides:  # KEY=VALUE of the model section, the value read as YAML
+        key, _, value = item.partition("=")
+        cfg["model"][key] = yaml.safe_load(value)
     crop = tuple(crop_override or cfg["data"]["crop_size"])
     spacing = float(cfg["data"]["spacing"])
     n_vertices = int(cfg["data"]["reference_vertices"]) or 1500
-    kwargs = {k: v for k, v in cfg["model"].items() if k != "spacing_mm"}
+    accepted = inspect.signature(GNNRegModule).parameters  # an older checkout may lack newer keys
+    kwargs = {k: v for k, v in cfg["model"].items() if k != "spacing_mm" and k in accepted}
     module = GNNRegModule(spacing_mm=spacing, **kwargs).to(device)
+    module.crop_size = crop
+    if hasattr(module, "pose_stage"):
+        module.pose_stage.crop_size = crop
     # a closed mesh with about the reference's vertex count, ellipsoid of vertebral size
     sub = int(np.clip(np.round(np.log(max(n_vertices - 2, 10) / 10) / np.log(4)), 1, 6))
     sphere = trimesh.creation.icosphere(subdivisions=sub)
@@ -279,10 +289,10 @@ def _fit_step_time(cfg, module, batch, steps: int) -> float:
 
 
 def run_one(name: str, device: str, repeats: int, crop_override=None, breakdown: bool = True,
-            train: bool = True, fit_steps: int = 6) -> dict:
+            train: bool = True, fit_steps: int = 6, overrides=()) -> dict:
     import torch
 
-    cfg, crop, spacing, module, batch, n_verts = _setup(name, device, crop_override)
+    cfg, crop, spacing, module, batch, n_verts = _setup(name, device, crop_override, overrides)
     cuda = device.startswith("cuda")
 
     def sync():
@@ -397,20 +407,23 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=2, help="alternating runs per checkout (with --before)")
     p.add_argument("--paper-train", action="store_true", help="also time a paper-size training step")
     p.add_argument("--fit-steps", type=int, default=6, help="Lightning fit steps timed (0: skip)")
+    p.add_argument("--json", type=Path, help="also write the merged results here")
+    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="override model settings of the profile, e.g. pose_init=none")
     p.add_argument("--one", help=argparse.SUPPRESS)
     p.add_argument("--no-train", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.one:
         crop = tuple(args.crop) if args.crop else None
         print(json.dumps(run_one(args.one, args.device, args.repeats, crop, breakdown=args.one != "paper",
-                                 train=not args.no_train, fit_steps=args.fit_steps)))
+                                 train=not args.no_train, fit_steps=args.fit_steps, overrides=args.set)))
         return
     checkouts = {"after": ROOT} | ({"before": args.before.resolve()} if args.before else {})
     results: dict[str, dict[str, list[dict]]] = {k: {} for k in checkouts}
     for name in args.profiles:
         paper_cpu = name == "paper" and args.device == "cpu"
         one = ["--one", name, "--device", args.device, "--repeats", str(1 if paper_cpu else args.repeats),
-               "--fit-steps", str(args.fit_steps)]
+               "--fit-steps", str(args.fit_steps)] + (["--set", *args.set] if args.set else [])
         if args.crop and name != "paper":
             one += ["--crop", *map(str, args.crop)]
         if name == "paper" and not args.paper_train:
@@ -421,6 +434,8 @@ def main() -> None:
                 if row is not None:
                     results[label].setdefault(name, []).append(row)
     merged = {label: {n: _merge(rows) for n, rows in prof.items()} for label, prof in results.items()}
+    if args.json:
+        args.json.write_text(json.dumps(merged, indent=1))
     header = ["profile", "device", "crop", "spacing_mm", "vertices", "params", "forward_s", "forward_peak_GiB",
               "train_step_s", "peak_GiB"]
     print("| code | " + " | ".join(header) + " |")
