@@ -2,6 +2,9 @@
 #   gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_dice.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
 run_dir: runs/cpu/voxelmorph_dice
+trainer:
+  max_steps: 400                 # this variant's budget (overrides configs/experiments/cpu.yaml's 200)
+  check_val_every_n_epoch: 2     # ~34 steps: the convergence figure's points
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
   init_args:
