@@ -1,6 +1,12 @@
 # VoxelMorph-Dice baseline, cpu profile:
 #   gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_dice.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
+# Issue 15 diagnosis, measured on 24 phantoms (seed 0, 1 mm) at 88a985f, cpu crop 48x48x32, one
+# torch thread; centre alignment: val Dice 61.8 %, TRE-reference 8.67 mm (2 vertebrae).
+# Learns after a plateau: val Dice equals centre alignment at steps 50 and 100, 66.6 % at 150. At the
+# start the output convolution is N(0, 1e-5) (the official init) and the first layers' gradients are
+# 1e-9..2e-8, at or below Adam's epsilon (1e-8), so only the output layer moves until it has grown;
+# the shared 200-step budget ended as learning began. Budget: 400 steps (see the convergence figure).
 run_dir: runs/cpu/voxelmorph_dice
 trainer:
   max_steps: 400                 # this variant's budget (overrides configs/experiments/cpu.yaml's 200)
@@ -14,7 +20,7 @@ model:
     integration_steps: 7
     smoothness: gradient
     lambda_smooth: 0.01
-    lr: 0.001
+    lr: 0.001                            # VoxelMorph default 1e-4; 10x for the cpu budget
     label_loss: dice
     image_loss: none
     lambda_label: 1.0

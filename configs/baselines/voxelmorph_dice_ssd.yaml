@@ -1,6 +1,10 @@
 # VoxelMorph-Dice-SSD baseline, cpu profile:
 #   gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_dice_ssd.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
+# Issue 15 diagnosis, measured on 24 phantoms (seed 0, 1 mm) at 88a985f, cpu crop 48x48x32, one
+# torch thread; centre alignment: val Dice 61.8 %, TRE-reference 8.67 mm (2 vertebrae).
+# Not measured on its own: the Dice label term of VoxelMorph-Dice (plateau of ~100 steps, see there)
+# plus SSD; the shared 200-step budget is kept until its curve is measured.
 run_dir: runs/cpu/voxelmorph_dice_ssd
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
@@ -11,7 +15,7 @@ model:
     integration_steps: 7
     smoothness: gradient
     lambda_smooth: 0.01
-    lr: 0.001
+    lr: 0.001                            # VoxelMorph default 1e-4; 10x for the cpu budget
     label_loss: dice
     image_loss: ssd
     lambda_label: 1.0

@@ -1,6 +1,9 @@
 # WeaklySup-BCE-SSD baseline, cpu profile:
 #   gnnreg fit --config configs/cpu.yaml --config configs/baselines/weaklysup_bce_ssd.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
+# Issue 15 diagnosis, measured on 24 phantoms (seed 0, 1 mm) at 88a985f, cpu crop 48x48x32, one
+# torch thread; centre alignment: val Dice 61.8 %, TRE-reference 8.67 mm (2 vertebrae).
+# Not measured on its own: WeaklySup-BCE's findings apply (zero-initialised heads, BCE at scale 0).
 run_dir: runs/cpu/weaklysup_bce_ssd
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
@@ -10,7 +13,7 @@ model:
     label_scales: [0, 1, 2, 4, 8]        # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
     smoothness: bending
     lambda_smooth: 0.5
-    lr: 0.001
+    lr: 0.001                            # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget
     label_loss: bce
     image_loss: ssd
     lambda_label: 1.0
