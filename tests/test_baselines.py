@@ -383,8 +383,11 @@ def datamodule(phantom_root, tmp_path_factory):
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        # the cpu profile's reference size: the reference drawn here (phantom_005 L3, bounding-box
+        # centred) has a genus-3 surface at 2 mm (Euler number -4), which the quadric decimation
+        # cannot take below about 1000 vertices as a closed manifold
         dm = VertebraDataModule(root=str(phantom_root), cache_dir=str(tmp_path_factory.mktemp("cache")),
-                                reference_vertices=300)
+                                reference_vertices=1500)
         dm.setup("fit")
     return dm
 
