@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import resource
 import time
 from pathlib import Path
@@ -48,11 +49,15 @@ def main() -> None:
     p.add_argument("--n", type=int, nargs="+", default=[5, 10, 20])
     p.add_argument("--niftyreg-max-pairs", type=int, default=20)
     p.add_argument("--skip-niftyreg", action="store_true")
+    p.add_argument("--cache-dir", help="the prepared-data cache (default: the profile's)")
+    p.add_argument("--device", default="cpu", help="where the networks run (cpu, cuda)")
+    p.add_argument("--json", type=Path, help="also write the table's rows here")
     args = p.parse_args()
     config = ROOT / "configs" / f"{args.profile}.yaml"
     cfg = yaml.safe_load(config.read_text())
+    cache = ["--data.cache_dir", args.cache_dir] if args.cache_dir else []
     dm = build_datamodule(["--config", str(config), "--data.root", args.data, "--data.split",
-                           "{train: 0.1, test: 0.9}"], "benchmark", "")
+                           "{train: 0.1, test: 0.9}", *cache], "benchmark", "")
     dm.prepare_data(progress=False)
     dm.setup()
     ds = dm.dataset_for("test")
@@ -65,6 +70,8 @@ def main() -> None:
     vxm_cfg = yaml.safe_load((ROOT / "configs" / "baselines" / "voxelmorph_bce_ssd.yaml").read_text())
     vxm = VoxelMorphModule(spacing_mm=spacing, **vxm_cfg["model"]["init_args"])
     vxm.set_data(dm)
+    ours.to(args.device)
+    vxm.to(args.device)
     methods = {"Ours": GNNRegMethod(ours, dm.preprocess.crop_size, spacing),
                "VoxelMorph": vxm.registration_method(dm)}
     ref = dm.reference_mesh
@@ -118,6 +125,10 @@ def main() -> None:
     median = sorted(pose_times)[len(pose_times) // 2]
     print(f"\npose stage ({stage.mode}: surface of the mask + ICP) per vertebra: median {median:.3f} s, "
           f"max {max(pose_times):.3f} s over {len(pose_times)} vertebrae")
+    if args.json:
+        table = [{"method": name, "time_per_pair_s": pp, "peak_rss_GiB": rss,
+                  **{f"all_pairs_N{n}_s": totals[n][0] for n in totals}} for name, pp, rss, _, totals in rows]
+        args.json.write_text(json.dumps({"device": args.device, "rows": table, "pose_stage_median_s": median}))
 
 
 if __name__ == "__main__":
