@@ -113,7 +113,10 @@ def _setup(name: str, device: str, crop_override, overrides=()):
 
 
 def _resolve(module_name: str, attr: str):
-    owner = importlib.import_module(module_name)
+    try:
+        owner = importlib.import_module(module_name)
+    except ImportError:  # a stage an older checkout does not have
+        return None, attr
     *path, leaf = attr.split(".")
     for part in path:
         owner = getattr(owner, part, None)
