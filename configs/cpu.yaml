@@ -23,6 +23,8 @@ model:
     alphas: [-4.0, -2.0, 0.0, 2.0, 4.0]   # mm along the vertex normal (Eq. 3)
     feature_levels: null
     global_pose: none
+    pose_init: affine   # classical ICP pose stage before the GNN (issue 11; 'none' = the paper's method)
+    pose_target: gt     # training-time ICP target: the ground-truth surface (or: predicted)
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

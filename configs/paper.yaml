@@ -25,6 +25,8 @@ model:
     alphas: [-2.0, -1.0, 0.0, 1.0, 2.0]   # mm along the vertex normal (Eq. 3)
     feature_levels: null
     global_pose: none
+    pose_init: none   # the paper's method; 'affine' adds the classical ICP pose stage (issue 11)
+    pose_target: gt     # training-time ICP target: the ground-truth surface (or: predicted)
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

@@ -21,6 +21,8 @@ model:
     alphas: [-3.0, 0.0, 3.0]   # mm along the vertex normal (Eq. 3)
     feature_levels: null
     global_pose: none
+    pose_init: affine   # as the cpu profile (issue 11; 'none' = the paper's method)
+    pose_target: gt     # training-time ICP target: the ground-truth surface (or: predicted)
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

@@ -1,0 +1,36 @@
+"""The README's first command, ``gnnreg demo``, on the smoke profile: both Ours rows (the paper's
+method and the pose stage), NiftyReg-SSD/-NMI, Affine ICP on the U-Net's and on the label masks and
+centre alignment are evaluated on the same held-out pairs, with the paired t-tests of each Ours
+row against every other row."""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from gnnreg.cli import main
+
+
+def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, tmp_path, monkeypatch, capsys,
+                                                                   niftyreg_binaries):
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "demo"
+    assert main(["demo", "--profile", "smoke", "--data", str(phantom_root), "--out", str(out), "--baseline", "none",
+                 "--n-pairs", "4"]) == 0
+    printed = capsys.readouterr().out
+    summary = pd.read_csv(out / "evaluation" / "metrics" / "summary.csv")
+    rows = ["Ours", "Ours + pose init", "NiftyReg-SSD", "NiftyReg-NMI", "Affine ICP", "Affine ICP (GT masks)",
+            "Centre alignment"]
+    assert list(summary["method"]) == rows
+    pairs = pd.read_csv(out / "evaluation" / "metrics" / "tre_pair.csv")
+    keys = {m: set(pairs[pairs["method"] == m]["case"]) for m in rows}
+    assert all(k == keys["Ours"] and k for k in keys.values())  # the same pairs for every row
+    tests = pd.read_csv(out / "evaluation" / "tables" / "tre_tests.csv")
+    assert len(tests) == 2 * 2 * 5  # 2 tasks x 2 Ours rows x 5 other rows
+    assert set(tests["ours"]) == {"Ours", "Ours + pose init"} and "NiftyReg-NMI" in set(tests["other"])
+    assert "## tre_tests" in printed and "Ours + pose init" in printed
+    # the pose model's checkpoint records its pose stage; the paper row's does not use one
+    import torch
+
+    for run, mode in (("ours", "none"), ("ours_pose", "affine")):
+        ckpt = torch.load(out / run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+        assert ckpt["hyper_parameters"]["pose_init"] == mode
