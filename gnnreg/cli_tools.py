@@ -166,6 +166,8 @@ def cmd_segment(argv: list[str]) -> int:
     voxel_ml = abs(np.linalg.det(volume.affine[:3, :3])) / 1000.0
     print(f"segmented {args.image.name} around {_fmt(centre)} ({how}); preprocessing from {model.config.source}")
     print(f"  mesh: {len(seg.verts_world)} vertices, centroid {_fmt(seg.verts_world.mean(axis=0))}")
+    if seg.pose:
+        print(f"  {seg.pose}")
     print(f"  mask: {int(mask.sum())} voxels ({mask.sum() * voxel_ml:.1f} ml) on the image grid {volume.array.shape}")
     print(f"  wrote {mask_path} and {mesh_path}")
     return 0
@@ -229,11 +231,17 @@ def cmd_transfer(argv: list[str]) -> int:
              "outside_image": ~inside_image(moved.points, tgt_volume, args.image_margin_mm)}
     summary = {"source": str(args.source), "target": str(args.target), "checkpoint": str(args.checkpoint),
                "method": "reference -> target" if from_reference else "source -> reference -> target (Sec. 2)"}
+    poses = {"target": target.pose} | ({} if from_reference else {"source": source.pose})
+    if any(poses.values()):
+        summary["pose_stage"] = poses
     write_points(args.out, points.moved(moved.points), flags, summary)
     shift = np.linalg.norm(moved.points - points.points, axis=1)
     where = "the reference frame" if from_reference else f"{Path(args.source).name} ({src_how})"
     print(f"transferred {len(points)} point(s) from {where} to {args.target.name} ({tgt_how}); "
           f"mean shift {shift.mean():.1f} mm")
+    for side, text in poses.items():
+        if text:
+            print(f"  {side} {text}")
     for key, flag in flags.items():
         if flag.any():
             names = ", ".join(points.names[i] for i in np.flatnonzero(flag))

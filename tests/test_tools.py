@@ -84,7 +84,9 @@ def test_segment_mask_on_original_grid_and_mesh_in_world(ckpt, two_grids, tmp_pa
     case = two_grids["pir"]  # PIR, 1.5 mm: the model works at 3 mm RAS
     assert cmd_segment(["--checkpoint", ckpt, "--image", str(case["image"]), "--labels", str(case["labels"]),
                         "--vertebra", "L3", "--out", str(tmp_path / "seg")]) == 0
-    assert "wrote" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "wrote" in printed
+    assert "  pose " in printed  # the smoke profile has the pose stage: its account is printed
     mask_vol = load_volume(tmp_path / "seg" / "pir15_mask.nii.gz", labels=True)
     truth = case["case"].labels == L3
     assert mask_vol.array.shape == truth.shape
@@ -269,6 +271,8 @@ def test_transfer_between_two_phantoms_csv_and_markups(ckpt, phantom_root, tmp_p
     assert cmd_transfer([*common, "--points", str(tmp_path / "p.mrk.json"), "--out", str(tmp_path / "o.mrk.json")]) == 0
     moved = csv_points(tmp_path / "o.csv")
     np.testing.assert_allclose(read_points(tmp_path / "o.mrk.json").points, moved, atol=1e-9)
+    poses = json.loads((tmp_path / "o.mrk.json").read_text())["gnnreg"]["pose_stage"]
+    assert set(poses) == {"source", "target"} and all(p.startswith("pose ") for p in poses.values())
     ours = np.linalg.norm(moved - b["truth"], axis=1).mean()
     centres = np.linalg.norm(a["truth"] + (b["centre"] - a["centre"]) - b["truth"], axis=1).mean()
     unmoved = np.linalg.norm(a["truth"] - b["truth"], axis=1).mean()

@@ -218,6 +218,8 @@ class Segmentation:
     centre: np.ndarray           # crop centre, world mm
     crop_to_world: np.ndarray    # 4x4 of the network's crop
     seg_logits: np.ndarray = field(repr=False)  # the U-Net's vertebra logits on the crop grid
+    #: the pose stage's account (accepted stage, residual, any fall-back); "" without one
+    pose: str = ""
 
     def mask(self, volume: Volume) -> np.ndarray:
         """The predicted vertebra mask (uint8) on ``volume``'s grid: see :func:`mesh_mask`."""
@@ -236,8 +238,10 @@ def segment(model: TrainedModel, image: Volume, centre: np.ndarray) -> Segmentat
     model_to_world = crop_to_world @ np.linalg.inv(frames.model_frame(cfg.crop_size, cfg.spacing))
     verts = frames.apply_affine(model_to_world, out["meshes"][-1][0].double().cpu().numpy())
     ref = model.reference
+    fits = out.get("pose_fits") or []
+    pose = (fits[0].describe() if hasattr(fits[0], "describe") else str(fits[0])) if fits else ""
     return Segmentation(verts, ref.faces.cpu().numpy(), ref.subregion, np.asarray(centre, np.float64),
-                        crop_to_world, out["seg_logits"][0, 0].float().cpu().numpy())
+                        crop_to_world, out["seg_logits"][0, 0].float().cpu().numpy(), pose)
 
 
 def mesh_mask(verts_world: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape) -> np.ndarray:
