@@ -372,3 +372,21 @@ def test_aggregate_draws_each_learning_baselines_validation_curve(tmp_path):
     png = prof / "figures" / "convergence_weaklysup_bce.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads((prof / "runs_used.json").read_text())["figures"] == ["figures/convergence_weaklysup_bce.png"]
+
+
+def test_an_experiments_own_budget_is_merged_last_in_its_profile_only(tmp_path):
+    """Issue 15: a learning baseline's step budget (configs/experiments/cpu/<name>.yaml) overrides the
+    profile's shared budget after the experiment's own config, and the smoke profile does not see it."""
+    import yaml
+
+    from gnnreg.experiments.runner import RunSettings, fit_args
+
+    exp = registry.get("voxelmorph_dice")
+    budget = registry.ROOT / "configs" / "experiments" / "cpu" / "voxelmorph_dice.yaml"
+    settings = RunSettings(profile="cpu", data_root=tmp_path, results=tmp_path)
+    args = fit_args(exp, settings, 0, tmp_path, False)
+    configs = [a for i, a in enumerate(args) if args[i - 1] == "--config"]
+    assert configs[-2:] == [str(p) for p in exp.config_paths()] + [str(budget)]
+    assert yaml.safe_load(budget.read_text())["trainer"]["max_steps"] > 200  # the shared cpu budget
+    smoke = fit_args(exp, RunSettings(profile="smoke", data_root=tmp_path, results=tmp_path), 0, tmp_path, False)
+    assert str(budget) not in smoke and registry.get_profile("smoke").experiment_budget("voxelmorph_dice") is None

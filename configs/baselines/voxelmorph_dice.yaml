@@ -6,15 +6,12 @@
 # Learns after a plateau: val Dice equals centre alignment at steps 50 and 100, 66.6 % at 150. At the
 # start the output convolution is N(0, 1e-5) (the official init) and the first layers' gradients are
 # 1e-9..2e-8, at or below Adam's epsilon (1e-8), so only the output layer moves until it has grown;
-# the shared 200-step budget ended as learning began. Budget 400 steps, measured at 70c31f6 (56x56x32
-# crop): val Dice 41 % (centre 41.3 %) -> 78 % at step 373, still rising (~1.5 points per 34 steps), so
-# not yet converged; test Dice 85.3 % vs centre 54.0 %, but TRE-reference 7.81 mm vs centre 6.80 mm:
+# the shared 200-step budget ended as learning began. Budget: 400 steps in the cpu profile
+# (configs/experiments/cpu/voxelmorph_dice.yaml), measured at 70c31f6 (56x56x32 crop): val Dice 41 %
+# (centre 41.3 %) -> 78 % at step 373, still rising (~1.5 points per 34 steps), so not converged; test Dice 85.3 % vs centre 54.0 %, but TRE-reference 7.81 mm vs centre 6.80 mm:
 # one whole-vertebra label constrains the surface only, and the field roughens (mean squared gradient
 # 0.27-0.39 over the last 80 steps). 8.5 min fit + evaluation on the loaded machine, one thread.
 run_dir: runs/cpu/voxelmorph_dice
-trainer:
-  max_steps: 400                 # this variant's budget (overrides configs/experiments/cpu.yaml's 200)
-  check_val_every_n_epoch: 2     # ~34 steps: the convergence figure's points
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
   init_args:

@@ -3,7 +3,9 @@ the profiles they run under.
 
 An experiment is a list of config overrides applied, in order, after the profile's complete config
 (``configs/<profile>.yaml``) and the profile's experiment budget (``configs/experiments/<profile>.yaml``
-when it exists), exactly as ``gnnreg fit --config A --config B ...`` merges them; its ``label`` is the
+when it exists) and before the experiment's own budget in that profile
+(``configs/experiments/<profile>/<name>.yaml`` when it exists), exactly as ``gnnreg fit --config A
+--config B ...`` merges them; its ``label`` is the
 row name the paper prints. NiftyReg variants have no training: they are evaluated directly
 (``gnnreg evaluate --niftyreg ssd|nmi``) and, being deterministic, run for one seed only.
 """
@@ -117,6 +119,17 @@ class Profile:
 
     def base_configs(self) -> list[Path]:
         return [self.config] + ([self.budget] if self.budget else [])
+
+    def experiment_budget(self, name: str) -> Path | None:
+        """``configs/experiments/<profile>/<name>.yaml``: one experiment's own budget in this profile
+        (a learning baseline's steps, chosen by its validation curve), merged after its overrides."""
+        path = ROOT / "configs" / "experiments" / self.name / f"{name}.yaml"
+        return path if path.is_file() else None
+
+    def run_configs(self, exp: Experiment) -> list[Path]:
+        """The configs of one run of ``exp``, in merge order."""
+        budget = self.experiment_budget(exp.name)
+        return [*self.base_configs(), *exp.config_paths(), *([budget] if budget else [])]
 
 
 PROFILES: dict[str, Profile] = {

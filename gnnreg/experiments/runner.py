@@ -11,7 +11,8 @@ The run folder is both the LightningCLI run folder (``config.yaml``, ``run_info.
   at the same step and schedule position.
 
 The fit is ``gnnreg fit --config configs/<profile>.yaml [--config configs/experiments/<profile>.yaml]
---config <experiment overrides> --seed_everything <k> --run_dir <folder> --data.root <root>``, run
+--config <experiment overrides> [--config configs/experiments/<profile>/<name>.yaml]
+--seed_everything <k> --run_dir <folder> --data.root <root>``, run
 through the LightningCLI class in this process (:func:`run_lightning`); the evaluation is what
 ``gnnreg evaluate --checkpoint <folder>/checkpoints/last.ckpt --config <folder>/config.yaml`` runs
 (:func:`gnnreg.experiments.evaluate.run_evaluation`; the resolved config the fit saved, so evaluation
@@ -115,7 +116,7 @@ def ensure_data(settings: RunSettings) -> None:
 
 def fit_args(exp: Experiment, settings: RunSettings, seed: int, folder: Path, resume: bool) -> list[str]:
     """The ``gnnreg fit`` argument list of one run (the configs in merge order, then overrides)."""
-    configs = [*settings.spec.base_configs(), *exp.config_paths()]
+    configs = settings.spec.run_configs(exp)
     for path in configs:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: config of experiment {exp.name!r} not found")
@@ -229,7 +230,7 @@ def run_experiment(name: str, seed: int, settings: RunSettings) -> str:
     fit_info, eval_info = _json(folder / "run_info.json"), _json(folder / "evaluation_info.json")
     _mark(folder / DONE, {
         "experiment": name, "label": exp.label, "group": exp.group, "profile": settings.profile, "seed": seed,
-        "configs": [str(p) for p in (settings.spec.base_configs() + exp.config_paths())] if exp.trains
+        "configs": [str(p) for p in settings.spec.run_configs(exp)] if exp.trains
         else [str(settings.spec.config)],
         "data_root": str(settings.data_root), "n_pairs": settings.n_pairs,
         "fit_git_commit": fit_info.get("git_commit"), "fit_git_dirty": fit_info.get("git_dirty"),
