@@ -12,7 +12,8 @@
 # Dice's, and its direction w.r.t. a translation changes with a 1e-4-voxel change of the field.
 # DeepReg's form log(p + 1e-7) gives NaN within 50 steps (bilinear p exceeds 1 by rounding); DeepReg's
 # Gaussian-smoothed labels (scales 0,1,2,4,8) left it at 62.4 % after 100 steps; without the unsmoothed
-# scale ([1,2,4,8], at 70c31f6, 56x56x32 crop) val Dice stayed 43-46 % (centre 41.3 %) to step 169.
+# scale ([1,2,4,8], at 70c31f6, 56x56x32 crop) val Dice stayed 43-46 % (centre 41.3 %) to step 169,
+# when the run was stopped for time; VoxelMorph-Dice was at 44-52 % then, so longer runs must decide.
 # Not fixed yet.
 run_dir: runs/cpu/voxelmorph_bce_ssd
 model:
