@@ -3,8 +3,10 @@
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
 # Issue 15 diagnosis, measured on 24 phantoms (seed 0, 1 mm) at 88a985f, cpu crop 48x48x32, one
 # torch thread; centre alignment: val Dice 61.8 %, TRE-reference 8.67 mm (2 vertebrae).
-# Not measured on its own: the Dice label term of VoxelMorph-Dice (plateau of ~100 steps, see there)
-# plus SSD; the shared 200-step budget is kept until its curve is measured.
+# The Dice label term of VoxelMorph-Dice (plateau of ~100 steps, see there) plus SSD, which does not
+# hold it back: budget 300 steps (configs/experiments/cpu/voxelmorph_dice_ssd.yaml), measured at 70c31f6
+# (56x56x32 crop): val Dice 41 % -> 74 % at step 271, still rising; test Dice 83.9 % vs centre 54.0 %,
+# TRE-reference 7.88 mm vs centre 6.80 mm (worse, as VoxelMorph-Dice).
 run_dir: runs/cpu/voxelmorph_dice_ssd
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
