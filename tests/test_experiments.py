@@ -103,10 +103,10 @@ def test_planned_runs_seed_niftyreg_once():
     runs = planned_runs([0, 1])
     assert ("ours", 0) in runs and ("ours", 1) in runs and ("weaklysup_bce", 1) in runs
     assert ("niftyreg_ssd", 0) in runs and ("niftyreg_ssd", 1) not in runs
-    assert len(runs) == 2 * 16 + 2
+    assert len(runs) == 2 * 17 + 2  # 10 Table 3 rows + 7 learning baselines, x 2 seeds; NiftyReg once
     cpu = planned_runs([0, 1], baseline_seeds=registry.get_profile("cpu").baseline_seeds)
     assert ("ours", 1) in cpu and ("weaklysup_bce", 0) in cpu and ("weaklysup_bce", 1) not in cpu
-    assert len(cpu) == 2 * 9 + 7 + 2
+    assert len(cpu) == 2 * 10 + 7 + 2
 
 
 # ------------------------------------------------------------------------------------------ sweeps
