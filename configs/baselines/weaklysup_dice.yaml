@@ -3,8 +3,10 @@
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
 # Issue 15 diagnosis, measured on 24 phantoms (seed 0, 1 mm) at 88a985f, cpu crop 48x48x32, one
 # torch thread; centre alignment: val Dice 61.8 %, TRE-reference 8.67 mm (2 vertebrae).
-# Not measured on its own: WeaklySup-BCE's zero-initialised heads apply (identity plateau); its Dice
-# label term has no BCE defect.
+# Measured at 70c31f6 (56x56x32 crop), 170 steps: no plateau but unstable at lr 1e-3 (100x DeepReg's
+# 1e-5): val Dice 54 / 4 / 64 / 57 / 47 % at steps 33-169 (centre 41.3 %), TRE-reference 18 mm at the
+# collapse; test Dice 41.7 % vs centre 54.0 %, TRE-reference 8.66 mm vs 6.80 mm. Needs a lower lr and a
+# longer budget; the shared 200-step budget is kept until that is measured.
 run_dir: runs/cpu/weaklysup_dice
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
