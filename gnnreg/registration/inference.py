@@ -226,7 +226,7 @@ class Segmentation:
         return mesh_mask(self.verts_world, self.faces, volume.affine, volume.array.shape).astype(np.uint8)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def segment(model: TrainedModel, image: Volume, centre: np.ndarray) -> Segmentation:
     """Deform the reference onto ``image`` around ``centre`` (world mm RAS)."""
     cfg = model.config
