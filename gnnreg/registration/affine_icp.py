@@ -22,19 +22,10 @@ import trimesh
 from gnnreg.mesh import frames, icp
 from gnnreg.mesh.voxelize import mesh_to_mask
 from gnnreg.model.pose_stage import surface_from_logits
-from gnnreg.registration.interpolator import TransferResult
-from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
+from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod, affine_transfer
 
 SURFACES = ("unet", "gt")
 LABELS = {"unet": "Affine ICP", "gt": "Affine ICP (GT masks)"}
-
-
-def affine_transfer(affine: np.ndarray) -> PointTransfer:
-    def transfer(points: np.ndarray) -> TransferResult:
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return TransferResult(icp.apply(affine, pts), np.zeros(len(pts), dtype=bool))
-
-    return transfer
 
 
 class AffineICPMethod(RegistrationMethod):

@@ -11,16 +11,13 @@ import numpy as np
 
 from gnnreg.mesh import frames
 from gnnreg.mesh.voxelize import mesh_to_mask
-from gnnreg.registration.interpolator import TransferResult
-from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
+from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod, affine_transfer
 
 
 def _translation(delta: np.ndarray) -> PointTransfer:
-    def transfer(points: np.ndarray) -> TransferResult:
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return TransferResult(pts + delta, np.zeros(len(pts), dtype=bool))
-
-    return transfer
+    shift = np.eye(4)
+    shift[:3, 3] = delta
+    return affine_transfer(shift)
 
 
 def crop_centre_world(item: dict) -> np.ndarray:

@@ -25,6 +25,18 @@ from gnnreg.registration.interpolator import TransferResult
 PointTransfer = Callable[[np.ndarray], TransferResult]
 
 
+def affine_transfer(affine: np.ndarray) -> PointTransfer:
+    """The transfer of a global map given as a 4x4 matrix (world mm -> world mm); no point is
+    outside its domain."""
+    affine = np.asarray(affine, dtype=np.float64)
+
+    def transfer(points: np.ndarray) -> TransferResult:
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return TransferResult(pts @ affine[:3, :3].T + affine[:3, 3], np.zeros(len(pts), dtype=bool))
+
+    return transfer
+
+
 @dataclass
 class ReferenceToTarget:
     """A method's registration of the reference onto one target vertebra."""
