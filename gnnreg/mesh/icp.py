@@ -188,8 +188,9 @@ class PoseFit:
         return text
 
 
-def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    return points if len(points) <= n else points[rng.choice(len(points), n, replace=False)]
+def _sample(count: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of at most ``n`` of ``count`` items: all of them, or a seeded draw without replacement."""
+    return np.arange(count) if count <= n else rng.choice(count, n, replace=False)
 
 
 def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: cKDTree, trim: float):
@@ -256,8 +257,9 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     (:func:`rotation_starts`), each fitted rigidly for ``start_iterations`` on up to 600 points;
     ``max_points`` subsamples both sets (seeded) for speed. With ``target_normals`` (M, 3) the
     updates are point-to-plane (:func:`solve_increment`), which converges where point-to-point
-    locks onto the vertex sampling. The result is checked stage by stage
-    (``checks``; ``None`` uses :class:`PoseChecks`' defaults) and the last accepted stage is returned.
+    locks onto the vertex sampling. Each stage starts from the previous one's fit; the highest stage
+    whose fit passes ``checks`` (``None``: :class:`PoseChecks`' defaults) is returned, else
+    centroid alignment.
     """
     if mode not in MODES:
         raise ValueError(f"pose mode: expected one of {MODES}, got {mode!r}")
@@ -273,8 +275,8 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
         target_normals = np.asarray(target_normals, dtype=np.float64).reshape(-1, 3)
         if len(target_normals) != len(target):
             raise ValueError(f"fit_pose: {len(target_normals)} target normals for {len(target)} target points")
-    src = _subsample(source, max_points, rng)
-    keep = np.arange(len(target)) if len(target) <= max_points else rng.choice(len(target), max_points, replace=False)
+    src = source[_sample(len(source), max_points, rng)]
+    keep = _sample(len(target), max_points, rng)
     tgt = target[keep]
     tgt_n = None if target_normals is None else target_normals[keep]
     tgt_tree = cKDTree(tgt)
@@ -285,8 +287,8 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     if mode == "none":
         return best
     # rotation starts about the source centroid, each refined briefly, on a coarse subsample
-    coarse_src = _subsample(src, 600, rng)
-    coarse = np.arange(len(tgt)) if len(tgt) <= 600 else rng.choice(len(tgt), 600, replace=False)
+    coarse_src = src[_sample(len(src), 600, rng)]
+    coarse = _sample(len(tgt), 600, rng)
     coarse_tgt, coarse_n = tgt[coarse], None if tgt_n is None else tgt_n[coarse]
     coarse_tree = cKDTree(coarse_tgt)
     candidates = []

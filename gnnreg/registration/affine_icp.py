@@ -20,9 +20,14 @@ import torch
 import trimesh
 
 from gnnreg.mesh import frames, icp
-from gnnreg.mesh.voxelize import mesh_to_mask
 from gnnreg.model.pose_stage import surface_from_logits
-from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod, affine_transfer
+from gnnreg.registration.methods import (
+    PointTransfer,
+    ReferenceToTarget,
+    RegistrationMethod,
+    affine_transfer,
+    mesh_mask_on_crop,
+)
 
 SURFACES = ("unet", "gt")
 LABELS = {"unet": "Affine ICP", "gt": "Affine ICP (GT masks)"}
@@ -46,9 +51,6 @@ class AffineICPMethod(RegistrationMethod):
         self.name = name or LABELS[surface]
         self._surfaces: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self.fits: dict[str, icp.PoseFit] = {}
-
-    def _crop_to_world(self, item: dict) -> np.ndarray:
-        return item["model_to_world"].double().numpy() @ frames.model_frame(self.crop_size, self.spacing)
 
     def target_surface(self, item: dict) -> tuple[np.ndarray, np.ndarray]:
         """(vertices, outward normals) of the item's vertebra surface in world mm."""
@@ -80,8 +82,7 @@ class AffineICPMethod(RegistrationMethod):
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         affine = self._fit(self.ref_verts, target, f"reference->{target['case']}")
         moved = icp.apply(affine, self.ref_verts)
-        vox = frames.world_to_voxel(self._crop_to_world(target), moved)
-        mask = mesh_to_mask(vox, self.ref_faces, self.crop_size)
+        mask = mesh_mask_on_crop(target, moved, self.ref_faces, self.crop_size, self.spacing)
         fit = self.fits[f"reference->{target['case']}"]
         return ReferenceToTarget(mask, moved, affine_transfer(affine),
                                  {"pose_fell_back": float(fit.stage != self.mode)})

@@ -10,8 +10,13 @@ from __future__ import annotations
 import numpy as np
 
 from gnnreg.mesh import frames
-from gnnreg.mesh.voxelize import mesh_to_mask
-from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod, affine_transfer
+from gnnreg.registration.methods import (
+    PointTransfer,
+    ReferenceToTarget,
+    RegistrationMethod,
+    affine_transfer,
+    mesh_mask_on_crop,
+)
 
 
 def _translation(delta: np.ndarray) -> PointTransfer:
@@ -39,8 +44,7 @@ class CentreAlignment(RegistrationMethod):
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         delta = crop_centre_world(target) - self.ref_centre
         moved = self.verts + delta
-        crop_to_world = target["model_to_world"].double().numpy() @ frames.model_frame(self.crop_size, self.spacing)
-        mask = mesh_to_mask(frames.world_to_voxel(crop_to_world, moved), self.faces, self.crop_size)
+        mask = mesh_mask_on_crop(target, moved, self.faces, self.crop_size, self.spacing)
         return ReferenceToTarget(mask, moved, _translation(delta))
 
     def pairwise(self, source: dict, target: dict) -> PointTransfer:

@@ -19,10 +19,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gnnreg.mesh import frames
+from gnnreg.mesh.voxelize import mesh_to_mask
 from gnnreg.registration.interpolator import TransferResult
 
 #: carries points (N, 3) from one image's world frame into another's
 PointTransfer = Callable[[np.ndarray], TransferResult]
+
+
+def mesh_mask_on_crop(item: dict, verts_world: np.ndarray, faces: np.ndarray, crop_size, spacing: float) -> np.ndarray:
+    """A mesh carried into ``item`` (world mm) voxelised on the item's crop grid: the predicted
+    mask of a method that moves the reference mesh."""
+    crop_to_world = item["model_to_world"].double().numpy() @ frames.model_frame(tuple(crop_size), spacing)
+    return mesh_to_mask(frames.world_to_voxel(crop_to_world, verts_world), np.asarray(faces), tuple(crop_size))
 
 
 def affine_transfer(affine: np.ndarray) -> PointTransfer:

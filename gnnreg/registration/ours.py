@@ -16,20 +16,13 @@ import torch
 from data_modules.reference import reference_from_mask
 from gnnreg.evaluation.metrics import dice
 from gnnreg.mesh import frames
-from gnnreg.mesh.voxelize import mesh_to_mask
 from gnnreg.model.reference import ReferenceState
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
-from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
+from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod, mesh_mask_on_crop
 
 
 def _world(item: dict, verts_model: np.ndarray) -> np.ndarray:
     return frames.apply_affine(item["model_to_world"].double().numpy(), verts_model)
-
-
-def _crop_voxel(item: dict, verts_world: np.ndarray, crop_size, spacing) -> np.ndarray:
-    crop_to_world = item["model_to_world"].double().numpy() @ frames.model_frame(crop_size, spacing)
-    to_vox = np.linalg.inv(crop_to_world)
-    return frames.apply_affine(to_vox, verts_world)
 
 
 class GNNRegMethod(RegistrationMethod):
@@ -64,8 +57,7 @@ class GNNRegMethod(RegistrationMethod):
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         pred_world, logits = self._predict(target)
         phi = PiecewiseLinearInterpolator(self.reference.verts_world, pred_world)
-        vox = _crop_voxel(target, pred_world, self.crop_size, self.spacing)
-        mask = mesh_to_mask(vox, self.reference.faces.cpu().numpy(), self.crop_size)
+        mask = mesh_mask_on_crop(target, pred_world, self.reference.faces.cpu().numpy(), self.crop_size, self.spacing)
         gt = target["mask"][0].numpy() > 0.5
         return ReferenceToTarget(mask, pred_world, phi, {"dice_cnn": dice(logits > 0, gt)})
 
