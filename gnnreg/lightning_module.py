@@ -96,6 +96,8 @@ class GNNRegModule(L.LightningModule):
         self.reference: ReferenceState | None = None
         self.reference_pool: list[ReferenceState] = []
         self.crop_size: tuple[int, int, int] | None = None
+        # (case, vertebra, reference) -> (world-frame pose, PoseFit): see _gt_poses
+        self._pose_cache: dict[tuple, tuple[np.ndarray, object]] = {}
 
     # ----------------------------------------------------------------- reference mesh
     def setup(self, stage: str) -> None:
@@ -163,16 +165,43 @@ class GNNRegModule(L.LightningModule):
         if self.pose_stage.enabled:
             def pose(logits):
                 if batch is not None and self.training and self.hparams.pose_target == "gt":
-                    targets = list(zip(batch["verts"], batch["normals"], strict=True))
+                    result.append(self._gt_poses(ref, batch))
                 else:
-                    targets = self.pose_stage.predicted_targets(logits)
-                result.append(self.pose_stage(verts, targets))
+                    result.append(self.pose_stage(verts, self.pose_stage.predicted_targets(logits)))
                 return result[-1].affine
 
         out = self.network(image, verts, ref.faces.to(image.device), ref.edge_index.to(image.device), pose=pose)
         if result:
             out["pose_fits"] = result[-1].fits
         return out
+
+    def _gt_poses(self, ref: ReferenceState, batch: dict) -> PoseResult:
+        """Training-time poses to the ground-truth surfaces (``pose_target: gt``).
+
+        The ground truth of a vertebra does not change between steps, only the crop around it (the
+        random offset and augmentation), so each vertebra is fitted once, the accepted pose kept
+        in world mm, and carried into every later crop's model frame:
+        ``P_model = model_to_world_item^-1 . P_world . model_to_world_ref``. A fit that fell back
+        to centre alignment is not kept (its identity belongs to that one crop)."""
+        ref_m2w = ref.model_to_world()
+        verts = ref.verts_model
+        poses, fits = [], []
+        for b in range(len(batch["verts"])):
+            key = (batch["case"][b], batch["vertebra"][b], id(ref))
+            m2w = batch["model_to_world"][b].detach().double().cpu().numpy()
+            if key not in self._pose_cache:
+                fitted = self.pose_stage(verts, [(batch["verts"][b], batch["normals"][b])])
+                pose_model, fit = fitted.affine[0].detach().double().cpu().numpy(), fitted.fits[0]
+                if fit.stage == "centroid":
+                    poses.append(pose_model)
+                    fits.append(fit)
+                    continue
+                self._pose_cache[key] = (m2w @ pose_model @ np.linalg.inv(ref_m2w), fit)
+            pose_world, fit = self._pose_cache[key]
+            poses.append(np.linalg.inv(m2w) @ pose_world @ ref_m2w)
+            fits.append(fit)
+        affine = torch.as_tensor(np.stack(poses), dtype=verts.dtype, device=verts.device)
+        return PoseResult(affine, fits)
 
     def _input_reference(self) -> ReferenceState:
         if self.hparams.variable_reference and self.training and self.reference_pool:

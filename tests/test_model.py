@@ -405,3 +405,41 @@ def test_pose_stage_fits_the_reference_to_a_predicted_surface_and_falls_back_on_
     assert result.describe()[0].startswith("pose similarity") and "no predicted surface" in result.describe()[1]
     with pytest.raises(ValueError, match="pose_init"):
         PoseStage("projective")
+
+
+def test_training_poses_are_fitted_once_per_vertebra_and_carried_into_every_crop(phantom_root, tmp_path):
+    """``pose_target: gt``: the first crop of a vertebra is fitted by ICP and the pose kept in world mm;
+    a later crop of it (another random offset, rotated and scaled) gets that pose carried into its
+    own model frame, which lands the reference where a fresh ICP of that crop does."""
+    from data_modules import VertebraDataModule
+    from data_modules.dataset import collate, crop_item
+    from gnnreg.lightning_module import GNNRegModule
+
+    dm = VertebraDataModule(root=str(phantom_root), cache_dir=str(tmp_path / "cache"), spacing=3.0,
+                            crop_size=[32, 32, 22], margin=1, reference_vertices=0)
+    dm.setup()
+    module = GNNRegModule(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1,
+                          alphas=[0.0], spacing_mm=3.0, pose_init="affine")
+    module.set_data(dm)
+    sample = dm.dataset_for("train").sample(0)
+    rot = np.array([[np.cos(0.2), -np.sin(0.2), 0], [np.sin(0.2), np.cos(0.2), 0], [0, 0, 1]]) * 1.1
+    first = collate([crop_item(sample, (32, 32, 22), 3.0, offset=np.array([1, -1, 0]))])
+    later = collate([crop_item(sample, (32, 32, 22), 3.0, offset=np.array([-1, 1, 1]), augment=rot)])
+    ref = module.reference
+    module._gt_poses(ref, first)
+    assert len(module._pose_cache) == 1
+    carried = module._gt_poses(ref, later)
+    assert len(module._pose_cache) == 1  # the same vertebra: no new fit
+    fresh = module.pose_stage(ref.verts_model, [(later["verts"][0], later["normals"][0])])
+    assert fresh.fits[0].stage == "affine" and carried.fits[0].stage == "affine"
+
+    def posed(pose):
+        a = pose[0].double().numpy()
+        return ref.verts_model.double().numpy() @ a[:3, :3].T + a[:3, 3]
+
+    half = frames.half_extent_mm((32, 32, 22), 3.0)
+    gap_mm = np.linalg.norm(posed(carried.affine) - posed(fresh.affine), axis=1) * half
+    assert gap_mm.mean() < 0.3 * 3.0 and gap_mm.max() < 3.0  # within a third of a voxel on average
+    # and the carried pose is not simply the first crop's model-frame pose (the crops differ)
+    moved_mm = np.linalg.norm(posed(carried.affine) - posed(module._gt_poses(ref, first).affine), axis=1) * half
+    assert moved_mm.mean() > 3.0

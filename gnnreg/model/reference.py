@@ -33,6 +33,16 @@ class ReferenceState:
         return cls(ref.model_verts(crop_shape, spacing), ref.faces, ref.verts, ref.subregion, names,
                    np.stack([ref.targets[n] for n in names]) if names else None)
 
+    def model_to_world(self) -> np.ndarray:
+        """The 4x4 map from the model-frame vertices to the world vertices (an exact affine:
+        :meth:`data_modules.reference.ReferenceMesh.model_verts`), recovered by least squares."""
+        if self.verts_world is None:
+            raise ValueError("ReferenceState.model_to_world: this reference has no world vertices")
+        src = np.c_[self.verts_model.detach().cpu().double().numpy(), np.ones(len(self.verts_world))]
+        m = np.eye(4)
+        m[:3] = np.linalg.lstsq(src, self.verts_world, rcond=None)[0].T
+        return m
+
     def state(self) -> dict:
         """Plain tensors and lists only, so checkpoints load with ``weights_only=True``."""
         def t(x):
