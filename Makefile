@@ -66,7 +66,7 @@ SEEDS ?= 0 1
 LEARNING_BASELINES ?= weaklysup_bce weaklysup_dice weaklysup_bce_ssd voxelmorph_bce_ssd voxelmorph_dice \
                       voxelmorph_dice_ssd voxelmorph_dice_ncc
 ABLATION_SET ?= ours variable_ref no_normal_features constant_lambda_vox classical_chamfer laplacian \
-                no_disp_reg constant_lambda_edge ours_global ours_pose niftyreg_ssd niftyreg_nmi $(LEARNING_BASELINES)
+                no_disp_reg constant_lambda_edge ours_global ours_pose ours_pose_part niftyreg_ssd niftyreg_nmi $(LEARNING_BASELINES)
 
 .PHONY: ablation-all baselines-all ablation-aggregate
 

@@ -50,6 +50,9 @@ class GNNRegModule(L.LightningModule):
     "predicted" (the U-Net's mask, as at inference, which always uses the prediction);
     ``pose_trim``: the ICP's trimmed fraction.
 
+    ``lambda_part`` (our addition): weight of the part-aware Chamfer
+    (:func:`gnnreg.losses.chamfer.part_chamfer`); 0 = the paper's loss.
+
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
     """
@@ -84,6 +87,7 @@ class GNNRegModule(L.LightningModule):
         pose_init: str = "none",
         pose_target: str = "gt",
         pose_trim: float = 0.1,
+        lambda_part: float = 0.0,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -216,8 +220,15 @@ class GNNRegModule(L.LightningModule):
         # D_p regularised on the local (GNN) part: the pose and global affine stages, when on, are
         # smooth by construction and would otherwise be penalised by the graph Laplacian
         disp = meshes[-1] - out["gnn_start"]
+        labels = {}
+        if self.hparams.lambda_part > 0:
+            if ref.subregion is None or "subregion" not in batch:
+                raise ValueError("lambda_part > 0 (part-aware Chamfer) needs sub-region labels on the reference "
+                                 "mesh and on every training vertebra (a sub-region map per case)")
+            labels = {"pred_labels": torch.as_tensor(ref.subregion, dtype=torch.long),
+                      "gt_labels": batch["subregion"]}
         return self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
-                         ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"], gt_weights)
+                         ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"], gt_weights, **labels)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         ref = self._input_reference()

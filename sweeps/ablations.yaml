@@ -21,6 +21,6 @@ command:
 parameters:
   name:
     values: [ours, variable_ref, no_normal_features, constant_lambda_vox, classical_chamfer, laplacian,
-             no_disp_reg, constant_lambda_edge, ours_global, ours_pose]
+             no_disp_reg, constant_lambda_edge, ours_global, ours_pose, ours_pose_part]
   seed:
     values: [0, 1]

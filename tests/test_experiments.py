@@ -40,6 +40,7 @@ EXPECTED_CHANGES = {
     "ours_global": {"model.init_args.global_pose": "similarity", "data.init_args.augment_rotation_deg": 10.0,
                     "data.init_args.augment_scale": 0.05},
     "ours_pose": {"model.init_args.pose_init": "affine"},
+    "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 1.0},
 }
 
 
@@ -103,10 +104,10 @@ def test_planned_runs_seed_niftyreg_once():
     runs = planned_runs([0, 1])
     assert ("ours", 0) in runs and ("ours", 1) in runs and ("weaklysup_bce", 1) in runs
     assert ("niftyreg_ssd", 0) in runs and ("niftyreg_ssd", 1) not in runs
-    assert len(runs) == 2 * 17 + 2  # 10 Table 3 rows + 7 learning baselines, x 2 seeds; NiftyReg once
+    assert len(runs) == 2 * 18 + 2  # 11 Table 3 rows + 7 learning baselines, x 2 seeds; NiftyReg once
     cpu = planned_runs([0, 1], baseline_seeds=registry.get_profile("cpu").baseline_seeds)
     assert ("ours", 1) in cpu and ("weaklysup_bce", 0) in cpu and ("weaklysup_bce", 1) not in cpu
-    assert len(cpu) == 2 * 10 + 7 + 2
+    assert len(cpu) == 2 * 11 + 7 + 2
 
 
 # ------------------------------------------------------------------------------------------ sweeps

@@ -498,3 +498,55 @@ def test_composite_bad_config_and_inputs_raise(case):
         CompositeLoss()(0, **(case | {"gt_weights": None}))
     with pytest.raises(ValueError, match="displacements: expected one tensor"):
         CompositeLoss()(0, **(case | {"displacements": case["displacements"][:1]}))
+
+
+# ---------------------------------------------------------------- part-aware Chamfer (issue 11)
+def _octant(points: np.ndarray) -> np.ndarray:
+    """Sub-region ids 1..4 by the quadrant of the azimuth about z."""
+    return (np.floor((np.arctan2(points[:, 1], points[:, 0]) + np.pi) / (np.pi / 2)).astype(int) % 4) + 1
+
+
+def test_part_chamfer_matches_brute_force_per_part_and_sees_sliding():
+    from gnnreg.losses.chamfer import part_chamfer
+
+    gt, _ = sphere(subdivisions=3, noise=0.0)
+    gt_labels = _octant(gt)
+    weights = RNG.uniform(1, 5, size=len(gt))
+    pred, _ = sphere(subdivisions=2, noise=0.03, seed=2)
+    pred_labels = _octant(pred)
+    loss = part_chamfer(t64(pred), torch.as_tensor(pred_labels), t64(gt), torch.as_tensor(gt_labels), t64(weights))
+    expected = []
+    for k in range(1, 5):  # an independent brute-force evaluation of each part's weighted Chamfer
+        p, g, w = pred[pred_labels == k], gt[gt_labels == k], weights[gt_labels == k]
+        d = ((g[:, None, :] - p[None, :, :]) ** 2).sum(-1)
+        expected.append((w * d.min(1)).mean() + (w[d.argmin(0)] * d.min(0)).mean())
+    assert loss.item() == pytest.approx(np.mean(expected), rel=1e-10)
+    # sliding: the same sphere turned by 45 degrees about z with its labels carried along has
+    # almost no plain Chamfer, but every part now straddles two of the target's parts
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    turned = gt @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+    ones = torch.ones(len(gt), dtype=torch.float64)
+    plain = curvature_weighted_chamfer(t64(turned), t64(gt), ones).item()
+    part = part_chamfer(t64(turned), torch.as_tensor(gt_labels), t64(gt), torch.as_tensor(gt_labels), ones).item()
+    aligned = part_chamfer(t64(gt), torch.as_tensor(gt_labels), t64(gt), torch.as_tensor(gt_labels), ones).item()
+    assert aligned == 0.0 and plain < 0.01 and part > 20 * plain
+    with pytest.raises(ValueError, match="share no sub-region"):
+        part_chamfer(t64(gt), torch.full((len(gt),), 7), t64(gt), torch.as_tensor(gt_labels), ones)
+
+
+def test_composite_part_term_is_off_by_default_and_adds_lambda_part_times_its_steps(case):
+    from gnnreg.losses.chamfer import part_chamfer
+
+    step = 5000
+    labels = {"pred_labels": torch.as_tensor(_octant(case["meshes"][0].numpy())),
+              "gt_labels": torch.as_tensor(_octant(case["gt_verts"].numpy()))}
+    base_total, base_terms, _ = CompositeLoss()(step, **case, **labels)
+    assert "part" not in base_terms  # the paper's loss: labels ignored
+    total, terms, w = CompositeLoss(lambda_part=2.0)(step, **case, **labels)
+    parts = [part_chamfer(m, labels["pred_labels"], case["gt_verts"], labels["gt_labels"], case["gt_weights"])
+             for m in case["meshes"]]
+    assert terms["part"].item() == pytest.approx(sum(parts).item(), rel=1e-12)
+    expected = base_total.item() + lambda_delay(step) * 2.0 * sum(parts).item()
+    assert total.item() == pytest.approx(expected, rel=1e-10) and w["part"] == 2.0
+    with pytest.raises(ValueError, match="sub-region labels"):
+        CompositeLoss(lambda_part=1.0)(step, **case)

@@ -46,7 +46,8 @@ __all__ = [
 ]
 
 #: Row order of Table 3 (the paper's), then our extra rows "Ours + global" (ours with a learnt
-#: global pre-alignment) and "Ours + pose init" (the classical ICP pose stage), which are optional.
+#: global pre-alignment), "Ours + pose init" (the classical ICP pose stage) and "Ours + pose + part"
+#: (the pose stage and the part-aware Chamfer), which are optional.
 ABLATION_METHODS: tuple[str, ...] = (
     "Ours",
     "Variable ref.",
@@ -58,6 +59,7 @@ ABLATION_METHODS: tuple[str, ...] = (
     "Constant λ_edge",
     "Ours + global",
     "Ours + pose init",
+    "Ours + pose + part",
 )
 
 #: Metrics where a larger value is better; every other metric is a distance.

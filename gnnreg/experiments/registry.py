@@ -56,7 +56,8 @@ def _baseline(name: str, label: str) -> Experiment:
     return Experiment(name, label, (f"configs/baselines/{name}.yaml",), group="baseline")
 
 
-#: Table 3, in the paper's row order, then our extra rows "Ours + global" and "Ours + pose init".
+#: Table 3, in the paper's row order, then our extra rows "Ours + global", "Ours + pose init" and
+#: "Ours + pose + part".
 ABLATIONS: tuple[Experiment, ...] = (
     _ablation("ours", "Ours"),
     _ablation("variable_ref", "Variable ref."),
@@ -68,6 +69,7 @@ ABLATIONS: tuple[Experiment, ...] = (
     _ablation("constant_lambda_edge", "Constant λ_edge"),
     _ablation("ours_global", "Ours + global"),
     _ablation("ours_pose", "Ours + pose init", paper_method=False),
+    _ablation("ours_pose_part", "Ours + pose + part", paper_method=False),
 )
 
 #: The appendix TRE tables' baselines, in the paper's row order (after "Ours").

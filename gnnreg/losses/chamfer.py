@@ -126,3 +126,42 @@ def curvature_weighted_chamfer(
         -1
     )
     return gt_term.mean() + pred_term.mean()
+
+
+def part_chamfer(
+    pred_verts: torch.Tensor,
+    pred_labels: torch.Tensor,
+    gt_verts: torch.Tensor,
+    gt_labels: torch.Tensor,
+    gt_weights: torch.Tensor,
+) -> torch.Tensor:
+    """Part-aware Chamfer (our addition, issue 11; not in the paper): the curvature-weighted
+    Chamfer of Eq. (loss-chamfer) within each sub-region, averaged over the sub-regions present
+    in both meshes,
+
+        L_part = 1/|K| sum_k L_chamfer(V_p[l_p = k], V_gt[l_gt = k]),
+
+    with ``pred_labels`` the reference mesh's per-vertex sub-region ids (they travel with the
+    vertices) and ``gt_labels`` the target's (Sec. 3's ten categories). Plain Chamfer lets the
+    vertices slide along the surface; this term pins each part of the reference to the same
+    part of the target, which is what the registration targets (the parts' centroids) measure.
+
+    Unbatched: ``pred_verts`` (V, 3), ``pred_labels`` (V,), ``gt_verts`` (U, 3), ``gt_labels``
+    and ``gt_weights`` (U,). Labels <= 0 (unlabelled) are ignored.
+    """
+    check_points("pred_verts", pred_verts)
+    check_points("gt_verts", gt_verts)
+    if pred_verts.ndim != 2 or gt_verts.ndim != 2:
+        raise ValueError("part_chamfer: expects unbatched (V, 3) and (U, 3) points")
+    if pred_labels.shape != pred_verts.shape[:1] or gt_labels.shape != gt_verts.shape[:1]:
+        raise ValueError(f"part_chamfer: one label per vertex expected, got {tuple(pred_labels.shape)} for "
+                         f"{tuple(pred_verts.shape)} and {tuple(gt_labels.shape)} for {tuple(gt_verts.shape)}")
+    pred_labels, gt_labels = pred_labels.to(pred_verts.device), gt_labels.to(gt_verts.device)
+    shared = sorted(set(pred_labels[pred_labels > 0].tolist()) & set(gt_labels[gt_labels > 0].tolist()))
+    if not shared:
+        raise ValueError("part_chamfer: the two meshes share no sub-region label")
+    terms = []
+    for k in shared:
+        p, g = pred_labels == k, gt_labels == k
+        terms.append(curvature_weighted_chamfer(pred_verts[p], gt_verts[g], gt_weights[g]))
+    return torch.stack(terms).mean()

@@ -7,6 +7,9 @@ The paper gives the schedules but no constants; the defaults are Vox2Cortex's (i
 weights, for meshes in a frame of about [-1, 1] like our model frame): chamfer 1.0, normal
 (cosine) 0.01, normal consistency 0.001, edge 5.0, Laplacian 0.1 (here the displacement
 regulariser), voxel loss 1.0.
+
+Our addition (issue 11, off by default): ``+ lambda_part L_part`` inside the bracket, the
+part-aware Chamfer of :func:`gnnreg.losses.chamfer.part_chamfer`.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from collections.abc import Sequence
 
 import torch
 
-from gnnreg.losses.chamfer import check_points, curvature_weighted_chamfer, nearest_neighbours
+from gnnreg.losses.chamfer import check_points, curvature_weighted_chamfer, nearest_neighbours, part_chamfer
 from gnnreg.losses.displacement import WEIGHTINGS, displacement_regularisation
 from gnnreg.losses.edge import edge_length
 from gnnreg.losses.normals import inter_normal_distance, intra_normal_consistency
@@ -24,7 +27,7 @@ from gnnreg.losses.segmentation import bce_segmentation
 from gnnreg.mesh.topology import face_pairs as make_face_pairs
 from gnnreg.mesh.topology import unique_edges
 
-MESH_TERMS = ("chamfer", "norm_inter", "norm_intra", "edge", "disp")
+MESH_TERMS = ("chamfer", "part", "norm_inter", "norm_intra", "edge", "disp")
 STEP_REDUCTIONS = ("sum", "mean")
 
 
@@ -58,6 +61,9 @@ class CompositeLoss(torch.nn.Module):
         displacement_weighting: ``"inverse_length"`` (paper) or ``"uniform"`` ("Laplacian" ablation).
         use_curvature: False -> classical Chamfer, weights k = 1 ("Classical chamfer" ablation).
         disp_reg: False -> no displacement regulariser ("w/o disp. reg."): not computed, weight 0.
+        lambda_part: weight of the part-aware Chamfer (:func:`gnnreg.losses.chamfer.part_chamfer`,
+            our addition, not in the paper): 0 (default) = the paper's loss, the term not computed;
+            > 0 needs per-vertex sub-region labels of the reference and the ground truth.
         step_reduction: how mesh terms combine over deformation steps: ``"sum"`` (Vox2Cortex, default)
             or ``"mean"``.
         detach_disp_weights: stop gradients through the inverse-length weights (see
@@ -80,6 +86,7 @@ class CompositeLoss(torch.nn.Module):
         disp_reg: bool = True,
         step_reduction: str = "sum",
         detach_disp_weights: bool = True,
+        lambda_part: float = 0.0,
     ):
         super().__init__()
         if displacement_weighting not in WEIGHTINGS:
@@ -95,6 +102,7 @@ class CompositeLoss(torch.nn.Module):
             "norm_intra": float(lambda_norm_intra),
             "edge": float(lambda_edge),
             "disp": float(lambda_disp),
+            "part": float(lambda_part),
         }
         self.seg_schedule = (
             PAPER_SEG if seg_schedule is None else Schedule.from_config(seg_schedule, "seg_schedule")
@@ -122,6 +130,7 @@ class CompositeLoss(torch.nn.Module):
             "norm_intra": self.lambdas["norm_intra"],
             "edge": self.lambdas["edge"] * self.edge_schedule(step),
             "disp": self.lambdas["disp"] if self.disp_reg else 0.0,
+            "part": self.lambdas["part"],
         }
 
     def mesh_terms(
@@ -134,8 +143,11 @@ class CompositeLoss(torch.nn.Module):
         gt_verts: torch.Tensor,
         gt_normals: torch.Tensor,
         gt_weights: torch.Tensor | None,
+        pred_labels: torch.Tensor | None = None,
+        gt_labels: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Mesh loss terms of one deformation step (``disp`` only when ``displacements`` is given)."""
+        """Mesh loss terms of one deformation step (``disp`` only when ``displacements`` is given,
+        ``part`` only when ``lambda_part > 0``, from the sub-region labels)."""
         nearest = nearest_neighbours(verts, gt_verts)
         kappa = gt_weights if self.use_curvature else torch.ones_like(gt_verts[..., 0])
         if kappa is None:
@@ -148,6 +160,15 @@ class CompositeLoss(torch.nn.Module):
             "norm_intra": intra_normal_consistency(verts, faces, face_pairs),
             "edge": edge_length(verts, edges),
         }
+        if self.lambdas["part"] > 0:
+            if pred_labels is None or gt_labels is None:
+                raise ValueError("lambda_part > 0 needs sub-region labels of the reference (pred_labels) "
+                                 "and of the ground truth (gt_labels)")
+            if verts.ndim == 2:
+                terms["part"] = part_chamfer(verts, pred_labels, gt_verts, gt_labels, kappa)
+            else:
+                terms["part"] = torch.stack([part_chamfer(verts[b], pred_labels, gt_verts[b], gt_labels[b], kappa[b])
+                                             for b in range(verts.shape[0])]).mean()
         if displacements is not None:
             terms["disp"] = displacement_regularisation(
                 displacements, verts, edges, self.displacement_weighting, self.detach_disp_weights
@@ -167,6 +188,8 @@ class CompositeLoss(torch.nn.Module):
         gt_verts: torch.Tensor | Sequence[torch.Tensor],
         gt_normals: torch.Tensor | Sequence[torch.Tensor],
         gt_weights: torch.Tensor | Sequence[torch.Tensor] | None = None,
+        pred_labels: torch.Tensor | None = None,
+        gt_labels: torch.Tensor | Sequence[torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, float]]:
         """Total loss at training step ``step``.
 
@@ -187,6 +210,8 @@ class CompositeLoss(torch.nn.Module):
                 k(u | k_max), each (U, 3)/(U,) or batched (B, U, 3)/(B, U); or, when the samples'
                 vertex counts differ, lists of B unbatched tensors (the mesh terms are then
                 averaged over the samples). ``gt_weights`` may be None only if ``use_curvature=False``.
+            pred_labels, gt_labels: sub-region ids of the reference's vertices (V,) and of the
+                ground truth's (like ``gt_weights``); only read when ``lambda_part > 0``.
 
         Returns:
             ``(total, terms, weights)``: the scalar loss; the unweighted terms (``seg`` and the
@@ -221,7 +246,8 @@ class CompositeLoss(torch.nn.Module):
         per_step: dict[str, list[torch.Tensor]] = {}
         for s, verts in enumerate(meshes):
             terms = self._sample_mean(
-                verts, faces, edges, face_pairs, step_disp[s], gt_verts, gt_normals, gt_weights
+                verts, faces, edges, face_pairs, step_disp[s], gt_verts, gt_normals, gt_weights,
+                pred_labels, gt_labels,
             )
             _check_finite(terms, s, step)
             for name, value in terms.items():
@@ -234,10 +260,12 @@ class CompositeLoss(torch.nn.Module):
         total = w["seg"] * terms["seg"] + w["delay"] * bracket
         return total, terms, w
 
-    def _sample_mean(self, verts, faces, edges, face_pairs, disp, gt_verts, gt_normals, gt_weights):
+    def _sample_mean(self, verts, faces, edges, face_pairs, disp, gt_verts, gt_normals, gt_weights,
+                     pred_labels=None, gt_labels=None):
         """Mesh terms of one step; with per-sample ground-truth lists, the mean over the samples."""
         if not any(isinstance(x, list | tuple) for x in (gt_verts, gt_normals, gt_weights)):
-            return self.mesh_terms(verts, faces, edges, face_pairs, disp, gt_verts, gt_normals, gt_weights)
+            return self.mesh_terms(verts, faces, edges, face_pairs, disp, gt_verts, gt_normals, gt_weights,
+                                   pred_labels, gt_labels)
         n = len(gt_verts)
         if (
             verts.ndim != 3
@@ -259,6 +287,8 @@ class CompositeLoss(torch.nn.Module):
                 gt_verts[b],
                 gt_normals[b],
                 None if gt_weights is None else gt_weights[b],
+                pred_labels,
+                None if gt_labels is None else gt_labels[b],
             )
             for b in range(n)
         ]
