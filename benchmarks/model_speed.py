@@ -54,6 +54,7 @@ STAGES = [
     ("loss: seg", "gnnreg.losses.composite", "bce_segmentation"),
     ("nearest neighbours", "gnnreg.losses.composite", "nearest_neighbours"),
     ("loss: chamfer", "gnnreg.losses.composite", "curvature_weighted_chamfer"),
+    ("loss: part", "gnnreg.losses.composite", "part_chamfer"),
     ("loss: norm_inter", "gnnreg.losses.composite", "inter_normal_distance"),
     ("loss: norm_intra", "gnnreg.losses.composite", "intra_normal_consistency"),
     ("loss: edge", "gnnreg.losses.composite", "edge_length"),
@@ -66,12 +67,23 @@ def _profile(name: str) -> dict:
     return {"model": cfg["model"]["init_args"], "data": cfg["data"]["init_args"], "trainer": cfg["trainer"]}
 
 
-def _reference_state(verts, faces):
+def _reference_state(verts, faces, subregion, verts_world):
     try:
         from gnnreg.model.reference import ReferenceState
     except ImportError:  # older checkouts kept it in the LightningModule
         from gnnreg.lightning_module import ReferenceState
-    return ReferenceState(verts, faces)
+    try:
+        return ReferenceState(verts, faces, verts_world=verts_world, subregion=subregion)
+    except TypeError:  # an older checkout without sub-region labels
+        return ReferenceState(verts, faces)
+
+
+def _sectors(verts, n: int = 10):
+    """Sub-region-like labels 1..n: equal angular sectors about the z axis."""
+    import numpy as np
+
+    angle = np.arctan2(verts[:, 1], verts[:, 0]) + np.pi
+    return 1 + np.minimum((angle / (2 * np.pi) * n).astype(np.int64), n - 1)
 
 
 def _setup(name: str, device: str, crop_override, overrides=()):
@@ -100,7 +112,8 @@ def _setup(name: str, device: str, crop_override, overrides=()):
     sphere = trimesh.creation.icosphere(subdivisions=sub)
     half = frames.half_extent_mm(crop, spacing)
     verts = sphere.vertices * np.array([22.0, 17.0, 12.0]) / half
-    module.reference = _reference_state(verts.astype(np.float32), sphere.faces).to(device)
+    module.reference = _reference_state(verts.astype(np.float32), sphere.faces, _sectors(verts),
+                                        verts * half).to(device)
     gt = torch.as_tensor(sphere.vertices * np.array([24.0, 18.0, 13.0]) / half, dtype=torch.float32, device=device)
     gen = torch.Generator().manual_seed(0)
     image = torch.rand((1, 1, *crop), generator=gen).to(device)
@@ -108,6 +121,10 @@ def _setup(name: str, device: str, crop_override, overrides=()):
         "image": image, "mask": (torch.rand((1, 1, *crop), generator=gen) > 0.5).float().to(device),
         "verts": [gt], "normals": [torch.nn.functional.normalize(gt, dim=-1)],
         "curvature": [torch.full((len(gt),), 0.1, device=device)],
+        "subregion": [torch.as_tensor(_sectors(sphere.vertices), device=device)],
+        # the training step's pose stage (pose_target: gt) fits each vertebra once, keyed by these
+        "case": ["bench"], "vertebra": ["L1"],
+        "model_to_world": torch.as_tensor(np.diag([half, half, half, 1.0])[None], device=device),
     }
     return cfg, crop, spacing, module, batch, len(verts)
 
@@ -309,8 +326,14 @@ def run_one(name: str, device: str, repeats: int, crop_override=None, breakdown:
             module(batch["image"])
         sync()
 
+    def training_forward():
+        try:  # the training path: the pose stage fits the ground truth (cached per vertebra)
+            return module(batch["image"], module.reference, batch=batch)
+        except TypeError:  # an older checkout without it
+            return module(batch["image"])
+
     def train_step():
-        out = module(batch["image"])
+        out = training_forward()
         total, _, _ = module.compute_loss(batch, module.reference, out)
         opt.zero_grad()
         total.backward()
@@ -347,7 +370,7 @@ def run_one(name: str, device: str, repeats: int, crop_override=None, breakdown:
         timer = StageTimer(sync)
         try:
             timer.record = True
-            out = module(batch["image"])
+            out = training_forward()
             total, _, _ = module.compute_loss(batch, module.reference, out)
             timer.record = False
             sync()

@@ -32,6 +32,7 @@ def mask_to_mesh(
     smoothing_iterations: int = 10,
     smoothing_lambda: float = 0.5,
     name: str = "mask",
+    check: bool = True,
 ) -> trimesh.Trimesh:
     """Closed outward surface of a binary ``mask`` (the paper's ground-truth meshes).
 
@@ -52,6 +53,9 @@ def mask_to_mesh(
         smoothing_iterations: Laplacian iterations (0 disables smoothing).
         smoothing_lambda: diffusion step of each iteration, in (0, 1].
         name: what the mask is, for error messages.
+        check: require a closed manifold (:func:`check_closed_manifold`). Off where only points
+            and normals are needed (a network's noisy mask, whose marching-cubes surface may have
+            an edge shared by four faces where two voxels touch along an edge).
     """
     mask = np.asarray(mask)
     if mask.ndim != 3:
@@ -77,7 +81,8 @@ def mask_to_mesh(
 
     if affine is not None:
         mesh = transform_mesh(mesh, affine, name=name)
-    check_closed_manifold(mesh, name)
+    if check:
+        check_closed_manifold(mesh, name)
     return mesh
 
 

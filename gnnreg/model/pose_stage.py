@@ -42,12 +42,14 @@ class PoseResult:
 
 def surface_from_logits(logits: np.ndarray, crop_size, spacing: float) -> tuple[np.ndarray, np.ndarray] | None:
     """The predicted vertebra's surface (largest component of ``logits > 0``): model-frame
-    vertices and outward unit vertex normals, or ``None`` for an empty mask."""
+    vertices and outward unit vertex normals, or ``None`` for an empty mask. A poor mask (an
+    untrained network, a real CT unlike the training data) may give a non-manifold surface; the
+    ICP needs only its points and normals, so that is not an error here."""
     mask = np.asarray(logits) > 0
     if mask.sum() < 8:
         return None
     mesh = mask_to_mesh(mask, frames.model_frame(tuple(crop_size), spacing), smoothing_iterations=5,
-                        name="predicted mask")
+                        name="predicted mask", check=False)
     return np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
 
 
