@@ -1,7 +1,8 @@
 """``gnnreg demo``: the main job on embedded data, end to end.
 
 generate phantom CTs -> prepare -> train "Ours" twice: the paper's method (no pose stage) and the
-profile's default with the classical pose stage ("Ours + pose init", issue 11) -> train one
+profile's default with the classical pose stage ("Ours + pose init", issue 11; "Ours + pose + part"
+when the profile also turns the part-aware Chamfer on) -> train one
 learning baseline -> evaluate them, NiftyReg-SSD and -NMI (when the binaries are installed), Affine
 ICP on the U-Net's masks and on the label masks, and the centre-alignment floor, on the same
 held-out phantoms and pairs -> print the paper's tables and the paired t-tests of each Ours row
@@ -12,6 +13,7 @@ against every other row. Re-running resumes: finished trainings are not repeated
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -34,10 +36,14 @@ def _fit(config_args: list[str], data: list[str], run_dir: Path, extra: list[str
     return run_dir / "checkpoints" / "last.ckpt"
 
 
-def _pose_on(config: Path) -> bool:
+def _default_label(config: Path) -> str | None:
+    """The Table 3 label of the profile's own default, or None when that is the paper's method."""
     import yaml
 
-    return yaml.safe_load(config.read_text())["model"]["init_args"].get("pose_init", "none") != "none"
+    model = yaml.safe_load(config.read_text())["model"]["init_args"]
+    if model.get("pose_init", "none") == "none":
+        return None
+    return "Ours + pose + part" if float(model.get("lambda_part", 0.0)) > 0 else "Ours + pose init"
 
 
 def cmd_demo(argv: list[str]) -> int:
@@ -69,8 +75,9 @@ def cmd_demo(argv: list[str]) -> int:
     print(f"    {time.perf_counter() - t:.0f} s")
     paper = ROOT / "configs" / "ablations" / "paper_method.yaml"
     checkpoints, names = [], []
-    for label, configs, run in (("Ours", [config, paper], "ours"), ("Ours + pose init", [config], "ours_pose")):
-        if label != "Ours" and not _pose_on(config):
+    default = _default_label(config)
+    for label, configs, run in (("Ours", [config, paper], "ours"), (default, [config], "ours_pose")):
+        if label is None:
             continue  # a profile without the pose stage: its default is the paper's method
         t = _step(f"training {label} ({args.profile} profile)")
         checkpoints.append(_fit([a for c in configs for a in ("--config", str(c))], data, args.out / run,
@@ -98,6 +105,7 @@ def cmd_demo(argv: list[str]) -> int:
         print(f"    NiftyReg skipped: {str(exc).splitlines()[0]}")
     t = _step("evaluating on the held-out phantoms (reference->target and pairwise TRE, Dice/HD/ASSD)")
     rep = run_evaluation(config, args.out / "evaluation", checkpoints=checkpoints, names=names, niftyreg=niftyreg,
+                         niftyreg_threads=min(4, os.cpu_count() or 1),
                          affine_icp=["unet", "gt"], centre_alignment=True, n_pairs=args.n_pairs,
                          data_overrides=data)
     print_report(rep, args.out / "evaluation")

@@ -127,6 +127,11 @@ class GNNRegModule(L.LightningModule):
                 raise ValueError("variable_reference=True needs data.reference_pool: true")
             self.reference_pool = [ReferenceState.from_mesh(r, self.crop_size, spacing)
                                    for r in dm.reference_pool]
+        if self.hparams.lambda_part > 0 and self.reference.subregion is None:
+            raise ValueError(f"lambda_part={self.hparams.lambda_part} (the part-aware Chamfer) needs sub-region "
+                             f"labels, and the data under {getattr(dm, 'root', '?')} has no sub-region map "
+                             "for the reference vertebra: add the maps (see `gnnreg subregions`) or set "
+                             "--model.init_args.lambda_part 0")
         self.reference.to(self.device)
         for r in self.reference_pool:
             r.to(self.device)

@@ -1,7 +1,7 @@
 """The README's first command, ``gnnreg demo``, on the smoke profile: both Ours rows (the paper's
-method and the pose stage), NiftyReg-SSD/-NMI, Affine ICP on the U-Net's and on the label masks and
-centre alignment are evaluated on the same held-out pairs, with the paired t-tests of each Ours
-row against every other row."""
+method, and the profile's default: the pose stage and the part-aware Chamfer), NiftyReg-SSD/-NMI,
+Affine ICP on the U-Net's and on the label masks and centre alignment are evaluated on the same
+held-out pairs, with the paired t-tests of each Ours row against every other row."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, 
                  "--n-pairs", "4"]) == 0
     printed = capsys.readouterr().out
     summary = pd.read_csv(out / "evaluation" / "metrics" / "summary.csv")
-    rows = ["Ours", "Ours + pose init", "NiftyReg-SSD", "NiftyReg-NMI", "Affine ICP", "Affine ICP (GT masks)",
+    rows = ["Ours", "Ours + pose + part", "NiftyReg-SSD", "NiftyReg-NMI", "Affine ICP", "Affine ICP (GT masks)",
             "Centre alignment"]
     assert list(summary["method"]) == rows
     pairs = pd.read_csv(out / "evaluation" / "metrics" / "tre_pair.csv")
@@ -26,11 +26,12 @@ def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, 
     assert all(k == keys["Ours"] and k for k in keys.values())  # the same pairs for every row
     tests = pd.read_csv(out / "evaluation" / "tables" / "tre_tests.csv")
     assert len(tests) == 2 * 2 * 5  # 2 tasks x 2 Ours rows x 5 other rows
-    assert set(tests["ours"]) == {"Ours", "Ours + pose init"} and "NiftyReg-NMI" in set(tests["other"])
-    assert "## tre_tests" in printed and "Ours + pose init" in printed
+    assert set(tests["ours"]) == {"Ours", "Ours + pose + part"} and "NiftyReg-NMI" in set(tests["other"])
+    assert "## tre_tests" in printed and "Ours + pose + part" in printed
     # the pose model's checkpoint records its pose stage; the paper row's does not use one
     import torch
 
-    for run, mode in (("ours", "none"), ("ours_pose", "affine")):
+    for run, mode, part in (("ours", "none", 0.0), ("ours_pose", "affine", 1.0)):
         ckpt = torch.load(out / run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
         assert ckpt["hyper_parameters"]["pose_init"] == mode
+        assert ckpt["hyper_parameters"]["lambda_part"] == part

@@ -89,10 +89,11 @@ def test_each_ablation_changes_exactly_its_keys(profile):
     spec = registry.get_profile(profile)
     base = flatten(resolved(spec.base_configs() + registry.get("ours").config_paths()))
     profile_cfg = flatten(resolved(spec.base_configs()))
-    # "ours" is the profile itself with the paper's method (no pose stage, whatever the default)
-    assert base["model.init_args.pose_init"] == "none"
+    # "ours" is the profile itself with the paper's method (no pose stage, no part-aware Chamfer,
+    # whatever the default)
+    assert base["model.init_args.pose_init"] == "none" and base["model.init_args.lambda_part"] == 0.0
     changed = {k for k in set(base) | set(profile_cfg) if base.get(k) != profile_cfg.get(k)}
-    assert changed <= {"model.init_args.pose_init"}
+    assert changed <= {"model.init_args.pose_init", "model.init_args.lambda_part"}
     for exp in registry.ABLATIONS:
         cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
         assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}

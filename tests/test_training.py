@@ -196,6 +196,10 @@ def test_missing_and_incompatible_checkpoints(phantom_root, trained, tmp_path, c
     assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), *common,
                  "--data.spacing", "4.0", "--data.cache_dir", str(tmp_path / "c3")]) == 2
     assert "incompatible config" in capsys.readouterr().err
+    # another reference mesh than the checkpoint's: TRE-reference would compare two references
+    assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), *common,
+                 "--data.reference_smoothing", "3"]) == 2
+    assert "is not this data's reference" in capsys.readouterr().err
     assert not (tmp_path / "e").exists()
 
 
@@ -237,3 +241,23 @@ def test_evaluate_splits_data_overrides_by_position():
     data, rest = split_data_overrides(["--n-pairs", "2", "--data.spacing", "2", "--data.root=x", "--out", "o"])
     assert data == ["--data.spacing", "2", "--data.root=x"]
     assert rest == ["--n-pairs", "2", "--out", "o"]  # the "2" of --n-pairs survives
+
+
+def test_part_chamfer_without_subregion_maps_is_refused_at_setup_naming_the_data(tmp_path):
+    """The default profile's part-aware Chamfer needs sub-region labels: data without them is
+    refused before training starts, naming the data folder and the way out (lambda_part 0)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    import trimesh
+
+    from gnnreg.lightning_module import GNNRegModule
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    reference = SimpleNamespace(verts=sphere.vertices * 10, faces=sphere.faces, subregion=None, targets={},
+                                model_verts=lambda crop, spacing: (sphere.vertices * 0.5).astype(np.float32))
+    dm = SimpleNamespace(preprocess=SimpleNamespace(spacing=2.0, crop_size=(16, 16, 16)),
+                         reference_mesh=reference, reference_pool=[], root=tmp_path / "no_maps")
+    with pytest.raises(ValueError, match=r"no_maps.*sub-region map.*lambda_part 0"):
+        GNNRegModule(spacing_mm=2.0, lambda_part=1.0).set_data(dm)
+    GNNRegModule(spacing_mm=2.0, lambda_part=0.0).set_data(dm)  # the paper's loss needs no labels

@@ -53,6 +53,7 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
     for k, ckpt in enumerate(checkpoints):
         module = load_module(ckpt)
         check_compatible(module, dm, ckpt)
+        _check_same_reference(module, dm, ckpt)
         methods.append(module.registration_method(dm, name=names[k] if names else None))
         if hasattr(module, "pose_stage"):  # a CNN-GNN: its U-Net segments for Affine ICP
             segmenters.append(module)
@@ -91,6 +92,24 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
     if run is not None:
         run.finish()
     return rep
+
+
+def _check_same_reference(module, dm, ckpt) -> None:
+    """Refuse a checkpoint whose reference mesh is not the data's: every row's TRE-reference is
+    measured from the data's reference targets, which such a model's correspondence does not carry
+    (a model trained on other data scores hundreds of mm there)."""
+    import numpy as np
+
+    ref = getattr(module, "reference", None)
+    mine = None if ref is None else getattr(ref, "verts_world", None)
+    if mine is None:
+        return
+    data = np.asarray(dm.reference_mesh.verts, np.float64)
+    if mine.shape != data.shape or not np.allclose(mine, data, atol=1e-3):
+        raise ValueError(f"{ckpt}: the checkpoint's reference mesh ({len(mine)} vertices) is not this data's "
+                         f"reference ({len(data)} vertices, {dm.root}): TRE-reference would compare different "
+                         "references. Add the training reference case to the data and set "
+                         "--data.reference_case (and a split that keeps it in train)")
 
 
 def print_report(rep: dict, out: str | Path) -> None:
