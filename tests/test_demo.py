@@ -31,7 +31,7 @@ def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, 
     # the pose model's checkpoint records its pose stage; the paper row's does not use one
     import torch
 
-    for run, mode, part in (("ours", "none", 0.0), ("ours_pose", "affine", 1.0)):
+    for run, mode, part in (("ours", "none", 0.0), ("ours_pose", "affine", 3.0)):
         ckpt = torch.load(out / run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
         assert ckpt["hyper_parameters"]["pose_init"] == mode
         assert ckpt["hyper_parameters"]["lambda_part"] == part

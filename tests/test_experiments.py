@@ -40,7 +40,7 @@ EXPECTED_CHANGES = {
     "ours_global": {"model.init_args.global_pose": "similarity", "data.init_args.augment_rotation_deg": 10.0,
                     "data.init_args.augment_scale": 0.05},
     "ours_pose": {"model.init_args.pose_init": "affine"},
-    "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 1.0},
+    "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 3.0},
 }
 
 

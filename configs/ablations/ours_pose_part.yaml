@@ -1,11 +1,15 @@
-# Extra Table 3 row "Ours + pose + part" (ours, not in the paper): the pose stage of ours_pose.yaml
-# plus the part-aware Chamfer (gnnreg.losses.chamfer.part_chamfer): the curvature-weighted Chamfer
-# within each of the ten sub-regions, so each part of the reference lands on the same part of the
-# target instead of sliding along the surface. Needs per-vertex sub-region labels in training.
-# Validation (10 held-out phantoms of seed 7, 9 test L3s, 30 pairs; 600 cpu steps; TRE-ref / TRE-pair):
-#   ours_pose 2.26 / 2.25 mm, lambda_part 1.0: 2.08 / 2.19 mm.
+# Extra Table 3 row "Ours + pose + part" (ours, not in the paper; the cpu profile's default): the
+# pose stage of ours_pose.yaml plus the part-aware Chamfer (gnnreg.losses.chamfer.part_chamfer): the
+# curvature-weighted Chamfer within each of the ten sub-regions, so each part of the reference lands
+# on the same part of the target instead of sliding along the surface. Needs per-vertex sub-region
+# labels in training.
+# Validation (9 held-out L3 phantoms of seed 7 + the training reference case, 30 pairs; trained on
+# the demo's 24 phantoms, 600 cpu steps, seed 0; TRE-reference / TRE-pair mm):
+#   lambda_part 1: 2.11 / 2.20; 3: 2.08 / 1.99 (chosen); 10: 2.95 / 3.94 (one vertebra at 8.8 mm).
+#   Affine ICP on that model's U-Net masks 2.66 / 2.35, on the label masks 2.63 / 2.27; centre
+#   alignment 7.84 / 5.44.
 model:
   init_args:
     pose_init: affine
     pose_target: gt
-    lambda_part: 1.0
+    lambda_part: 3.0
