@@ -224,7 +224,8 @@ def blob_pair(shape=(12, 12, 12), shift=(2.0, -1.5, 1.0)):
 
 @pytest.mark.parametrize("make", [
     lambda: VoxelMorphModule(channels=[4, 8, 8, 8], unet_out_channels=8, final_conv_channels=[8],
-                             spacing_mm=2.0, label_loss="bce", image_loss="ssd", lr=3e-3),
+                             spacing_mm=2.0, label_loss="bce", image_loss="ssd", lr=3e-3,
+                             smooth_before_warp=True, label_scales=[1, 2]),
     lambda: WeaklySupModule(num_channel_initial=4, extract_levels=[0, 1], spacing_mm=2.0,
                             label_loss="dice", label_scales=[0, 1, 2], lambda_smooth=0.01, lr=3e-3),
 ], ids=["voxelmorph", "weaklysup"])
@@ -302,6 +303,98 @@ def test_network_input_is_rescaled_to_the_unit_range_per_image():
     flat = torch.full((1, 1, 4, 4, 4), 7.0)
     assert torch.equal(module.intensity(flat), flat) and torch.equal(
         VoxelMorphModule(channels=[4, 8], spacing_mm=2.0).intensity(flat), torch.zeros_like(flat))
+
+
+def test_bce_of_a_warped_binary_mask_has_no_gradient_at_the_identity_unless_smoothed_before_the_warp():
+    """Issue 15's diagnosis of VoxelMorph-BCE-SSD: at the identity (where training starts) the warped
+    binary mask is exactly 0 or 1 everywhere, where the clamped BCE has zero derivative, so the label
+    term gives the field no gradient at all (smoothing both labels after the warp, DeepReg's
+    multi-scale form, does not change that at scale 0). With ``smooth_before_warp`` both masks are
+    Gaussian-smoothed first: the gradient is non-zero and points towards the known translation."""
+    _, moving_mask, _, fixed_mask = blob_pair(shape=(16, 16, 16), shift=(3.0, 0.0, 0.0))
+    kw = dict(channels=[2, 2], unet_out_channels=2, final_conv_channels=[2], spacing_mm=2.0, label_loss="bce")
+    plain = VoxelMorphModule(**kw)
+    smoothed = VoxelMorphModule(smooth_before_warp=True, label_scales=[1, 2], **kw)
+
+    def grad(module):
+        u = torch.zeros(1, 3, 16, 16, 16, requires_grad=True)
+        loss = module._label_term(moving_mask, u, fixed_mask)
+        loss.backward()
+        return u.grad[0]
+
+    assert float(grad(plain).abs().max()) == 0.0
+    g = grad(smoothed)
+    # fixed = moving shifted by +3 voxels along axis 0: warped(x) = moving(x + u) needs u = (-3, 0, 0),
+    # so the descent direction -g pulls the field to negative u_0, several times more than along the
+    # other axes (not zero there: at integer positions grid_sample's derivative is one-sided)
+    assert float(-g[0].sum()) < 0.0
+    assert float(g[0].sum()) > 3.0 * max(float(g[1].sum().abs()), float(g[2].sum().abs()))
+    # and along u_0 the smoothed loss is lowest at the true shift (BCE of soft labels has an entropy
+    # floor, so not at 0)
+    def loss_at(shift: float) -> float:
+        u = torch.zeros(1, 3, 16, 16, 16)
+        u[:, 0] = shift
+        return float(smoothed._label_term(moving_mask, u, fixed_mask))
+
+    losses_along = {s_: loss_at(s_) for s_ in (0.0, -1.0, -2.0, -3.0, -4.0)}
+    assert min(losses_along, key=losses_along.get) == -3.0, losses_along
+    assert losses_along[0.0] > losses_along[-1.0] > losses_along[-2.0] > losses_along[-3.0], losses_along
+
+
+def test_intensity_window_maps_every_image_alike():
+    """``intensity_window`` rescales by one fixed window for every image, where the per-image min/max
+    depends on what else the crop holds (on the phantoms: 0.0 with air in the crop, 0.25 without):
+    the same tissue value maps to the same network input in both crops."""
+    module = VoxelMorphModule(channels=[2, 2], spacing_mm=2.0, intensity_window=[0.25, 0.75])
+    with_air = torch.tensor([0.0, 0.35, 0.6]).reshape(1, 1, 3, 1, 1)
+    without = torch.tensor([0.25, 0.35, 0.6]).reshape(1, 1, 3, 1, 1)
+    torch.testing.assert_close(module.intensity(with_air)[0, 0, :, 0, 0], torch.tensor([0.0, 0.2, 0.7]))
+    torch.testing.assert_close(module.intensity(without)[0, 0, 1:], module.intensity(with_air)[0, 0, 1:])
+    minmax = VoxelMorphModule(channels=[2, 2], spacing_mm=2.0)
+    assert abs(float(minmax.intensity(without)[0, 0, 1] - minmax.intensity(with_air)[0, 0, 1])) > 0.1
+    for bad in ([0.5, 0.5], [0.1]):
+        with pytest.raises(ValueError, match="intensity_window"):
+            VoxelMorphModule(channels=[2, 2], intensity_window=bad)
+
+
+def test_voxelmorph_init_keras_is_he_normal_and_torch_keeps_the_default():
+    """``init="keras"``: the original VoxelMorph's he_normal (std sqrt(2 / fan_in), truncated at
+    2 std, zero bias); ``"torch"``: torch's default (std 1 / sqrt(3 fan_in)); the output convolution
+    is N(0, 1e-5) either way."""
+    torch.manual_seed(0)
+    for init, expected in (("keras", lambda fan: (2.0 / fan) ** 0.5), ("torch", lambda fan: (1.0 / (3 * fan)) ** 0.5)):
+        module = VoxelMorphModule(channels=[16, 32, 32, 32], spacing_mm=2.0, init=init)
+        out = module.network.net[-1].final_conv_out.conv
+        convs = [c for c in module.network.modules() if isinstance(c, torch.nn.Conv3d) and c is not out]
+        for conv in convs:
+            w = conv.weight.detach()
+            assert float(w.std()) == pytest.approx(expected(w[0].numel()), rel=0.1), (init, tuple(w.shape))
+            if init == "keras":
+                assert float(w.abs().max()) <= 2.0 * (2.0 / w[0].numel()) ** 0.5 / 0.8796 + 1e-6
+                assert float(conv.bias.abs().max()) == 0.0
+        assert float(out.weight.detach().std()) == pytest.approx(1e-5, rel=0.2)
+    with pytest.raises(ValueError, match="init"):
+        VoxelMorphModule(init="official")
+
+
+def test_integration_downsize_integrates_the_velocity_at_a_coarser_grid():
+    """VoxelMorph's ``int_downsize``: the velocity is resized by 1/k (values too), integrated and
+    resized back. A smooth velocity integrates to nearly the same displacement as at full resolution
+    (a constant one exactly, away from the zero-padded border); the output keeps the input's grid."""
+    kw = dict(channels=[2, 2], unet_out_channels=2, final_conv_channels=[2], spacing_mm=2.0)
+    full, coarse = VoxelMorphModule(**kw), VoxelMorphModule(integration_downsize=2, **kw)
+    shape = (24, 20, 16)
+    v = torch.zeros(1, 3, *shape)
+    v[:, 0] = 0.8
+    inner = (slice(None), slice(None), slice(6, -6), slice(6, -6), slice(6, -6))
+    torch.testing.assert_close(coarse.to_displacement(v)[inner], v[inner], atol=1e-4, rtol=0)
+    i, j, k = identity_grid(shape)
+    smooth = torch.stack([torch.sin(i / 6.0), torch.cos(j / 5.0), 0.5 * torch.sin(k / 4.0 + 1.0)])[None]
+    u_full, u_coarse = full.to_displacement(smooth), coarse.to_displacement(smooth)
+    assert u_coarse.shape == smooth.shape
+    assert float((u_coarse - u_full)[inner].abs().max()) < 0.05
+    with pytest.raises(ValueError, match="integration_downsize"):
+        VoxelMorphModule(integration_downsize=0, **kw)
 
 
 def test_module_rejects_unknown_losses():

@@ -1,20 +1,32 @@
 # VoxelMorph-BCE-SSD (the paper's main VoxelMorph row) baseline, cpu profile:
 #   gnnreg fit --config configs/cpu.yaml --config configs/baselines/voxelmorph_bce_ssd.yaml
 # moving = the reference crop, fixed = each training crop; same data, split, labels and reference.
-# Issue 15 diagnosis, measured on 24 phantoms (seed 0, 1 mm) at 88a985f, cpu crop 48x48x32, one
-# torch thread; centre alignment: val Dice 61.8 %, TRE-reference 8.67 mm (2 vertebrae).
-# As configured (lr 1e-3) one run diverged: from step 25 the warped reference mask left the crop
-# (val Dice 0, TRE ~100 mm) and the BCE sat at 1.05-1.08, the value of an empty warped mask, where
-# the clamped log has zero gradient. At VoxelMorph's lr 1e-4 it stays at centre alignment for 200
-# steps (val Dice 59-63 %). Cause: BCE of a warped *binary* mask. Almost all of the loss comes from
-# voxels whose warped value is exactly 0 or 1 (clamped: no gradient), the gradient from the few
-# fractional boundary voxels (weight 1/p up to 1e6): at the start its first-layer gradients are 2e4x
-# Dice's, and its direction w.r.t. a translation changes with a 1e-4-voxel change of the field.
-# DeepReg's form log(p + 1e-7) gives NaN within 50 steps (bilinear p exceeds 1 by rounding); DeepReg's
-# Gaussian-smoothed labels (scales 0,1,2,4,8) left it at 62.4 % after 100 steps; without the unsmoothed
-# scale ([1,2,4,8], at 70c31f6, 56x56x32 crop) val Dice stayed 43-46 % (centre 41.3 %) to step 169,
-# when the run was stopped for time; VoxelMorph-Dice was at 44-52 % then, so longer runs must decide.
-# Not fixed yet.
+# Issue 15, measured on the demo's 24 phantoms (seed 0, 1 mm; 17 train / 2 val / 5 test vertebrae),
+# cpu crop 56x56x32, one torch thread on a loaded 2-core machine, at a3d6784 + this change.
+# Centre alignment: val Dice 64.3 %, TRE-reference 5.53 mm; test 61.7 %, 7.46 mm.
+# Why it did not learn (as configured before: val/test Dice at centre alignment after 600 steps):
+# 1. BCE of a warped *binary* mask: at the identity every warped value is exactly 0 or 1, where the
+#    clamped BCE has zero derivative, so the label term gives the field no gradient at all at the
+#    start, later only through the few fractional boundary voxels (weight 1/p up to 1e6). On one
+#    training pair 60 steps moved Dice 58.6 -> 58.8 %; label loss stuck at 0.57. Fix (our departure:
+#    VoxelMorph has no BCE term, DeepReg smooths *after* the warp): both masks Gaussian-smoothed at
+#    label_scales *before* the warp (smooth_before_warp): same pair, 60 steps -> 89.3 %.
+# 2. Per-image min/max intensity scaling: a crop's minimum is 0.0 with air or scanner padding in it
+#    and 0.25 without, so the same tissue differs between reference and target (SSD 0.175 at the
+#    identity on that pair): fixed intensity_window [0.25, 0.75] of the prepared [0, 1] (= HU -250..1250).
+# 3. torch's default conv init (VoxelMorph's PyTorch port / MONAI) starves the first layers; the
+#    original Keras VoxelMorph's he_normal (module default init: keras) took the pair to 86.6 % in 60
+#    steps, torch's to 64.8 %.
+# Tried on the full training set, 300 steps (val / test Dice %, TRE mm): scales [1,2,4] 71.2/72.7,
+# 5.11/7.19; [2,4,8] 68.4/70.8, 5.69/6.51; lambda_image 10 67.5/68.2, 6.26/6.89; lr 3e-3 diverged
+# at step ~180 (mask left the crop); integration_downsize 2 (VoxelMorph's int_downsize) 68.5/68.0,
+# 4.85/6.28 at 0.70x the step time: kept.
+# This config, 800 steps (540 s, loaded machine): val Dice 63.8 / 58.7 / 65.3 / 68.9 / 73.2 / 70.2 /
+# 75.2 / 73.5 / 74.0 % at steps 84..764 (TRE 4.5-5.3 mm from step 339), flat from ~425, so the
+# profile's 600 steps are kept. Test: step 425 Dice 74.7 %, TRE-reference 5.19 mm (-30 %); step 800
+# 77.7 %, 5.64 mm (-24 %); TRE-pair 7.0 / 6.5 mm vs centre 5.06 mm (worse). Below the issue's bar
+# (Dice >= 85 %) and TRE -30 % only at step 425: it learns now, but the curve is flat at ~74 % val
+# from step ~425 (causes beyond 1-3 not found yet; two val vertebrae make single points noisy).
 run_dir: runs/cpu/voxelmorph_bce_ssd
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
@@ -23,10 +35,14 @@ model:
     unet_out_channels: 16                # official: 32
     final_conv_channels: [8, 8]          # official: [16, 16]
     integration_steps: 7
+    integration_downsize: 2              # VoxelMorph's int_downsize default
     smoothness: gradient
     lambda_smooth: 0.01
     lr: 0.001                            # VoxelMorph default 1e-4; 10x for the cpu budget
     label_loss: bce
+    label_scales: [1, 2, 4]              # Gaussian sigmas (voxels), smoothed before the warp (header)
+    smooth_before_warp: true
+    intensity_window: [0.25, 0.75]       # HU -250..1250 (header); VoxelMorph: per-volume [0, 1]
     image_loss: ssd
     lambda_label: 1.0
     lambda_image: 1.0

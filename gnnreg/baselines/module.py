@@ -61,7 +61,25 @@ class DenseRegistrationModule(L.LightningModule):
     the data config. ``normalize_intensity`` (default on) rescales each image to [0, 1] by its own
     minimum and maximum before the network and the image term see it, VoxelMorph's preprocessing:
     the crops' CT intensities span only ~0.3 of the unit range, and unscaled they left a Dice-trained
-    VoxelMorph at Dice 0.68 after 200 cpu steps where scaled ones reached 0.84.
+    VoxelMorph at Dice 0.68 after 200 cpu steps where scaled ones reached 0.84. The per-image
+    minimum depends on what else a crop holds (on the phantoms 0.0 where air or the scanner's
+    padding is in the crop, 0.25 where only fat is), so the same tissue maps to different values in
+    the reference and the target and the SSD term compares them wrongly (on one training pair, SSD
+    0.175 at the identity with min/max scaling, 0.014 with the window [0.25, 0.75], which doubles
+    the contrast). ``intensity_window = [low, high]`` (in the
+    prepared crop's units: the HU window [-1000, 2000] mapped to [0, 1]) replaces it by one fixed
+    window for every image, ``(x - low) / (high - low)`` clamped to [0, 1], the CT analogue of
+    VoxelMorph's [0, 1] scaling.
+
+    ``smooth_before_warp`` (default off: the multi-scale label term smooths both labels after the
+    warp, as DeepReg does) Gaussian-smooths the moving mask at each of ``label_scales`` *before* it
+    is warped, and the fixed mask at the same scale. Issue 15: a warped binary mask is exactly 0 or
+    1 at the identity, where the clamped BCE has zero derivative, so BCE at scale 0 gives the field
+    no gradient at all where training starts, and only the few fractional boundary voxels (weight
+    1/p up to 1e6) later; smoothing after the warp leaves scale 0 as it is and gives the field a
+    gradient only on the warped mask's one-voxel boundary. Smoothed before the warp, the mask is
+    fractional over a band of ~3 sigma, where the field gets a gradient of the right sign. This is
+    our departure from the references (VoxelMorph has no BCE term; DeepReg smooths after the warp).
 
     Inputs are padded (replicating the border, on the high side of each axis so voxel indices are
     unchanged) to the next multiple of :attr:`size_multiple` and the field is cropped back: the
@@ -83,6 +101,8 @@ class DenseRegistrationModule(L.LightningModule):
         label_scales: list[float] = (0.0,),
         ncc_window: int = 9,
         normalize_intensity: bool = True,
+        intensity_window: list[float] | None = None,
+        smooth_before_warp: bool = False,
         lr: float = 1e-4,
         weight_decay: float = 0.0,
     ):
@@ -97,6 +117,10 @@ class DenseRegistrationModule(L.LightningModule):
                 raise ValueError(f"{type(self).__name__}: {arg}={value!r}; choose one of {options}")
         if label_loss == "none" and image_loss == "none":
             raise ValueError(f"{type(self).__name__}: label_loss and image_loss are both 'none'")
+        if intensity_window is not None and (len(intensity_window) != 2
+                                             or not float(intensity_window[0]) < float(intensity_window[1])):
+            raise ValueError(f"{type(self).__name__}: intensity_window must be [low, high] with low < high, "
+                             f"got {intensity_window}")
         if ncc_window < 1 or ncc_window % 2 == 0:
             raise ValueError(f"{type(self).__name__}: ncc_window must be a positive odd integer, got {ncc_window}")
         self.reference: ReferenceImage | None = None
@@ -178,8 +202,12 @@ class DenseRegistrationModule(L.LightningModule):
         return u[:, :, : shape[0], : shape[1], : shape[2]]
 
     def intensity(self, image: torch.Tensor) -> torch.Tensor:
-        """Each (B, 1, X, Y, Z) image rescaled to [0, 1] by its own min and max (a flat image to 0),
-        or unchanged when ``normalize_intensity`` is off."""
+        """Each (B, 1, X, Y, Z) image rescaled to [0, 1]: by ``intensity_window`` when set, else by
+        its own min and max (a flat image to 0), or unchanged when ``normalize_intensity`` is off."""
+        window = self.hparams.get("intensity_window")
+        if window is not None:
+            lo, hi = (float(v) for v in window)
+            return ((image - lo) / (hi - lo)).clamp(0.0, 1.0)
         if not self.hparams.normalize_intensity:
             return image
         lo = image.amin(dim=(2, 3, 4), keepdim=True)
@@ -195,12 +223,22 @@ class DenseRegistrationModule(L.LightningModule):
         terms = {"smooth": self._smooth(u)}
         total = hp.lambda_smooth * terms["smooth"]
         if self._label is not None:
-            terms["label"] = self._label(warp(moving_mask, u), fixed_mask)
+            terms["label"] = self._label_term(moving_mask, u, fixed_mask)
             total = total + hp.lambda_label * terms["label"]
         if self._image is not None:
             terms["image"] = self._image(warp(moving_image, u), fixed_image)
             total = total + hp.lambda_image * terms["image"]
         return total, terms
+
+    def _label_term(self, moving_mask: torch.Tensor, u: torch.Tensor, fixed_mask: torch.Tensor) -> torch.Tensor:
+        """The label loss of the warped moving mask against the fixed one, multi-scale over
+        ``label_scales``: both smoothed after the warp, or with ``smooth_before_warp`` the moving mask
+        smoothed before it (see the class docstring)."""
+        if not self.hparams.get("smooth_before_warp"):
+            return self._label(warp(moving_mask, u), fixed_mask)
+        base = losses.LABEL_LOSSES[self.hparams.label_loss]
+        return torch.stack([base(warp(losses.gaussian_smooth(moving_mask, s), u), losses.gaussian_smooth(fixed_mask, s))
+                            for s in self.hparams.label_scales]).mean()
 
     def _reference_batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         if self.reference is None:
