@@ -7,14 +7,27 @@
 # heads (our departure from MONAI/DeepReg's kaiming_uniform, for an identity start) give every other
 # layer exactly zero gradient at step 1 and tiny ones after. With the reference kaiming_uniform init
 # training starts from a random field and was worse than centre alignment at steps 25/50 (val Dice
-# 44 % / 39 %). The unsmoothed scale 0 of its BCE has VoxelMorph-BCE-SSD's defect. Not fixed yet.
+# 44 % / 39 %). The unsmoothed scale 0 of its BCE has VoxelMorph-BCE-SSD's defect (zero gradient at
+# the identity; see configs/baselines/voxelmorph_bce_ssd.yaml and test_baselines.py).
+# Issue 15, at 527d47e on the demo's phantoms (56x56x32 crop; centre alignment val 64.3 % / 5.53 mm,
+# test 61.6 % / 7.46 mm, 4 training crops 56.3 % / 7.78 mm): VoxelMorph-BCE-SSD's fixes, our
+# departure from DeepReg (which smooths both labels after the warp at scales 0..32): labels smoothed
+# before the warp at [1, 2, 4, 8] (scale 0 dropped: no gradient) and a fixed intensity window.
+# 200 steps (2.3 s/step on the loaded machine, 457 s), steps 50/100/150/200: val Dice 60.9 / 68.2 /
+# 65.4 / 60.6 %, TRE 5.62 / 5.12 / 5.00 / 6.24 mm (no clear gain on the two val vertebrae); test
+# 69.6 / 66.6 / 76.4 / 69.8 %, 5.59 / 6.49 / 4.17 / 4.81 mm; training crops 67.2 / 61.3 / 68.0 /
+# 68.1 %, 5.42 / 7.53 / 4.77 / 4.51 mm. It learns (TRE below centre alignment on test and train
+# from step 50) but is noisy at lr 1e-3 and far from the issue's 85 %; a longer budget and a lower
+# lr were not tried (no time).
 run_dir: runs/cpu/weaklysup_bce
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
   init_args:
     num_channel_initial: 8               # cpu width; DeepReg/paper scale: 32
     extract_levels: [0, 1, 2, 3]
-    label_scales: [0, 1, 2, 4, 8]        # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
+    label_scales: [1, 2, 4, 8]           # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
+    smooth_before_warp: true             # header: scale 0 / smoothing after the warp give no gradient
+    intensity_window: [0.25, 0.75]       # HU -250..1250; per-image min/max differs with air in the crop
     smoothness: bending
     lambda_smooth: 0.5
     lr: 0.001                            # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget

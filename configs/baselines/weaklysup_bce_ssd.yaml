@@ -4,13 +4,18 @@
 # Issue 15 diagnosis, measured on 24 phantoms (seed 0, 1 mm) at 88a985f, cpu crop 48x48x32, one
 # torch thread; centre alignment: val Dice 61.8 %, TRE-reference 8.67 mm (2 vertebrae).
 # Not measured on its own: WeaklySup-BCE's findings apply (zero-initialised heads, BCE at scale 0).
+# Issue 15 (527d47e): WeaklySup-BCE's settings (labels smoothed before the warp at [1, 2, 4, 8], a
+# fixed intensity window, which the SSD term needs: per-image min/max made the reference's and a
+# target's tissue values differ, SSD 0.175 at the identity on one VoxelMorph pair); not trained here.
 run_dir: runs/cpu/weaklysup_bce_ssd
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
   init_args:
     num_channel_initial: 8               # cpu width; DeepReg/paper scale: 32
     extract_levels: [0, 1, 2, 3]
-    label_scales: [0, 1, 2, 4, 8]        # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
+    label_scales: [1, 2, 4, 8]           # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
+    smooth_before_warp: true             # see weaklysup_bce.yaml
+    intensity_window: [0.25, 0.75]       # HU -250..1250; see voxelmorph_bce_ssd.yaml
     smoothness: bending
     lambda_smooth: 0.5
     lr: 0.001                            # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget
