@@ -52,6 +52,9 @@ class GNNRegModule(L.LightningModule):
 
     ``lambda_part`` (our addition): weight of the part-aware Chamfer
     (:func:`gnnreg.losses.chamfer.part_chamfer`); 0 = the paper's loss.
+    ``lambda_target`` (our addition): weight of the landmark term (:meth:`target_term`): the
+    reference's sub-region centroids carried by Phi onto each training vertebra against that
+    vertebra's own centroids; 0 = the paper's loss.
 
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
@@ -88,6 +91,7 @@ class GNNRegModule(L.LightningModule):
         pose_target: str = "gt",
         pose_trim: float = 0.1,
         lambda_part: float = 0.0,
+        lambda_target: float = 0.0,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -102,6 +106,7 @@ class GNNRegModule(L.LightningModule):
         self.crop_size: tuple[int, int, int] | None = None
         # (case, vertebra, reference) -> (world-frame pose, PoseFit): see _gt_poses
         self._pose_cache: dict[tuple, tuple[np.ndarray, object]] = {}
+        self._target_weights: dict[int, tuple] = {}  # per reference: Phi's corners and weights of its targets
 
     # ----------------------------------------------------------------- reference mesh
     def setup(self, stage: str) -> None:
@@ -232,8 +237,47 @@ class GNNRegModule(L.LightningModule):
                                  "mesh and on every training vertebra (a sub-region map per case)")
             labels = {"pred_labels": torch.as_tensor(ref.subregion, dtype=torch.long),
                       "gt_labels": batch["subregion"]}
-        return self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
-                         ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"], gt_weights, **labels)
+        total, terms, weights = self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
+                                          ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"],
+                                          gt_weights, **labels)
+        if self.hparams.lambda_target > 0:
+            terms["target"] = self.target_term(batch, ref, meshes[-1])
+            weights["target"] = float(self.hparams.lambda_target)
+            total = total + self.hparams.lambda_target * terms["target"]
+        return total, terms, weights
+
+    def target_term(self, batch: dict, ref: ReferenceState, verts: torch.Tensor) -> torch.Tensor:
+        """Landmark term (our addition, not in the paper): the mean squared distance, in the model
+        frame, between the reference's targets carried by Phi onto the predicted mesh and the
+        vertebra's own targets (the sub-region centroids, Sec. 3),
+        ``L_target = 1/K sum_k || sum_j lam_kj v_pred[c_kj] - t_k ||^2``,
+        with the corners ``c`` and barycentric coordinates ``lam`` of each reference target in the
+        reference's tetrahedralisation (fixed, so Phi is linear in ``v_pred``). It trains with the
+        labels the evaluation measures: the sub-region maps of the training data."""
+        if ref.targets_world is None or "targets" not in batch:
+            raise ValueError("lambda_target > 0 needs target points (sub-region maps) on the reference and on "
+                             "every training vertebra")
+        key = id(ref)
+        if key not in self._target_weights:
+            phi = PiecewiseLinearInterpolator(ref.verts_world, ref.verts_world)
+            corners, lam, inside = phi.barycentric_weights(ref.targets_world)
+            self._target_weights[key] = (torch.as_tensor(corners), torch.as_tensor(lam, dtype=verts.dtype), inside)
+        corners, lam, inside = self._target_weights[key]
+        losses = []
+        for b in range(verts.shape[0]):
+            names = list(batch["target_names"][b])
+            rows = [(k, names.index(n)) for k, n in enumerate(ref.target_names) if inside[k] and n in names]
+            if not rows:
+                continue
+            k_ref, k_item = (torch.as_tensor(r) for r in zip(*rows, strict=True))
+            carried = (lam[k_ref, :, None].to(verts.device) * verts[b][corners[k_ref].to(verts.device)]).sum(1)
+            w2m = torch.linalg.inv(batch["model_to_world"][b].double())
+            truth = batch["targets"][b][k_item].double().to(w2m.device)
+            truth = (truth @ w2m[:3, :3].T + w2m[:3, 3]).to(verts.dtype).to(verts.device)
+            losses.append((carried - truth).square().sum(-1).mean())
+        if not losses:
+            raise ValueError("lambda_target > 0: no training vertebra shares a target with the reference")
+        return torch.stack(losses).mean()
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         ref = self._input_reference()

@@ -261,3 +261,35 @@ def test_part_chamfer_without_subregion_maps_is_refused_at_setup_naming_the_data
     with pytest.raises(ValueError, match=r"no_maps.*sub-region map.*lambda_part 0"):
         GNNRegModule(spacing_mm=2.0, lambda_part=1.0).set_data(dm)
     GNNRegModule(spacing_mm=2.0, lambda_part=0.0).set_data(dm)  # the paper's loss needs no labels
+
+
+def test_target_term_is_zero_for_an_affine_match_and_the_squared_shift_for_a_translation():
+    """The landmark term carries the reference's targets by Phi (exact for affine maps inside the
+    hull), so a prediction that is an affine image of the reference scores 0 against the targets'
+    affine images, and a further shift s of every vertex scores |s|^2 (sum of lam = 1)."""
+    import numpy as np
+    import trimesh
+
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.model.reference import ReferenceState
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    verts = sphere.vertices * np.array([0.5, 0.4, 0.3])
+    ref_m2w = np.diag([30.0, 30.0, 30.0, 1.0])
+    targets_model = np.array([[0.1, 0.0, 0.05], [-0.2, 0.1, 0.0], [0.0, -0.15, 0.1]])
+    apply = lambda m, p: p @ m[:3, :3].T + m[:3, 3]  # noqa: E731
+    ref = ReferenceState(verts, sphere.faces, apply(ref_m2w, verts), None, ["SP", "VB", "RL"],
+                         apply(ref_m2w, targets_model))
+    a = np.array([[1.1, 0.1, 0.0, 0.02], [0.0, 0.9, 0.05, -0.01], [0.02, 0.0, 1.05, 0.03], [0, 0, 0, 1.0]])
+    item_m2w = np.array([[28.0, 0, 0, 5.0], [0, 28.0, 0, -3.0], [0, 0, 28.0, 2.0], [0, 0, 0, 1.0]])
+    # the item's own targets, world mm, in another order and with one the reference lacks
+    order = ["VB", "LP", "SP", "RL"]
+    own = {"SP": targets_model[0], "VB": targets_model[1], "RL": targets_model[2], "LP": np.zeros(3)}
+    truth = apply(item_m2w, np.stack([apply(a, own[n]) for n in order]))
+    batch = {"target_names": [order], "targets": [torch.as_tensor(truth)],
+             "model_to_world": torch.as_tensor(item_m2w)[None]}
+    module = GNNRegModule(spacing_mm=2.0, lambda_target=1.0)
+    pred = torch.as_tensor(apply(a, verts), dtype=torch.float32)[None]
+    assert float(module.target_term(batch, ref, pred)) == pytest.approx(0.0, abs=1e-10)
+    shift = torch.tensor([0.03, -0.04, 0.0])
+    assert float(module.target_term(batch, ref, pred + shift)) == pytest.approx(0.0025, rel=1e-4)

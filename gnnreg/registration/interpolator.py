@@ -96,16 +96,35 @@ class PiecewiseLinearInterpolator:
             disp[outside] = self._inverse_distance(pts[outside])
         return TransferResult(pts + disp, outside)
 
-    def _barycentric(self, pts: np.ndarray, simplex: np.ndarray) -> np.ndarray:
-        """Displacement by barycentric coordinates in the containing tetrahedra.
+    def barycentric_weights(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(corners, lam, inside)``: for each point (M, 3) the four source-point indices of its
+        tetrahedron (M, 4), its barycentric coordinates there (M, 4) and whether it lies inside
+        the hull (M,); rows of points outside are zero. Inside the hull
+        ``Phi(p) = sum_j lam_j dst[corners_j]``, linear in ``dst``: a loss on carried points is
+        differentiable in the destination points (the training-time landmark term)."""
+        pts = as_points(np.asarray(points, dtype=np.float64).reshape(-1, 3), "points")
+        with threadpool_limits(limits=1, user_api="blas"):
+            simplex = self.tri.find_simplex(pts)
+            inside = simplex >= 0
+            corners = np.zeros((len(pts), 4), dtype=np.int64)
+            lam = np.zeros((len(pts), 4))
+            if inside.any():
+                corners[inside], lam[inside] = self._lambdas(pts[inside], simplex[inside])
+        return corners, lam, inside
+
+    def _lambdas(self, pts: np.ndarray, simplex: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Corner indices and barycentric coordinates in the containing tetrahedra.
 
         ``transform[s]`` holds ``T^{-1}`` (3x3) and the reference vertex ``r``:
         ``lambda_{0..2} = T^{-1} (p - r)``, ``lambda_3 = 1 - sum``."""
         t = self.tri.transform[simplex]
         lam3 = np.einsum("mij,mj->mi", t[:, :3, :], pts - t[:, 3, :])
-        lam = np.concatenate([lam3, 1.0 - lam3.sum(axis=1, keepdims=True)], axis=1)
-        corners = self.displacements[self.tri.simplices[simplex]]  # (M, 4, 3)
-        return np.einsum("mj,mjc->mc", lam, corners)
+        return self.tri.simplices[simplex], np.concatenate([lam3, 1.0 - lam3.sum(axis=1, keepdims=True)], axis=1)
+
+    def _barycentric(self, pts: np.ndarray, simplex: np.ndarray) -> np.ndarray:
+        """Displacement by barycentric coordinates in the containing tetrahedra."""
+        corners, lam = self._lambdas(pts, simplex)
+        return np.einsum("mj,mjc->mc", lam, self.displacements[corners])
 
     def _inverse_distance(self, pts: np.ndarray) -> np.ndarray:
         """Fallback outside the hull: IDW of the ``k`` nearest source displacements."""
