@@ -8,6 +8,7 @@ PROFILE ?= cpu
 DEMO_DIR ?= runs/demo
 DEMO_DATA ?= data/phantoms
 DEMO_CASES ?= 24
+DEMO_BASELINE ?= none
 export WANDB_MODE ?= offline
 export PYTHONUNBUFFERED := 1
 
@@ -35,9 +36,11 @@ $(BASELINES_STAMP): $(STAMP)
 
 install-baselines: $(BASELINES_STAMP)
 
-# phantoms -> prepare -> train Ours and VoxelMorph -> evaluate with NiftyReg-SSD -> tables (runs/demo)
+# phantoms -> prepare -> train Ours (paper) and Ours (default) -> evaluate with NiftyReg-SSD/-NMI, Affine
+# ICP and centre alignment -> tables (runs/demo); DEMO_BASELINE=voxelmorph_bce_ssd adds a learning baseline
 demo: $(BASELINES_STAMP)
-	$(BIN)/gnnreg demo --profile $(PROFILE) --data $(DEMO_DATA) --cases $(DEMO_CASES) --out $(DEMO_DIR)
+	$(BIN)/gnnreg demo --profile $(PROFILE) --data $(DEMO_DATA) --cases $(DEMO_CASES) --out $(DEMO_DIR) \
+	  --baseline $(DEMO_BASELINE)
 
 # the real NiftyReg baseline is built (once, cached in .venv) so that none of its tests is skipped
 test: $(BASELINES_STAMP)

@@ -2,8 +2,8 @@
 
 generate phantom CTs -> prepare -> train "Ours" twice: the paper's method (no pose stage) and the
 profile's default with the classical pose stage ("Ours + pose init", issue 11; "Ours + pose + part"
-when the profile also turns the part-aware Chamfer on) -> train one
-learning baseline -> evaluate them, NiftyReg-SSD and -NMI (when the binaries are installed), Affine
+when the profile also turns the part-aware Chamfer on) -> optionally train one learning baseline
+(``--baseline``) -> evaluate them, NiftyReg-SSD and -NMI (when the binaries are installed), Affine
 ICP on the U-Net's masks and on the label masks, and the centre-alignment floor, on the same
 held-out phantoms and pairs -> print the paper's tables and the paired t-tests of each Ours row
 against every other row. Re-running resumes: finished trainings are not repeated
@@ -57,7 +57,10 @@ def cmd_demo(argv: list[str]) -> int:
     p.add_argument("--cases", type=int, default=24)
     p.add_argument("--spacing", type=float, default=1.0, help="phantom voxel size (mm)")
     p.add_argument("--out", type=Path, default=Path("runs/demo"))
-    p.add_argument("--baseline", default="voxelmorph_bce_ssd", help="configs/baselines/<name>.yaml, or 'none'")
+    p.add_argument("--baseline", default="none",
+                   help="also train and evaluate a learning baseline, configs/baselines/<name>.yaml (e.g. "
+                        "voxelmorph_bce_ssd, about 3 min more on 2 cores), or 'none' (default: the 15-minute demo; "
+                        "every learning baseline, at its own budget, is in `make ablation-all`)")
     p.add_argument("--baseline-steps", type=int, default=None, help="override the baseline's max_steps")
     p.add_argument("--n-pairs", type=int, default=100)
     args, extra = p.parse_known_args(argv)
