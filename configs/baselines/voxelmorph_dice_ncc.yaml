@@ -5,6 +5,8 @@
 # torch thread; centre alignment: val Dice 61.8 %, TRE-reference 8.67 mm (2 vertebrae).
 # Not measured on its own: the Dice label term of VoxelMorph-Dice (plateau of ~100 steps, see there)
 # plus local NCC; the shared 200-step budget is kept until its curve is measured.
+# Issue 15 (527d47e): VoxelMorph-Dice's settings (Keras he_normal init, the fixed intensity window,
+# int_downsize 2); not trained here.
 run_dir: runs/cpu/voxelmorph_dice_ncc
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
@@ -13,9 +15,11 @@ model:
     unet_out_channels: 16                # official: 32
     final_conv_channels: [8, 8]          # official: [16, 16]
     integration_steps: 7
+    integration_downsize: 2              # VoxelMorph's int_downsize default (issue 15)
     smoothness: gradient
     lambda_smooth: 0.01
     lr: 0.001                            # VoxelMorph default 1e-4; 10x for the cpu budget
+    intensity_window: [0.25, 0.75]       # HU -250..1250; VoxelMorph: per-volume [0, 1] (issue 15)
     label_loss: dice
     image_loss: ncc
     lambda_label: 1.0
