@@ -133,10 +133,15 @@ class PoseChecks:
     ``max_rotation_deg``: the rotation angle of the linear part's polar factor;
     ``scale_range``: the cube root of the determinant; ``max_anisotropy``: the ratio of the
     largest to the smallest singular value of the linear part.
+
+    ``min_overlap`` 0.5, measured (issue 11): accepted fits of a phantom-trained model's U-Net
+    masks reach 0.62-0.85 on held-out phantoms and on 5 of 6 real lumbar vertebrae; the failed real
+    one (TotalSegmentator L5, U-Net Dice 0.70) 0.27-0.34. At 0.6 one held-out phantom's good affine
+    fit (0.5999) fell back to centre alignment and its TRE-reference went from ~1.5 to 8.9 mm.
     """
 
     max_residual_mm: float = 4.0
-    min_overlap: float = 0.6
+    min_overlap: float = 0.5
     overlap_mm: float = 3.0
     max_rotation_deg: float = 35.0
     scale_range: tuple[float, float] = (0.7, 1.45)
