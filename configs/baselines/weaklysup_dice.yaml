@@ -7,6 +7,12 @@
 # 1e-5): val Dice 54 / 4 / 64 / 57 / 47 % at steps 33-169 (centre 41.3 %), TRE-reference 18 mm at the
 # collapse; test Dice 41.7 % vs centre 54.0 %, TRE-reference 8.66 mm vs 6.80 mm. Needs a lower lr and a
 # longer budget; the shared 200-step budget is kept until that is measured.
+# Issue 15, at d602e94 on the demo's phantoms (56x56x32 crop; centre alignment val 64.3 % / 5.53 mm,
+# test 61.6 % / 7.46 mm): lr 3e-4 and the fixed intensity window (see voxelmorph_bce_ssd.yaml),
+# DeepReg's label loss unchanged (multi-scale Dice, smoothed after the warp). 150 steps (3.1 s/step on
+# the loaded machine, 470 s), steps 50/100/150: val Dice 66.0 / 67.0 / 69.2 %, TRE 5.74 / 5.39 /
+# 5.78 mm; test 67.0 / 70.6 / 71.2 %, TRE 6.44 / 5.87 / 7.14 mm. Stable (no collapse as at 1e-3)
+# and rising, but slow: below the issue's bar (Dice >= 85 %) at any budget measured so far.
 run_dir: runs/cpu/weaklysup_dice
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
@@ -16,7 +22,8 @@ model:
     label_scales: [0, 1, 2, 4, 8]        # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
     smoothness: bending
     lambda_smooth: 0.5
-    lr: 0.001                            # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget
+    lr: 0.0003                           # DeepReg default 1e-5 (GPU, many epochs); 1e-3 collapsed (header)
+    intensity_window: [0.25, 0.75]       # HU -250..1250; per-image min/max differs with air in the crop
     label_loss: dice
     image_loss: none
     lambda_label: 1.0
