@@ -27,6 +27,10 @@
 # 77.7 %, 5.64 mm (-24 %); TRE-pair 7.0 / 6.5 mm vs centre 5.06 mm (worse). Below the issue's bar
 # (Dice >= 85 %) and TRE -30 % only at step 425: it learns now, but the curve is flat at ~74 % val
 # from step ~425 (causes beyond 1-3 not found yet; two val vertebrae make single points noisy).
+# As shipped (the profile's 600 steps, 521 s fit on the loaded machine, one thread, at 5dc823c): val
+# Dice 58.4 / 70.3 / 71.1 %, TRE 6.90 / 5.75 / 4.83 mm at steps 169 / 339 / 509; test Dice 77.8 %
+# (centre 61.7 %), TRE-reference 4.80 mm (-36 % vs 7.46 mm: the issue's TRE bar met, its Dice bar
+# of 85 % not), TRE-pair 6.87 mm (centre 5.06 mm: worse).
 run_dir: runs/cpu/voxelmorph_bce_ssd
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
