@@ -77,21 +77,13 @@ class PiecewiseLinearInterpolator:
         self._tree: cKDTree | None = None
 
     def __call__(self, points) -> TransferResult:
-        # scipy's per-tetrahedron barycentric transforms (computed on the first query) are tiny
-        # LAPACK solves: multithreaded OpenBLAS made them 25 s instead of 0.05 s for a 1.6k-vertex
-        # mesh on a busy 2-core machine here, so BLAS runs on one thread for the query
-        with threadpool_limits(limits=1, user_api="blas"):
-            return self._transfer(points)
-
-    def _transfer(self, points) -> TransferResult:
         pts = np.asarray(points, dtype=np.float64)
         pts = as_points(pts.reshape(1, 3) if pts.shape == (3,) else pts, "points")
-        simplex = self.tri.find_simplex(pts)
-        outside = simplex < 0
+        corners, lam, inside = self.barycentric_weights(pts)
+        outside = ~inside
         disp = np.empty_like(pts)
-        inside = ~outside
         if inside.any():
-            disp[inside] = self._barycentric(pts[inside], simplex[inside])
+            disp[inside] = np.einsum("mj,mjc->mc", lam[inside], self.displacements[corners[inside]])
         if outside.any():
             disp[outside] = self._inverse_distance(pts[outside])
         return TransferResult(pts + disp, outside)
@@ -103,6 +95,9 @@ class PiecewiseLinearInterpolator:
         ``Phi(p) = sum_j lam_j dst[corners_j]``, linear in ``dst``: a loss on carried points is
         differentiable in the destination points (the training-time landmark term)."""
         pts = as_points(np.asarray(points, dtype=np.float64).reshape(-1, 3), "points")
+        # scipy's per-tetrahedron barycentric transforms (computed on the first query) are tiny
+        # LAPACK solves: multithreaded OpenBLAS made them 25 s instead of 0.05 s for a 1.6k-vertex
+        # mesh on a busy 2-core machine here, so BLAS runs on one thread for the query
         with threadpool_limits(limits=1, user_api="blas"):
             simplex = self.tri.find_simplex(pts)
             inside = simplex >= 0
@@ -120,11 +115,6 @@ class PiecewiseLinearInterpolator:
         t = self.tri.transform[simplex]
         lam3 = np.einsum("mij,mj->mi", t[:, :3, :], pts - t[:, 3, :])
         return self.tri.simplices[simplex], np.concatenate([lam3, 1.0 - lam3.sum(axis=1, keepdims=True)], axis=1)
-
-    def _barycentric(self, pts: np.ndarray, simplex: np.ndarray) -> np.ndarray:
-        """Displacement by barycentric coordinates in the containing tetrahedra."""
-        corners, lam = self._lambdas(pts, simplex)
-        return np.einsum("mj,mjc->mc", lam, self.displacements[corners])
 
     def _inverse_distance(self, pts: np.ndarray) -> np.ndarray:
         """Fallback outside the hull: IDW of the ``k`` nearest source displacements."""
