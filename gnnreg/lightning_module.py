@@ -230,16 +230,11 @@ class GNNRegModule(L.LightningModule):
         # D_p regularised on the local (GNN) part: the pose and global affine stages, when on, are
         # smooth by construction and would otherwise be penalised by the graph Laplacian
         disp = meshes[-1] - out["gnn_start"]
-        labels = {}
-        if self.hparams.lambda_part > 0:
-            if ref.subregion is None or "subregion" not in batch:
-                raise ValueError("lambda_part > 0 (part-aware Chamfer) needs sub-region labels on the reference "
-                                 "mesh and on every training vertebra (a sub-region map per case)")
-            labels = {"pred_labels": torch.as_tensor(ref.subregion, dtype=torch.long),
-                      "gt_labels": batch["subregion"]}
+        # sub-region labels for the part-aware Chamfer; the loss refuses their absence when it needs them
+        pred_labels = None if ref.subregion is None else torch.as_tensor(ref.subregion, dtype=torch.long)
         total, terms, weights = self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
                                           ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"],
-                                          gt_weights, **labels)
+                                          gt_weights, pred_labels=pred_labels, gt_labels=batch.get("subregion"))
         if self.hparams.lambda_target > 0:
             terms["target"] = self.target_term(batch, ref, meshes[-1])
             weights["target"] = float(self.hparams.lambda_target)

@@ -162,8 +162,9 @@ class CompositeLoss(torch.nn.Module):
         }
         if self.lambdas["part"] > 0:
             if pred_labels is None or gt_labels is None:
-                raise ValueError("lambda_part > 0 needs sub-region labels of the reference (pred_labels) "
-                                 "and of the ground truth (gt_labels)")
+                raise ValueError("lambda_part > 0 (part-aware Chamfer) needs sub-region labels of the reference "
+                                 "mesh (pred_labels) and of every training vertebra (gt_labels: a sub-region map "
+                                 "per case)")
             if verts.ndim == 2:
                 terms["part"] = part_chamfer(verts, pred_labels, gt_verts, gt_labels, kappa)
             else:
