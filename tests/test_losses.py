@@ -534,6 +534,28 @@ def test_part_chamfer_matches_brute_force_per_part_and_sees_sliding():
         part_chamfer(t64(gt), torch.full((len(gt),), 7), t64(gt), torch.as_tensor(gt_labels), ones)
 
 
+def test_part_chamfer_ignores_unlabelled_and_unshared_parts_and_has_the_per_part_gradient():
+    from gnnreg.losses.chamfer import part_chamfer
+
+    gt, _ = sphere(subdivisions=3, noise=0.0)
+    gt_labels = _octant(gt)
+    gt_labels[gt[:, 2] > 0.8] = 9  # a part only the ground truth has
+    pred, _ = sphere(subdivisions=2, noise=0.05, seed=3)
+    pred_labels = _octant(pred)
+    pred_labels[pred[:, 2] < -0.8] = 0  # unlabelled vertices
+    weights = RNG.uniform(1, 5, size=len(gt))
+    x = t64(pred).requires_grad_()
+    loss = part_chamfer(x, torch.as_tensor(pred_labels), t64(gt), torch.as_tensor(gt_labels), t64(weights))
+    loss.backward()
+    y = t64(pred).requires_grad_()  # the same loss as a loop of per-part curvature-weighted Chamfers
+    loop = torch.stack([curvature_weighted_chamfer(y[torch.as_tensor(pred_labels == k)], t64(gt[gt_labels == k]),
+                                                   t64(weights[gt_labels == k])) for k in range(1, 5)]).mean()
+    loop.backward()
+    assert loss.item() == pytest.approx(loop.item(), rel=1e-12)
+    assert torch.allclose(x.grad, y.grad, rtol=1e-10, atol=1e-14)
+    assert x.grad[torch.as_tensor(pred_labels == 0)].abs().max() == 0.0
+
+
 def test_composite_part_term_is_off_by_default_and_adds_lambda_part_times_its_steps(case):
     from gnnreg.losses.chamfer import part_chamfer
 
