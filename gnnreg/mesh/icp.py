@@ -72,13 +72,6 @@ def least_squares_affine(x: np.ndarray, y: np.ndarray, weights: np.ndarray | Non
     return homogeneous(sol[:3].T, sol[3])
 
 
-def _skew_rows(p: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) matrices [p]x with [p]x w = p x w."""
-    z = np.zeros(len(p))
-    return np.stack([np.stack([z, -p[:, 2], p[:, 1]], -1), np.stack([p[:, 2], z, -p[:, 0]], -1),
-                     np.stack([-p[:, 1], p[:, 0], z], -1)], -2)
-
-
 def solve_increment(p: np.ndarray, y: np.ndarray, n: np.ndarray | None, stage: str,
                     point_weight: float = 0.01) -> np.ndarray:
     """One Gauss-Newton step of ICP: the map (4x4) of the given ``stage`` that moves the current
@@ -95,25 +88,42 @@ def solve_increment(p: np.ndarray, y: np.ndarray, n: np.ndarray | None, stage: s
     if n is None:
         return least_squares_affine(p, y) if stage == "affine" else umeyama(p, y, scaling=stage == "similarity")
     c = p.mean(axis=0)
-    pc, yc = p - c, y - c
-    # rows of J such that p' - p = J theta (3 rows per point)
+    pc, resid = p - c, y - p  # B = I + dB: p' - p = J theta, J linear in theta; sum(pc) = 0
+    # The normal equations H theta = g of the stacked system, summed in closed form (J is never
+    # built): H = w^2 sum J_i^T J_i + sum a_i a_i^T, g = w^2 sum J_i^T r_i + sum a_i (n_i . r_i),
+    # with a_i = J_i^T n_i the point-to-plane row. The centred pc make the cross terms with the
+    # translation vanish.
+    npc = int(len(p))
+    w2 = float(point_weight)
     if stage == "affine":
-        jac = np.zeros((len(p), 3, 12))
+        # theta = (rows of dB, b): J_i theta = dB pc_i + b
+        plane = np.concatenate([(n[:, :, None] * pc[:, None, :]).reshape(npc, 9), n], axis=1)
+        point = np.zeros((12, 12))
+        g_point = np.zeros(12)
+        m = pc.T @ pc
         for r in range(3):
-            jac[:, r, 3 * r:3 * r + 3] = pc
-            jac[:, r, 9 + r] = 1.0
+            point[3 * r:3 * r + 3, 3 * r:3 * r + 3] = m
+            point[9 + r, 9 + r] = npc
+            g_point[3 * r:3 * r + 3] = pc.T @ resid[:, r]
+        g_point[9:] = resid.sum(axis=0)
     else:
-        cols = [-_skew_rows(pc)]  # w x p = -[p]x w
-        if stage == "similarity":
-            cols.append(pc[:, :, None])
-        cols.append(np.broadcast_to(np.eye(3), (len(p), 3, 3)))
-        jac = np.concatenate(cols, axis=2)
-    resid = yc - pc  # B = I + dB: p' - p = J theta
-    w = np.sqrt(point_weight)
-    rows_j = np.concatenate([w * jac.reshape(-1, jac.shape[2]), np.einsum("ni,nij->nj", n, jac)])
-    rows_r = np.concatenate([w * resid.reshape(-1), np.einsum("ni,ni->n", n, resid)])
-    # normal equations: a (<= 12)-square system, far cheaper than an SVD of the tall one
-    theta = np.linalg.solve(rows_j.T @ rows_j, rows_j.T @ rows_r)
+        # theta = (w, [s], t): J_i theta = w x pc_i (+ s pc_i) + t
+        sim = stage == "similarity"
+        cols = [np.cross(pc, n)] + ([np.einsum("ni,ni->n", n, pc)[:, None]] if sim else []) + [n]
+        plane = np.concatenate(cols, axis=1)
+        k = plane.shape[1]
+        point = np.zeros((k, k))
+        g_point = np.zeros(k)
+        sq = np.einsum("ni,ni->n", pc, pc)
+        point[:3, :3] = sq.sum() * np.eye(3) - pc.T @ pc
+        g_point[:3] = np.cross(pc, resid).sum(axis=0)
+        if sim:
+            point[3, 3] = sq.sum()
+            g_point[3] = np.einsum("ni,ni->", pc, resid)
+        point[k - 3:, k - 3:] = npc * np.eye(3)
+        g_point[k - 3:] = resid.sum(axis=0)
+    b = np.einsum("ni,ni->n", n, resid)
+    theta = np.linalg.solve(w2 * point + plane.T @ plane, w2 * g_point + plane.T @ b)
     if stage == "affine":
         linear, t = np.eye(3) + theta[:9].reshape(3, 3), theta[9:12]
     else:
@@ -253,14 +263,19 @@ def rotation_starts(angle_deg: float) -> list[np.ndarray]:
 def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
              target_normals: np.ndarray | None = None, trim: float = 0.1,
              iterations: Sequence[int] = (15, 15, 15), start_angle_deg: float = 15.0, start_iterations: int = 5,
-             max_points: int = 2000, checks: PoseChecks | None = None, seed: int = 0) -> PoseFit:
+             max_points: int = 2000, icp_points: int | None = None, checks: PoseChecks | None = None,
+             seed: int = 0) -> PoseFit:
     """Fit ``source`` points (N, 3) onto ``target`` points (M, 3) (any order, any counts) by
     centroid alignment, then trimmed symmetric ICP through the stages up to ``mode``
     (``rigid`` | ``similarity`` | ``affine``; ``none`` returns the centroid translation).
 
     ``iterations`` per stage (rigid, similarity, affine); ``start_angle_deg`` the rotation starts
     (:func:`rotation_starts`), each fitted rigidly for ``start_iterations`` on up to 600 points;
-    ``max_points`` subsamples both sets (seeded) for speed. With ``target_normals`` (M, 3) the
+    ``max_points`` subsamples both sets (seeded): the points every fit is scored and checked on;
+    the ICP iterations run on at most ``icp_points`` of those (``None``: all of them) (the nearest-neighbour queries are
+    most of the stage's time; the scores stay on the denser sets, because the overlap check counts
+    target points near a *source point* and so reads lower on a sparser source). With
+    ``target_normals`` (M, 3) the
     updates are point-to-plane (:func:`solve_increment`), which converges where point-to-point
     locks onto the vertex sampling. Each stage starts from the previous one's fit; the highest stage
     whose fit passes ``checks`` (``None``: :class:`PoseChecks`' defaults) is returned, else
@@ -285,6 +300,13 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     tgt = target[keep]
     tgt_n = None if target_normals is None else target_normals[keep]
     tgt_tree = cKDTree(tgt)
+    if icp_points is None or icp_points >= max(len(src), len(tgt)):
+        fine_src, fine_tgt, fine_n, fine_tree = src, tgt, tgt_n, tgt_tree
+    else:
+        fine_src = src[_sample(len(src), icp_points, rng)]
+        fine = _sample(len(tgt), icp_points, rng)
+        fine_tgt, fine_n = tgt[fine], None if tgt_n is None else tgt_n[fine]
+        fine_tree = cKDTree(fine_tgt)
     c_src, c_tgt = source.mean(axis=0), target.mean(axis=0)
     centroid = homogeneous(np.eye(3), c_tgt - c_src)
     residual, overlap = _score(src, tgt, tgt_tree, centroid, trim, checks.overlap_mm)
@@ -304,7 +326,7 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     affine = min(candidates, key=lambda c: c[0])[1]
     fits = []
     for stage, n_iter in zip(STAGES[1:], iterations, strict=True):
-        affine = _icp(src, tgt, tgt_n, tgt_tree, affine, stage, n_iter, trim)
+        affine = _icp(fine_src, fine_tgt, fine_n, fine_tree, affine, stage, n_iter, trim)
         fits.append((stage, affine, *_score(src, tgt, tgt_tree, affine, trim, checks.overlap_mm)))
         if stage == mode:
             break
