@@ -18,6 +18,9 @@ that batch, so "fit step - train step" is the framework's and logging's share.
     python benchmarks/model_speed.py --profiles cpu --before /tmp/base13   # an old checkout
     python benchmarks/model_speed.py --device cuda --paper-train            # on a GPU
 
+The U-Net's forward is also timed alone with its operation count (``unet_fwd_GFLOP``) and the rate
+reached (``unet_GFLOPS``): the floor the architecture puts under the forward and the step.
+
 With ``--before DIR`` (e.g. ``git worktree add /tmp/base HEAD~5``) the old and the current code
 run alternately, ``--rounds`` times each, and every figure is the minimum over the rounds, so a
 loaded machine slows both alike.
@@ -308,6 +311,25 @@ def _fit_step_time(cfg, module, batch, steps: int) -> float:
     return min(dt) if dt else float("nan")
 
 
+def _unet_rate(unet, image, sync, best, repeats: int) -> dict:
+    """The U-Net's forward alone: its floating-point operations (torch's FlopCounterMode: 2 per
+    multiply-add of the convolutions), its time and so the rate the hardware reached -- what
+    bounds the forward and the step from below at the profile's architecture."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    def unet_forward():
+        with torch.inference_mode():
+            unet(image)
+        sync()
+
+    with FlopCounterMode(display=False) as counter:  # also the warm-up
+        unet_forward()
+    gflop = counter.get_total_flops() / 1e9
+    t = best(unet_forward, repeats)
+    return {"unet_fwd_GFLOP": gflop, "unet_forward_s": t, "unet_GFLOPS": gflop / t}
+
+
 def run_one(name: str, device: str, repeats: int, crop_override=None, breakdown: bool = True,
             train: bool = True, fit_steps: int = 6, overrides=()) -> dict:
     import torch
@@ -357,6 +379,7 @@ def run_one(name: str, device: str, repeats: int, crop_override=None, breakdown:
     res = {"profile": name, "device": device, "crop": "x".join(map(str, crop)), "spacing_mm": spacing,
            "vertices": n_verts, "params": sum(p.numel() for p in module.parameters()), "forward_s": t_fwd,
            "forward_peak_GiB": fwd_peak, "torch_threads": torch.get_num_threads()}
+    res |= _unet_rate(module.network.unet, batch["image"], sync, best, repeats)
     if not train:
         return res
     train_step()  # warm-up
@@ -416,6 +439,8 @@ def _merge(rows: list[dict]) -> dict:
                 out[k] = {s: min(out[k].get(s, t), t) for s, t in v.items()}
             elif k.endswith("_s") or k.endswith("_GiB"):
                 out[k] = min(out[k], v)
+            elif k.endswith("_GFLOPS"):
+                out[k] = max(out[k], v)
     return out
 
 
@@ -463,7 +488,7 @@ def main() -> None:
     if args.json:
         args.json.write_text(json.dumps(merged, indent=1))
     header = ["profile", "device", "crop", "spacing_mm", "vertices", "params", "forward_s", "forward_peak_GiB",
-              "train_step_s", "peak_GiB"]
+              "train_step_s", "peak_GiB", "unet_fwd_GFLOP", "unet_forward_s", "unet_GFLOPS"]
     print("| code | " + " | ".join(header) + " |")
     print("|---|" + "---|" * len(header))
     for label, prof in merged.items():
