@@ -9,6 +9,8 @@ DEMO_DIR ?= runs/demo
 DEMO_DATA ?= data/phantoms
 DEMO_CASES ?= 24
 DEMO_BASELINE ?= none
+# compile jobs for the NiftyReg build (CMake reads CMAKE_BUILD_PARALLEL_LEVEL)
+JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 export WANDB_MODE ?= offline
 export PYTHONUNBUFFERED := 1
 
@@ -30,7 +32,8 @@ install: $(STAMP)
 # The build lands the reg_* binaries in site-packages/niftyreg/bin/ or (scikit-build >= 1.0) in
 # .venv/bin/; the check fails here, naming where it looked, rather than in a later run.
 $(BASELINES_STAMP): $(STAMP)
-	CMAKE_POLICY_VERSION_MINIMUM=3.5 $(BIN)/python -m pip install --quiet --no-cache-dir -e '.[dev,baselines]'
+	CMAKE_POLICY_VERSION_MINIMUM=3.5 CMAKE_BUILD_PARALLEL_LEVEL=$(JOBS) \
+	  $(BIN)/python -m pip install --quiet --no-cache-dir -e '.[dev,baselines]'
 	$(BIN)/python -c "from gnnreg.baselines.niftyreg import find_binaries; print('NiftyReg:', find_binaries()['reg_f3d'])"
 	@touch $@
 

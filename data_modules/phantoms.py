@@ -53,10 +53,14 @@ structure do not depend on how the array is stored.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import logging
 import math
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -737,42 +741,56 @@ def case_seed(seed: int, index: int) -> int:
     return seed * 1000 + index
 
 
+def _write_case(job: tuple) -> tuple[str, dict]:
+    """One case of :func:`write_phantom_dataset` (a worker process's unit): build, save, return
+    its name and parameters."""
+    i, seed, spacing, orientation, name, folder = job
+    case = make_phantom(case_seed(seed, i), spacing, orientation=orientation, name=name)
+    for sub, array in (("images", case.image), ("labels", case.labels), ("subregions", case.subregions)):
+        save_nifti(array, case.affine, Path(folder) / sub / f"{case.name}.nii.gz")
+    return case.name, case.params
+
+
 def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float = 2.0, *,
-                          orientation: str = "RAS", progress: bool = False) -> list[str]:
+                          orientation: str = "RAS", progress: bool = False, workers: int | None = None) -> list[str]:
     """Write ``cases`` phantoms as a folder dataset (``dataset.json``, ``images/``, ``labels/``,
     ``subregions/``; see :mod:`data_modules.datasets.folder`; plus ``params.json``, every case's
     generator parameters, and ``sizes.csv``, the measured size of each L3 (:func:`vertebra_sizes`),
     also logged per case) atomically: everything is built in
     a temporary sibling folder renamed to ``out`` at the end. Case i uses seed
-    :func:`case_seed` (seed, i). Returns the case names. Refuses an existing non-empty ``out``."""
+    :func:`case_seed` (seed, i), so the files do not depend on ``workers``: the number of processes
+    building cases (``None``: one per CPU, at most ``cases``; 1: in this process). Returns the case
+    names. Refuses an existing non-empty ``out``."""
     out = Path(out)
     if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
         raise ValueError(f"write_phantom_dataset: cases must be a positive integer, got {cases!r}")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"{out}: output folder exists and is not empty; choose a new folder")
     names = [f"phantom_{i:03d}" for i in range(cases)]
-    iterator = range(cases)
-    if progress:
-        from tqdm import tqdm
-
-        iterator = tqdm(iterator, desc="phantoms", unit="case")
-    with atomic_dir(out) as tmp:
+    workers = min(cases, os.cpu_count() or 1) if workers is None else max(1, int(workers))
+    with atomic_dir(out) as tmp, contextlib.ExitStack() as stack:
         for sub in ("images", "labels", "subregions"):
             (tmp / sub).mkdir()
+        jobs = [(i, seed, spacing, orientation, names[i], str(tmp)) for i in range(cases)]
+        if workers > 1:  # spawned, not forked: the parent may hold OpenMP / BLAS thread pools
+            pool = stack.enter_context(ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")))
+            results = pool.map(_write_case, jobs)
+        else:
+            results = map(_write_case, jobs)
+        if progress:
+            from tqdm import tqdm
+
+            results = tqdm(results, total=cases, desc="phantoms", unit="case")
         all_params, sizes = {}, []
-        for i in iterator:
-            case = make_phantom(case_seed(seed, i), spacing, orientation=orientation, name=names[i])
-            save_nifti(case.image, case.affine, tmp / "images" / f"{case.name}.nii.gz")
-            save_nifti(case.labels, case.affine, tmp / "labels" / f"{case.name}.nii.gz")
-            save_nifti(case.subregions, case.affine, tmp / "subregions" / f"{case.name}.nii.gz")
-            all_params[case.name] = case.params
-            size = case.params["sizes"]
-            sizes.append({"case": case.name, **size})
+        for name, params in results:
+            all_params[name] = params
+            size = params["sizes"]
+            sizes.append({"case": name, **size})
             log.info("%s: L3 %.0f x %.0f x %.0f mm (LR x AP x SI), spinous tip %.0f mm behind the centroid, "
-                     "transverse tip %.0f mm beside it", case.name, size["width_lr"], size["depth_ap"],
+                     "transverse tip %.0f mm beside it", name, size["width_lr"], size["depth_ap"],
                      size["height_si"], size["sp_tip_posterior"], size["tp_tip_lateral"])
             if progress:
-                iterator.set_postfix_str(f"L3 {size['width_lr']:.0f}x{size['depth_ap']:.0f}x{size['height_si']:.0f} mm")
+                results.set_postfix_str(f"L3 {size['width_lr']:.0f}x{size['depth_ap']:.0f}x{size['height_si']:.0f} mm")
         meta = dataset_metadata(seed, spacing, orientation, names)
         (tmp / "dataset.json").write_text(json.dumps(meta, indent=1) + "\n")
         (tmp / "params.json").write_text(json.dumps(all_params) + "\n")

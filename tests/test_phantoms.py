@@ -248,9 +248,10 @@ def test_bad_arguments_are_refused():
         make_phantom(0, 3.0, oblique_deg=60)
 
 
-def test_write_phantom_dataset_layout(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])  # in this process, and in two spawned worker processes
+def test_write_phantom_dataset_layout(tmp_path, workers):
     out = tmp_path / "phantoms"
-    names = write_phantom_dataset(out, 2, seed=4, spacing=3.0, orientation="PIR")
+    names = write_phantom_dataset(out, 2, seed=4, spacing=3.0, orientation="PIR", workers=workers)
     assert names == ["phantom_000", "phantom_001"]
     meta = json.loads((out / "dataset.json").read_text())
     assert meta["name"] == "gnnreg-phantoms"
@@ -294,3 +295,6 @@ def test_write_phantom_dataset_refuses_non_empty_folder(tmp_path):
     with pytest.raises(ValueError, match="cases"):
         write_phantom_dataset(tmp_path / "new", 0, seed=0)
     assert not (tmp_path / "new").exists()
+    with pytest.raises(ValueError, match="spacing"):  # raised in a worker, nothing half-written left
+        write_phantom_dataset(tmp_path / "bad", 2, seed=0, spacing=0.0, workers=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["busy"]
