@@ -109,14 +109,14 @@ def solve_increment(p: np.ndarray, y: np.ndarray, n: np.ndarray | None, stage: s
     else:
         # theta = (w, [s], t): J_i theta = w x pc_i (+ s pc_i) + t
         sim = stage == "similarity"
-        cols = [np.cross(pc, n)] + ([np.einsum("ni,ni->n", n, pc)[:, None]] if sim else []) + [n]
+        cols = [_cross(pc, n)] + ([np.einsum("ni,ni->n", n, pc)[:, None]] if sim else []) + [n]
         plane = np.concatenate(cols, axis=1)
         k = plane.shape[1]
         point = np.zeros((k, k))
         g_point = np.zeros(k)
         sq = np.einsum("ni,ni->n", pc, pc)
         point[:3, :3] = sq.sum() * np.eye(3) - pc.T @ pc
-        g_point[:3] = np.cross(pc, resid).sum(axis=0)
+        g_point[:3] = _cross(pc, resid).sum(axis=0)
         if sim:
             point[3, 3] = sq.sum()
             g_point[3] = np.einsum("ni,ni->", pc, resid)
@@ -208,13 +208,26 @@ def _sample(count: int, n: int, rng: np.random.Generator) -> np.ndarray:
     return np.arange(count) if count <= n else rng.choice(count, n, replace=False)
 
 
+def _quantile(d: np.ndarray, q: float) -> float:
+    """The order statistic at ``floor(q (n - 1))``: what ``d <= np.quantile(d, q)`` keeps (linear
+    interpolation lies below the next order statistic), by a partial sort."""
+    k = int(np.floor(q * (len(d) - 1)))
+    return float(np.partition(d, k)[k])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N, 3) arrays (np.cross without its axis handling)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: cKDTree, trim: float):
     """Symmetric trimmed closest-point pairs: (indices into the source, target points, target
     normals or None, trimmed Chamfer distance)."""
     d_fwd, i_fwd = tgt_tree.query(moved)
     d_bwd, i_bwd = cKDTree(moved, balanced_tree=False, compact_nodes=False).query(tgt)
-    keep_f = d_fwd <= np.quantile(d_fwd, 1.0 - trim)
-    keep_b = d_bwd <= np.quantile(d_bwd, 1.0 - trim)
+    keep_f = d_fwd <= _quantile(d_fwd, 1.0 - trim)
+    keep_b = d_bwd <= _quantile(d_bwd, 1.0 - trim)
     src_idx = np.concatenate([np.flatnonzero(keep_f), i_bwd[keep_b]])
     tgt_idx = np.concatenate([i_fwd[keep_f], np.flatnonzero(keep_b)])
     normals = None if tgt_normals is None else tgt_normals[tgt_idx]
@@ -263,6 +276,7 @@ def rotation_starts(angle_deg: float) -> list[np.ndarray]:
 def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
              target_normals: np.ndarray | None = None, trim: float = 0.1,
              iterations: Sequence[int] = (15, 15, 15), start_angle_deg: float = 15.0, start_iterations: int = 5,
+             start_points: int = 600,
              max_points: int = 2000, icp_points: int | None = None, checks: PoseChecks | None = None,
              seed: int = 0) -> PoseFit:
     """Fit ``source`` points (N, 3) onto ``target`` points (M, 3) (any order, any counts) by
@@ -270,14 +284,14 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     (``rigid`` | ``similarity`` | ``affine``; ``none`` returns the centroid translation).
 
     ``iterations`` per stage (rigid, similarity, affine); ``start_angle_deg`` the rotation starts
-    (:func:`rotation_starts`), each fitted rigidly for ``start_iterations`` on up to 600 points;
-    ``max_points`` subsamples both sets (seeded): the points every fit is scored and checked on;
-    the ICP iterations run on at most ``icp_points`` of those (``None``: all of them) (the nearest-neighbour queries are
-    most of the stage's time; the scores stay on the denser sets, because the overlap check counts
-    target points near a *source point* and so reads lower on a sparser source). With
-    ``target_normals`` (M, 3) the
-    updates are point-to-plane (:func:`solve_increment`), which converges where point-to-point
-    locks onto the vertex sampling. Each stage starts from the previous one's fit; the highest stage
+    (:func:`rotation_starts`), each fitted rigidly for ``start_iterations`` on up to
+    ``start_points`` points; ``max_points`` subsamples both sets (seeded): the points every fit is
+    scored and checked on. The ICP iterations run on at most ``icp_points`` of those (``None``:
+    all of them): the nearest-neighbour queries are most of the stage's time, and the scores stay
+    on the denser sets because the overlap check counts target points near a *source point*, so it
+    reads lower on a sparser source. With ``target_normals`` (M, 3) the updates are
+    point-to-plane (:func:`solve_increment`), which converges where point-to-point locks onto the
+    vertex sampling. Each stage starts from the previous one's fit; the highest stage
     whose fit passes ``checks`` (``None``: :class:`PoseChecks`' defaults) is returned, else
     centroid alignment.
     """
@@ -314,8 +328,8 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     if mode == "none":
         return best
     # rotation starts about the source centroid, each refined briefly, on a coarse subsample
-    coarse_src = src[_sample(len(src), 600, rng)]
-    coarse = _sample(len(tgt), 600, rng)
+    coarse_src = src[_sample(len(src), start_points, rng)]
+    coarse = _sample(len(tgt), start_points, rng)
     coarse_tgt, coarse_n = tgt[coarse], None if tgt_n is None else tgt_n[coarse]
     coarse_tree = cKDTree(coarse_tgt)
     candidates = []

@@ -26,6 +26,13 @@ log = logging.getLogger(__name__)
 
 MODES = icp.MODES
 TARGETS = ("gt", "predicted")
+#: points the ICP iterates on and the rotation starts are fitted on (:func:`gnnreg.mesh.icp.fit_pose`).
+#: Measured on the validation split (a trained model's U-Net masks, 30 pairs): 300 points for the
+#: starts leave TRE-reference / TRE-pair at 2.08 / 2.00 mm (600: 2.08 / 1.99) and the fit 0.18 ->
+#: 0.15 s; iterating on 1000 instead of all 2000 scored points would reach 0.10 s but costs
+#: 0.1 mm of TRE-pair (2.10 / 2.12), so the iterations keep every scored point.
+ICP_POINTS: int | None = None
+START_POINTS = 300
 
 
 @dataclass
@@ -58,7 +65,8 @@ class PoseStage:
     ``similarity`` | ``affine``; ``trim`` the ICP's outlier fraction."""
 
     def __init__(self, mode: str = "none", crop_size=None, spacing: float = 1.0, trim: float = 0.1,
-                 checks: icp.PoseChecks | None = None):
+                 checks: icp.PoseChecks | None = None, icp_points: int | None = ICP_POINTS,
+                 start_points: int = START_POINTS):
         if mode not in MODES:
             raise ValueError(f"pose_init: expected one of {MODES}, got {mode!r}")
         self.mode = mode
@@ -66,6 +74,7 @@ class PoseStage:
         self.spacing = float(spacing)
         self.trim = float(trim)
         self.checks = checks or icp.PoseChecks()
+        self.icp_points, self.start_points = icp_points, int(start_points)
 
     @property
     def enabled(self) -> bool:
@@ -83,7 +92,8 @@ class PoseStage:
         half = self._half()
         fit = icp.fit_pose(np.asarray(reference_model, dtype=np.float64) * half,
                            np.asarray(target_model, dtype=np.float64) * half, self.mode,
-                           target_normals=target_normals, trim=self.trim, checks=self.checks)
+                           target_normals=target_normals, trim=self.trim, checks=self.checks,
+                           icp_points=self.icp_points, start_points=self.start_points)
         # model = mm / half: the linear part is unchanged, the translation scales
         pose = fit.affine.copy() if fit.stage != "centroid" else np.eye(4)
         pose[:3, 3] /= half
