@@ -19,7 +19,7 @@ from gnnreg.losses import CompositeLoss
 from gnnreg.model import CNNGNN
 from gnnreg.model.pose_stage import PoseResult, PoseStage
 from gnnreg.model.reference import ReferenceState
-from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
+from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, triangulate
 
 
 def _arguments_of(cls, hparams) -> dict:
@@ -107,6 +107,7 @@ class GNNRegModule(L.LightningModule):
         # (case, vertebra, reference) -> (world-frame pose, PoseFit): see _gt_poses
         self._pose_cache: dict[tuple, tuple[np.ndarray, object]] = {}
         self._target_weights: dict[int, tuple] = {}  # per reference: Phi's corners and weights of its targets
+        self._triangulations: dict[int, object] = {}  # per reference: the Delaunay every Phi out of it shares
 
     # ----------------------------------------------------------------- reference mesh
     def setup(self, stage: str) -> None:
@@ -217,6 +218,12 @@ class GNNRegModule(L.LightningModule):
         affine = torch.as_tensor(np.stack(poses), dtype=verts.dtype, device=verts.device)
         return PoseResult(affine, fits)
 
+    def _reference_triangulation(self, ref: ReferenceState):
+        key = id(ref)
+        if key not in self._triangulations:
+            self._triangulations[key] = triangulate(ref.verts_world)
+        return self._triangulations[key]
+
     def _input_reference(self) -> ReferenceState:
         if self.hparams.variable_reference and self.training and self.reference_pool:
             i = int(torch.randint(len(self.reference_pool), (1,)))
@@ -254,7 +261,8 @@ class GNNRegModule(L.LightningModule):
                              "every training vertebra")
         key = id(ref)
         if key not in self._target_weights:
-            phi = PiecewiseLinearInterpolator(ref.verts_world, ref.verts_world)
+            phi = PiecewiseLinearInterpolator(ref.verts_world, ref.verts_world,
+                                              triangulation=self._reference_triangulation(ref))
             corners, lam, inside = phi.barycentric_weights(ref.targets_world)
             self._target_weights[key] = (torch.as_tensor(corners), torch.as_tensor(lam, dtype=verts.dtype), inside)
         corners, lam, inside = self._target_weights[key]
@@ -302,7 +310,8 @@ class GNNRegModule(L.LightningModule):
                    "assd": point_set_assd(pred_world, gt_world)}
             ref = self.reference
             if ref.targets_world is not None and "targets" in batch:
-                phi = PiecewiseLinearInterpolator(ref.verts_world, pred_world)
+                phi = PiecewiseLinearInterpolator(ref.verts_world, pred_world,
+                                                  triangulation=self._reference_triangulation(ref))
                 moved = phi(ref.targets_world).points
                 names = batch["target_names"][b]
                 truth = batch["targets"][b].numpy()

@@ -121,6 +121,23 @@ def test_matches_scipy_linear_nd_interpolator_on_a_nonlinear_field(rng):
     np.testing.assert_allclose(out.points - p, LinearNDInterpolator(src, disp)(p), atol=1e-10)
 
 
+def test_a_shared_triangulation_gives_the_same_maps_and_must_be_of_the_same_points(rng):
+    from gnnreg.registration.interpolator import triangulate
+
+    src = _cloud(rng)
+    tri = triangulate(src)
+    p = np.vstack([_interior(rng, src, 50), [[60.0, 0.0, 0.0]]])  # inside, and one outside the hull
+    for shift in (rng.normal(size=(len(src), 3)), 3.0 * rng.normal(size=(len(src), 3))):
+        own = PiecewiseLinearInterpolator(src, src + shift)(p)
+        shared = PiecewiseLinearInterpolator(src, src + shift, triangulation=tri)(p)
+        np.testing.assert_array_equal(shared.points, own.points)
+        np.testing.assert_array_equal(shared.outside_hull, own.outside_hull)
+    with pytest.raises(ValueError, match="triangulation"):
+        PiecewiseLinearInterpolator(src + 1.0, src, triangulation=tri)
+    with pytest.raises(DegenerateCorrespondenceError):
+        triangulate(np.c_[src[:, :2], np.zeros(len(src))])  # flat: no volume
+
+
 def test_outside_hull_falls_back_to_inverse_distance_weighting():
     src = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
     disp = np.array([[1, 0, 0], [0, 2, 0], [0, 0, 3], [4, 0, 0], [0, 5, 5]], dtype=float)

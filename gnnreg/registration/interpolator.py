@@ -15,7 +15,8 @@ displacement of a source point if ``p`` coincides with one), and the point is fl
 Performance: the first query makes scipy compute a barycentric transform for every tetrahedron
 with one small LAPACK call each. With multithreaded OpenBLAS on a busy 2-core machine that took
 23 s for 10k source points (67k tetrahedra), against 0.5 s with ``OPENBLAS_NUM_THREADS=1``; set it
-(or limit threads with threadpoolctl) in evaluation processes. Later queries take milliseconds.
+(or limit threads with threadpoolctl) in evaluation processes. Later queries take milliseconds, so
+maps that share their source points share one :func:`triangulate` (``triangulation=``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from threadpoolctl import threadpool_limits
 
 from gnnreg.registration.correspondence import as_points
 
-__all__ = ["DegenerateCorrespondenceError", "PiecewiseLinearInterpolator", "TransferResult"]
+__all__ = ["DegenerateCorrespondenceError", "PiecewiseLinearInterpolator", "TransferResult", "triangulate"]
 
 
 class DegenerateCorrespondenceError(ValueError):
@@ -59,7 +60,7 @@ class PiecewiseLinearInterpolator:
     Duplicate source points are merged by Qhull (one of them is used).
     """
 
-    def __init__(self, src, dst, *, k: int = 8, power: float = 2.0):
+    def __init__(self, src, dst, *, k: int = 8, power: float = 2.0, triangulation: Delaunay | None = None):
         self.src = as_points(src, "src")
         self.dst = as_points(dst, "dst", n=len(self.src))
         if k < 1:
@@ -69,11 +70,12 @@ class PiecewiseLinearInterpolator:
         self.k = min(int(k), len(self.src))
         self.power = float(power)
         self.displacements = self.dst - self.src
-        _check_spans_volume(self.src)
-        try:
-            self.tri = Delaunay(self.src)
-        except QhullError as err:
-            raise DegenerateCorrespondenceError(f"src: Delaunay tetrahedralisation failed: {err}") from err
+        if triangulation is None:
+            self.tri = triangulate(self.src)
+        elif triangulation.points.shape != self.src.shape or not np.array_equal(triangulation.points, self.src):
+            raise ValueError("triangulation: it is not the Delaunay tetrahedralisation of these src points")
+        else:
+            self.tri = triangulation
         self._tree: cKDTree | None = None
 
     def __call__(self, points) -> TransferResult:
@@ -130,6 +132,19 @@ class PiecewiseLinearInterpolator:
         w = 1.0 / dist[miss] ** self.power
         out[miss] = np.einsum("mk,mkc->mc", w, self.displacements[idx[miss]]) / w.sum(axis=1)[:, None]
         return out
+
+
+def triangulate(src) -> Delaunay:
+    """The Delaunay tetrahedralisation of source points (N, 3), to share between interpolators
+    with the same source (``triangulation=``): every map out of one deformed mesh, or out of the
+    reference, tetrahedralises the same points, and after the first query the triangulation also
+    holds scipy's per-tetrahedron barycentric transforms (most of a query's cost, see above)."""
+    src = as_points(src, "src")
+    _check_spans_volume(src)
+    try:
+        return Delaunay(src)
+    except QhullError as err:
+        raise DegenerateCorrespondenceError(f"src: Delaunay tetrahedralisation failed: {err}") from err
 
 
 def _check_spans_volume(src: np.ndarray) -> None:

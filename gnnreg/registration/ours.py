@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial import Delaunay
 
 from data_modules.reference import reference_from_mask
 from gnnreg.evaluation.metrics import dice
 from gnnreg.mesh import frames
 from gnnreg.model.reference import ReferenceState
-from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
+from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, triangulate
 from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod, mesh_mask_on_crop
 
 
@@ -36,6 +37,9 @@ class GNNRegMethod(RegistrationMethod):
         self.spacing = float(spacing)
         self.name = name
         self._cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+        # Delaunay of each deformed mesh (the source of all its pairs) and of the reference: N of
+        # them for the N^2 pairs, not one per pair
+        self._triangulations: dict[object, Delaunay] = {}
 
     @torch.inference_mode()
     def deform(self, item: dict, verts_model=None, faces=None) -> tuple[np.ndarray, np.ndarray]:
@@ -54,15 +58,23 @@ class GNNRegMethod(RegistrationMethod):
             self._cache[key] = self.deform(item)
         return self._cache[key]
 
+    def _triangulation(self, key, src: np.ndarray) -> Delaunay:
+        if key not in self._triangulations:
+            self._triangulations[key] = triangulate(src)
+        return self._triangulations[key]
+
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         pred_world, logits = self._predict(target)
-        phi = PiecewiseLinearInterpolator(self.reference.verts_world, pred_world)
+        src = np.asarray(self.reference.verts_world, dtype=np.float64)
+        phi = PiecewiseLinearInterpolator(src, pred_world, triangulation=self._triangulation("reference", src))
         mask = mesh_mask_on_crop(target, pred_world, self.reference.faces.cpu().numpy(), self.crop_size, self.spacing)
         gt = target["mask"][0].numpy() > 0.5
         return ReferenceToTarget(mask, pred_world, phi, {"dice_cnn": dice(logits > 0, gt)})
 
     def pairwise(self, source: dict, target: dict) -> PointTransfer:
-        return PiecewiseLinearInterpolator(self._predict(source)[0], self._predict(target)[0])
+        src = self._predict(source)[0]
+        tri = self._triangulation((source["case"], source["vertebra"]), src)
+        return PiecewiseLinearInterpolator(src, self._predict(target)[0], triangulation=tri)
 
 
 class DirectPairwiseMethod(GNNRegMethod):
