@@ -26,6 +26,7 @@ model:
     pose_init: affine   # classical ICP pose stage before the GNN (issue 11; 'none' = the paper's method)
     pose_target: gt     # training-time ICP target: the ground-truth surface (or: predicted)
     lambda_part: 3.0    # part-aware Chamfer (issue 11; needs sub-region maps; 0 = the paper's loss)
+    reference_landmarks: image   # the reference's points ride on the network's deformation of its own image (mesh = the paper)
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

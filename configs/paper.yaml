@@ -28,6 +28,7 @@ model:
     pose_init: none   # the paper's method; 'affine' adds the classical ICP pose stage (issue 11)
     pose_target: gt     # training-time ICP target: the ground-truth surface (or: predicted)
     lambda_part: 0.0    # the paper's loss; the cpu default's part-aware Chamfer is 3.0 (issue 11)
+    reference_landmarks: mesh    # the paper's (v_ref, v_ref + d); the cpu default uses image
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

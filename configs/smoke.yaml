@@ -24,6 +24,7 @@ model:
     pose_init: affine   # as the cpu profile (issue 11; 'none' = the paper's method)
     pose_target: gt     # training-time ICP target: the ground-truth surface (or: predicted)
     lambda_part: 3.0    # as the cpu profile
+    reference_landmarks: image
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

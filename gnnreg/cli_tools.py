@@ -222,7 +222,7 @@ def cmd_transfer(argv: list[str]) -> int:
     tgt_volume, tgt_centre, tgt_how = _locate(args.target, args.target_labels, args.target_vertebra,
                                               args.target_center, args.label_names, "target-",
                                               model.config.crop_centre)
-    reference_world = model.reference.verts_world
+    reference_world = model.landmark_frame()  # the reference mesh, or the network's view of its image
     target = segment(model, tgt_volume, tgt_centre)
     if not from_reference:
         source = segment(model, src_volume, src_centre)

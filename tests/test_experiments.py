@@ -40,7 +40,8 @@ EXPECTED_CHANGES = {
     "ours_global": {"model.init_args.global_pose": "similarity", "data.init_args.augment_rotation_deg": 10.0,
                     "data.init_args.augment_scale": 0.05},
     "ours_pose": {"model.init_args.pose_init": "affine"},
-    "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 3.0},
+    "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 3.0,
+                       "model.init_args.reference_landmarks": "image"},
 }
 
 
@@ -92,8 +93,10 @@ def test_each_ablation_changes_exactly_its_keys(profile):
     # "ours" is the profile itself with the paper's method (no pose stage, no part-aware Chamfer,
     # whatever the default)
     assert base["model.init_args.pose_init"] == "none" and base["model.init_args.lambda_part"] == 0.0
+    assert base["model.init_args.reference_landmarks"] == "mesh"
     changed = {k for k in set(base) | set(profile_cfg) if base.get(k) != profile_cfg.get(k)}
-    assert changed <= {"model.init_args.pose_init", "model.init_args.lambda_part"}
+    assert changed <= {"model.init_args.pose_init", "model.init_args.lambda_part",
+                       "model.init_args.reference_landmarks"}
     for exp in registry.ABLATIONS:
         cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
         assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}

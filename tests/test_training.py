@@ -109,6 +109,40 @@ def test_evaluate_from_checkpoint_alone(phantom_root, trained, capsys):
     assert (tre["value"] >= 0).all() and tre["value"].notna().all()
 
 
+def test_reference_landmarks_ride_on_the_networks_view_of_the_reference_image(phantom_root, trained):
+    """``reference_landmarks: image`` (the smoke and cpu profiles): the checkpoint keeps the
+    reference vertebra's crop, and the reference's points are carried from the network's own
+    deformation of it -- the mesh the evaluation gets for the reference vertebra as a target --
+    so the reference maps onto itself by the identity; ``mesh`` is the paper's reference mesh."""
+    import numpy as np
+
+    from data_modules.config import build_datamodule
+    from gnnreg.registration.checkpoint import load_module
+    from gnnreg.registration.ours import GNNRegMethod
+
+    tmp, run = trained
+    module = load_module(run / "checkpoints" / "last.ckpt")
+    assert module.hparams.reference_landmarks == "image"
+    dm = build_datamodule(["--config", SMOKE, "--data.root", str(phantom_root), "--data.cache_dir",
+                           str(tmp / "cache")], "test", "")
+    dm.prepare_data(progress=False)
+    dm.setup()
+    item = dm.reference_item()
+    assert torch.equal(module.reference.image, item["image"])  # the crop travelled in the checkpoint
+    method = GNNRegMethod(module, dm.preprocess.crop_size, dm.preprocess.spacing)
+    as_target, _ = method.deform(item)
+    frame = method.landmark_frame()
+    np.testing.assert_allclose(frame, as_target, atol=1e-9)
+    assert np.abs(frame - module.reference.verts_world).max() > 0.1  # not the reference mesh
+    moved = method.reference_to_target(item).transfer(module.reference.targets_world).points
+    np.testing.assert_allclose(moved, module.reference.targets_world, atol=1e-6)  # identity on itself
+    module.hparams.reference_landmarks = "mesh"
+    np.testing.assert_array_equal(module.landmark_frame(), module.reference.verts_world)
+    module.hparams.reference_landmarks, module.reference.image = "image", None
+    with pytest.raises(ValueError, match="reference vertebra's crop"):
+        module.landmark_frame()
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["sigkill", "sigterm"])
 def test_resume_after_a_kill_continues_step_and_schedule(phantom_root, tmp_path, sig):
     """SIGKILL, or SIGTERM (which Lightning turns into a SystemExit of status 0: gnnreg reports 143

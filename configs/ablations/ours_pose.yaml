@@ -7,3 +7,4 @@ model:
     pose_init: affine
     pose_target: gt
     lambda_part: 0.0
+    reference_landmarks: mesh

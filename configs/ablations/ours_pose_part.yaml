@@ -8,6 +8,9 @@
 #   lambda_part 1: 2.11 / 2.20; 3: 2.08 / 1.99 (chosen); 10: 2.95 / 3.94 (one vertebra at 8.8 mm).
 #   Affine ICP on that model's U-Net masks 2.66 / 2.35, on the label masks 2.63 / 2.27; centre
 #   alignment 7.84 / 5.44. lambda_part 3 at 1200 steps (schedules stretched x2): 2.07 / 2.18, no gain.
+# The reference's points ride on the network's own deformation of the reference image
+# (reference_landmarks: image, the profile's default): TRE-reference 2.08 -> 1.91 mm for the chosen
+# model (pairs unchanged).
 model:
   init_args:
     pose_init: affine

@@ -1,7 +1,7 @@
 """The reference mesh the network deforms (Sec. 2), in the tensors the network and the loss take:
 model-frame vertices, faces, the graph's edges (Eq. 1) and, for evaluation, the mesh's world
-vertices, sub-region labels and target points. Shared by the LightningModule (training) and
-:mod:`gnnreg.registration.ours` (inference)."""
+vertices, sub-region labels and target points (and, optionally, the reference's own crop). Shared
+by the LightningModule (training) and :mod:`gnnreg.registration.ours` (inference)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ class ReferenceState:
     evaluation, its world vertices, sub-region labels and target points."""
 
     def __init__(self, verts_model, faces, verts_world=None, subregion=None, target_names=(),
-                 targets_world=None):
+                 targets_world=None, image=None, image_to_world=None):
         self.verts_model = torch.as_tensor(np.asarray(verts_model), dtype=torch.float32)
         self.faces = torch.as_tensor(np.asarray(faces), dtype=torch.long)
         self.edge_index = topology.edge_index(self.faces)
@@ -26,6 +26,11 @@ class ReferenceState:
         self.subregion = None if subregion is None else np.asarray(subregion)
         self.target_names = list(target_names)
         self.targets_world = None if targets_world is None else np.asarray(targets_world, dtype=np.float64)
+        # the reference vertebra's own crop (C, D, H, W) and its model -> world map, kept when the
+        # reference's points are carried from the network's deformation of that image
+        # (``reference_landmarks: image``, :meth:`gnnreg.lightning_module.GNNRegModule.landmark_frame`)
+        self.image = None if image is None else torch.as_tensor(image, dtype=torch.float32).cpu()
+        self.image_to_world = None if image_to_world is None else torch.as_tensor(image_to_world, dtype=torch.float64)
 
     @classmethod
     def from_mesh(cls, ref, crop_shape, spacing) -> ReferenceState:
@@ -50,7 +55,8 @@ class ReferenceState:
 
         return {"verts_model": self.verts_model.cpu(), "faces": self.faces.cpu(),
                 "verts_world": t(self.verts_world), "subregion": t(self.subregion),
-                "target_names": list(self.target_names), "targets_world": t(self.targets_world)}
+                "target_names": list(self.target_names), "targets_world": t(self.targets_world),
+                "image": self.image, "image_to_world": self.image_to_world}
 
     def to(self, device) -> ReferenceState:
         for k in ("verts_model", "faces", "edge_index", "edges", "face_pairs"):

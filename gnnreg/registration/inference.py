@@ -101,6 +101,11 @@ class TrainedModel:
     def reference(self):
         return self.module.reference
 
+    def landmark_frame(self) -> np.ndarray:
+        """World vertices that carry the reference's own points (the module's ``reference_landmarks``)."""
+        frame = getattr(self.module, "landmark_frame", None)
+        return self.module.reference.verts_world if frame is None else frame()
+
 
 def _run_data_settings(checkpoint: Path, spacing: float) -> tuple[dict, str]:
     """hu_window / image_order / margin from the run folder's config.yaml, if it is there and

@@ -63,10 +63,21 @@ class GNNRegMethod(RegistrationMethod):
             self._triangulations[key] = triangulate(src)
         return self._triangulations[key]
 
+    def landmark_frame(self) -> np.ndarray:
+        """The world vertices that carry the reference's points (the model's
+        ``reference_landmarks``: the reference mesh, or the network's deformation of the
+        reference's own image), computed once."""
+        if "landmarks" not in self._triangulations:
+            frame = getattr(self.module, "landmark_frame", None)
+            src = frame() if frame is not None else self.reference.verts_world
+            self._landmarks = np.asarray(src, dtype=np.float64)
+            self._triangulations["landmarks"] = triangulate(self._landmarks)
+        return self._landmarks
+
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         pred_world, logits = self._predict(target)
-        src = np.asarray(self.reference.verts_world, dtype=np.float64)
-        phi = PiecewiseLinearInterpolator(src, pred_world, triangulation=self._triangulation("reference", src))
+        src = self.landmark_frame()
+        phi = PiecewiseLinearInterpolator(src, pred_world, triangulation=self._triangulations["landmarks"])
         mask = mesh_mask_on_crop(target, pred_world, self.reference.faces.cpu().numpy(), self.crop_size, self.spacing)
         gt = target["mask"][0].numpy() > 0.5
         return ReferenceToTarget(mask, pred_world, phi, {"dice_cnn": dice(logits > 0, gt)})
