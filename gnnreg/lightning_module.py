@@ -126,6 +126,7 @@ class GNNRegModule(L.LightningModule):
         self._pose_cache: dict[tuple, tuple[np.ndarray, object]] = {}
         self._target_weights: dict[int, tuple] = {}  # per reference: Phi's corners and weights of its targets
         self._triangulations: dict[int, object] = {}  # per reference: the Delaunay every Phi out of it shares
+        self._epoch_landmarks: tuple | None = None  # this evaluation epoch's landmark frame (reference_landmarks)
 
     # ----------------------------------------------------------------- reference mesh
     def setup(self, stage: str) -> None:
@@ -350,9 +351,8 @@ class GNNRegModule(L.LightningModule):
                    "assd": point_set_assd(pred_world, gt_world)}
             ref = self.reference
             if ref.targets_world is not None and "targets" in batch:
-                phi = PiecewiseLinearInterpolator(ref.verts_world, pred_world,
-                                                  triangulation=self._reference_triangulation(ref))
-                moved = phi(ref.targets_world).points
+                src, tri = self._landmarks()
+                moved = PiecewiseLinearInterpolator(src, pred_world, triangulation=tri)(ref.targets_world).points
                 names = batch["target_names"][b]
                 truth = batch["targets"][b].numpy()
                 errors = [np.linalg.norm(moved[ref.target_names.index(n)] - truth[i])
@@ -360,6 +360,23 @@ class GNNRegModule(L.LightningModule):
                 row["tre_reference"] = float(np.mean(errors))
             rows.append(row)
         return rows
+
+    def _landmarks(self):
+        """(the landmark frame, its Delaunay) that carry the reference's target points in
+        :meth:`evaluate_batch`, as the evaluation does (``reference_landmarks``); with ``"image"``
+        computed once per validation / test epoch, since it depends on the weights."""
+        if self.hparams.reference_landmarks == "mesh":
+            return self.reference.verts_world, self._reference_triangulation(self.reference)
+        if self._epoch_landmarks is None:
+            src = self.landmark_frame()
+            self._epoch_landmarks = (src, triangulate(src))
+        return self._epoch_landmarks
+
+    def on_validation_epoch_start(self) -> None:
+        self._epoch_landmarks = None
+
+    def on_test_epoch_start(self) -> None:
+        self._epoch_landmarks = None
 
     def _eval_step(self, batch: dict, prefix: str) -> None:
         for row in self.evaluate_batch(batch):
