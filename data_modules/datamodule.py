@@ -180,7 +180,8 @@ class VertebraDataModule(L.LightningDataModule):
 
     def _reference(self, source: Path | None = None) -> ReferenceMesh:
         source = source or self._reference_source()
-        key = digest([source.name, self.reference_vertices, self.reference_smoothing])
+        # "targets: vertebra": the reference's target points are its vertebra's own (data_modules.reference)
+        key = digest([source.name, self.reference_vertices, self.reference_smoothing, "targets: vertebra"])
         path = self.cache.root / "references" / f"{source.name.split('.')[0]}.{key}.ply"
         if source == self.reference_source:
             self.reference_path = path

@@ -1,6 +1,11 @@
 """The reference mesh (the paper's template M^ref): one training vertebra's surface, strongly
 smoothed "to remove the unsmooth and personalized details" and decimated to a configured vertex
-count, with its sub-region labels (nearest ground-truth vertex) and target points."""
+count, with its sub-region labels (nearest ground-truth vertex) and target points.
+
+The target points are the source vertebra's own (its prepared sample's: sub-region centroids of
+its ground-truth surface), defined exactly as every target vertebra's, not centroids of the
+smoothed, decimated mesh's labelled vertices: those lie 0.4-1.6 mm from them on the phantoms
+(1500 vertices, 30 smoothing steps), an offset every method's TRE-reference would carry."""
 
 from __future__ import annotations
 
@@ -39,8 +44,11 @@ class ReferenceMesh:
         affine and provenance; both written atomically."""
         path = Path(path)
         write_ply(path, self.verts, self.faces, labels=self.subregion)
+        names = list(self.targets)
+        points = np.asarray([self.targets[n] for n in names], np.float64).reshape(-1, 3)
         with atomic_write(path.with_suffix(".npz")) as tmp:
-            np.savez(tmp, crop_to_world=self.crop_to_world, case=self.case, vertebra=self.vertebra)
+            np.savez(tmp, crop_to_world=self.crop_to_world, case=self.case, vertebra=self.vertebra,
+                     target_names=np.asarray(names, dtype=str), target_points=points)
 
     @classmethod
     def load(cls, path: str | Path, name: str | None = None) -> ReferenceMesh:
@@ -50,7 +58,10 @@ class ReferenceMesh:
         check_closed_manifold(mesh, name or str(path))
         meta = np.load(path.with_suffix(".npz"))
         labels = ply.get("labels")
-        targets = available_targets(ply["verts"], labels) if labels is not None else {}
+        if "target_names" in meta.files:
+            targets = {str(n): meta["target_points"][i] for i, n in enumerate(meta["target_names"])}
+        else:  # a cache written before the targets were stored: the mesh's own centroids
+            targets = available_targets(ply["verts"], labels) if labels is not None else {}
         return cls(np.asarray(ply["verts"], np.float32), np.asarray(ply["faces"], np.int64), labels,
                    meta["crop_to_world"], str(meta["case"]), str(meta["vertebra"]), targets)
 
@@ -82,6 +93,9 @@ def build_reference(sample: VertebraSample, n_vertices: int, smoothing_iteration
                                        n_vertices, smoothing_iterations,
                                        name=f"reference {sample.case} {sample.vertebra}")
     verts = np.asarray(mesh.vertices, dtype=np.float32)
-    targets = available_targets(verts, labels) if labels is not None else {}
+    if sample.targets:  # the vertebra's own target points (module docstring)
+        targets = {n: np.asarray(p, np.float64) for n, p in sample.targets.items()}
+    else:
+        targets = available_targets(verts, labels) if labels is not None else {}
     return ReferenceMesh(verts, np.asarray(mesh.faces, np.int64), labels, centred_crop_to_world(sample),
                          sample.case, sample.vertebra, targets)

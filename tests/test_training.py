@@ -136,19 +136,20 @@ def test_reference_landmarks_ride_on_the_networks_view_of_the_reference_image(ph
     assert np.abs(frame - module.reference.verts_world).max() > 0.1  # not the reference mesh
     moved = method.reference_to_target(item).transfer(module.reference.targets_world).points
     np.testing.assert_allclose(moved, module.reference.targets_world, atol=1e-6)  # identity on itself
-    # the training-time validation measures it the same way: on the reference vertebra itself only
-    # the offset between the reference mesh's sub-region centroids (its targets) and the vertebra's
-    # own (its sample's, from the full-resolution surface) is left
+    # the reference's target points are its vertebra's own (defined as every target's), so the
+    # training-time validation, measuring the same way, scores the reference vertebra 0 with "image"
     batch = {k: item[k][None] for k in ("image", "mask", "verts", "model_to_world", "targets")}
     batch |= {"case": [item["case"]], "vertebra": [item["vertebra"]], "target_names": [item["target_names"]]}
     ref = module.reference
-    offset = np.mean([np.linalg.norm(ref.targets_world[ref.target_names.index(n)] - item["targets"][i].numpy())
-                      for i, n in enumerate(item["target_names"])])
+    own = np.stack([ref.targets_world[ref.target_names.index(n)] for n in item["target_names"]])
+    np.testing.assert_allclose(own, item["targets"].numpy(), atol=1e-9)
+    cached = np.stack([dm.reference_mesh.targets[n] for n in item["target_names"]])  # read back from the cache
+    np.testing.assert_allclose(cached, item["targets"].numpy(), atol=1e-9)
     module.on_validation_epoch_start()
-    assert module.evaluate_batch(batch)[0]["tre_reference"] == pytest.approx(offset, abs=1e-6)
+    assert module.evaluate_batch(batch)[0]["tre_reference"] < 1e-6
     module.hparams.reference_landmarks = "mesh"
     np.testing.assert_array_equal(module.landmark_frame(), module.reference.verts_world)
-    assert module.evaluate_batch(batch)[0]["tre_reference"] != pytest.approx(offset, abs=1e-3)
+    assert module.evaluate_batch(batch)[0]["tre_reference"] > 1e-3  # the mesh is not its own vertebra's map
     module.hparams.reference_landmarks, module.reference.image = "image", None
     with pytest.raises(ValueError, match="reference vertebra's crop"):
         module.landmark_frame()
