@@ -68,8 +68,10 @@ class GNNRegModule(L.LightningModule):
     reference's sub-region centroids by 0.4-2.6 mm on the phantoms: the vertices slide within the
     parts), and the same shift then biases every reference -> target map; with ``"image"`` the map
     of the reference onto itself is the identity. Measured on the validation split, four
-    trained models: TRE-reference 2.08 -> 1.91, 2.27 -> 1.92, 2.11 -> 1.95, 2.05 -> 2.02 mm
-    (pairs are unchanged: they never use the reference mesh's points).
+    trained models: TRE-reference 2.08 -> 1.91, 2.27 -> 1.92, 2.11 -> 1.95, 2.05 -> 2.02 mm with
+    the former reference target points (the mesh's centroids), 2.03 -> 1.81 mm for the first with
+    the vertebra's own (:mod:`data_modules.reference`); pairs are unchanged (they never use the
+    reference mesh's points).
 
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).

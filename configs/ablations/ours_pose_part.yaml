@@ -10,7 +10,7 @@
 #   alignment 7.84 / 5.44. lambda_part 3 at 1200 steps (schedules stretched x2): 2.07 / 2.18, no gain.
 # The reference's points ride on the network's own deformation of the reference image
 # (reference_landmarks: image, the profile's default): TRE-reference 2.08 -> 1.91 mm for the chosen
-# model (pairs unchanged).
+# model (pairs unchanged); 2.03 -> 1.81 mm with the reference's own target points (8da1271).
 model:
   init_args:
     pose_init: affine
