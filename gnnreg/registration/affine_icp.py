@@ -38,8 +38,7 @@ class AffineICPMethod(RegistrationMethod):
     :class:`gnnreg.lightning_module.GNNRegModule` whose U-Net segments each crop) or ``gt``."""
 
     def __init__(self, reference_verts_world, reference_faces, crop_size, spacing: float, surface: str = "unet",
-                 module=None, mode: str = "affine", trim: float = 0.1, name: str | None = None,
-                 icp_points: int | None = None):
+                 module=None, mode: str = "affine", trim: float = 0.1, name: str | None = None):
         if surface not in SURFACES:
             raise ValueError(f"affine ICP surface: expected one of {SURFACES}, got {surface!r}")
         if surface == "unet" and module is None:
@@ -49,9 +48,6 @@ class AffineICPMethod(RegistrationMethod):
         self.crop_size = tuple(int(c) for c in crop_size)
         self.spacing = float(spacing)
         self.surface, self.module, self.mode, self.trim = surface, module, mode, float(trim)
-        # the baseline iterates on all its scored points (fit_pose's max_points), not on the
-        # sparser subsample the model's pose stage uses for speed: it is the floor to beat
-        self.icp_points = icp_points
         self.name = name or LABELS[surface]
         self._surfaces: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self.fits: dict[str, icp.PoseFit] = {}
@@ -79,8 +75,7 @@ class AffineICPMethod(RegistrationMethod):
 
     def _fit(self, source: np.ndarray, target: dict, label: str) -> np.ndarray:
         verts, normals = self.target_surface(target)
-        fit = icp.fit_pose(source, verts, self.mode, target_normals=normals, trim=self.trim,
-                           icp_points=self.icp_points)
+        fit = icp.fit_pose(source, verts, self.mode, target_normals=normals, trim=self.trim)
         self.fits[label] = fit
         return fit.affine
 

@@ -40,6 +40,7 @@ class GNNRegMethod(RegistrationMethod):
         # Delaunay of each deformed mesh (the source of all its pairs) and of the reference: N of
         # them for the N^2 pairs, not one per pair
         self._triangulations: dict[object, Delaunay] = {}
+        self._landmarks: np.ndarray | None = None
 
     @torch.inference_mode()
     def deform(self, item: dict, verts_model=None, faces=None) -> tuple[np.ndarray, np.ndarray]:
@@ -67,17 +68,14 @@ class GNNRegMethod(RegistrationMethod):
         """The world vertices that carry the reference's points (the model's
         ``reference_landmarks``: the reference mesh, or the network's deformation of the
         reference's own image), computed once."""
-        if "landmarks" not in self._triangulations:
-            frame = getattr(self.module, "landmark_frame", None)
-            src = frame() if frame is not None else self.reference.verts_world
-            self._landmarks = np.asarray(src, dtype=np.float64)
-            self._triangulations["landmarks"] = triangulate(self._landmarks)
+        if self._landmarks is None:
+            self._landmarks = np.asarray(self.module.landmark_frame(), dtype=np.float64)
         return self._landmarks
 
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         pred_world, logits = self._predict(target)
         src = self.landmark_frame()
-        phi = PiecewiseLinearInterpolator(src, pred_world, triangulation=self._triangulations["landmarks"])
+        phi = PiecewiseLinearInterpolator(src, pred_world, triangulation=self._triangulation("landmarks", src))
         mask = mesh_mask_on_crop(target, pred_world, self.reference.faces.cpu().numpy(), self.crop_size, self.spacing)
         gt = target["mask"][0].numpy() > 0.5
         return ReferenceToTarget(mask, pred_world, phi, {"dice_cnn": dice(logits > 0, gt)})
