@@ -552,3 +552,115 @@ def test_niftyreg_method_carries_reference_targets_on_a_shifted_pair(niftyreg_bi
     assert np.linalg.norm(back.points - points, axis=1).max() < 1.5
     assert not back.outside_hull.any()
     assert not any(tmp_path.iterdir())  # the temporary folders are gone
+
+
+# --------------------------------------------------------------------------- affine pre-alignment
+
+
+def similarity_map(angles_deg, scale: float, t) -> np.ndarray:
+    """4x4 world map y = scale R x + t."""
+    return affine(scale * Rotation.from_euler("xyz", angles_deg, degrees=True).as_matrix(), t)
+
+
+def test_dense_field_composes_the_pre_alignment_voxel_map_after_the_displacement():
+    """fixed voxel x -> moving voxel V (x + u(x)): points both ways and the warp of a linear image."""
+    from gnnreg.baselines.prealign import voxel_map
+
+    moving = affine(np.eye(3) * 2.0, FIXED[:3, 3] + np.array([5.0, -3.0, 2.0]))
+    centre = grid_world(FIXED, SHAPE).reshape(-1, 3).mean(0)
+    world = affine(np.eye(3), centre) @ similarity_map([4, -3, 2], 1.04, [1.0, -0.5, 2.0]) @ affine(np.eye(3), -centre)
+    V = voxel_map(world, FIXED, moving)
+    t_vox = np.array([0.5, -0.25, 0.75])
+    u = torch.from_numpy(np.broadcast_to(t_vox[:, None, None, None], (3, *SHAPE)).copy())
+    field = DenseField(u, FIXED, moving, V)
+    expected_map = lambda p: frames.apply_affine(world, p + FIXED[:3, :3] @ t_vox)  # noqa: E731
+    points = centre + np.random.default_rng(9).uniform(-5, 5, size=(25, 3))
+    np.testing.assert_allclose(field.fixed_to_moving(points).points, expected_map(points), atol=1e-9)
+    back = field.moving_to_fixed(expected_map(points))
+    np.testing.assert_allclose(back.points, points, atol=1e-3)
+    assert not back.outside_hull.any()
+    g = np.array([0.2, 0.1, -0.3])
+    image = torch.from_numpy(grid_world(moving, SHAPE) @ g)[None]
+    warped = field.warp(image)[0].numpy()
+    inner = (slice(4, -4),) * 3
+    np.testing.assert_allclose(warped[inner], (expected_map(grid_world(FIXED, SHAPE)) @ g)[inner], atol=1e-9)
+    # the batched warp the training step uses is the same resampling
+    batched = warp(image[None], u[None], affine=torch.from_numpy(V)[None])[0, 0].numpy()
+    np.testing.assert_allclose(batched, warped, atol=1e-12)
+    with pytest.raises(ValueError, match="affine must be"):
+        warp(image[None], u[None], affine=torch.eye(4)[None].repeat(2, 1, 1))
+
+
+def test_voxel_maps_of_a_batch_reuse_each_samples_world_affine_for_shifted_crops(monkeypatch):
+    """One reg_aladin run per sample: its world affine serves every randomly shifted crop of it, and
+    each crop's voxel map is M_ref^-1 A_w M_crop."""
+    import gnnreg.baselines.prealign as prealign
+
+    world = similarity_map([5, 0, -4], 1.1, [2.0, 1.0, -3.0])
+    calls = []
+    monkeypatch.setattr(prealign, "aladin_affine", lambda fixed, moving, **kw: calls.append(fixed["case"]) or world)
+    monkeypatch.setattr(prealign.nr, "niftyreg_version", lambda: "test")
+    module = VoxelMorphModule(channels=[4, 8], unet_out_channels=4, final_conv_channels=[4], spacing_mm=2.0,
+                              pre_align="affine")
+    ref_c2w = affine(np.eye(3) * 2.0, [-40.0, 3.0, 7.0])
+    module.reference = ReferenceImage(torch.zeros(1, *SHAPE), torch.zeros(1, *SHAPE), ref_c2w)
+    crops = [affine(np.eye(3) * 2.0, FIXED[:3, 3] + 2.0 * np.array(s)) for s in ([2, 0, 0], [1, -2, 0], [0, 1, 1])]
+    batches = [{"image": torch.zeros(2, 1, *SHAPE), "mask": torch.zeros(2, 1, *SHAPE),
+                "model_to_world": torch.stack([item(np.zeros(SHAPE), c, None)["model_to_world"] for c in (c2w, FIXED)]),
+                "case": ["a", "b"], "vertebra": ["L3", "L3"]} for c2w in crops]
+    for batch, c2w in zip(batches, crops, strict=True):
+        maps = module._voxel_maps(module._batch_items(batch), module.reference.item()).double().numpy()
+        for m, crop in zip(maps, (c2w, FIXED), strict=True):
+            np.testing.assert_allclose(m, np.linalg.inv(ref_c2w) @ world @ crop, atol=1e-4)
+    assert calls == ["a", "b"]
+    # without pre-alignment: no map and no run
+    plain = VoxelMorphModule(channels=[4, 8], unet_out_channels=4, final_conv_channels=[4], spacing_mm=2.0)
+    plain.reference = module.reference
+    assert plain._voxel_maps(plain._batch_items(batches[0]), plain.reference.item()) is None
+    with pytest.raises(ValueError, match="pre_align"):
+        VoxelMorphModule(spacing_mm=2.0, pre_align="rigid")
+
+
+def moved_phantom(c2w: np.ndarray, shape, world_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`phantom_crop`'s content carried by the world map y = world_map x."""
+    y = grid_world(c2w, shape)
+    x = frames.apply_affine(np.linalg.inv(world_map), y)
+    lo, hi = np.array([-12.0, -9.0, -10.0]), np.array([10.0, 11.0, 8.0])
+    box = np.prod([0.5 * (erf((x[..., a] - lo[a]) / 2) - erf((x[..., a] - hi[a]) / 2)) for a in range(3)], axis=0)
+    value = box + sum(np.exp(-0.5 * (((x - m) / 4.0) ** 2).sum(-1)) for m in ([6, -4, 3], [-5, 5, -4], [2, 7, 6]))
+    return value, box > 0.5
+
+
+def test_aladin_pre_alignment_recovers_a_known_affine_and_the_untrained_network_keeps_it(niftyreg_binaries,
+                                                                                         tmp_path):
+    """reg_aladin's matrix, taken back from the centred frames, is the world map between the crops
+    (a known rotation, scaling and shift, crops cut at different world positions); the cache reads it
+    back from disk without a new run; a pre-aligned VoxelMorph whose network is still the identity
+    registers through exactly that map."""
+    from gnnreg.baselines.prealign import AffineCache
+
+    shape = (32, 32, 32)
+    truth = similarity_map([6, -4, 3], 1.06, [3.0, -2.0, 2.0])
+    fixed_c2w = affine(np.eye(3) * 2.0, [-29.0, -33.0, -31.0])
+    moving_c2w = affine(np.eye(3) * 2.0, [-27.0, -32.0, -26.0])
+    f_img, f_mask = moved_phantom(fixed_c2w, shape, np.eye(4))
+    m_img, m_mask = moved_phantom(moving_c2w, shape, truth)
+    fixed, moving = item(f_img, fixed_c2w, f_mask), item(m_img, moving_c2w, m_mask)
+    cache = AffineCache(tmp_path / "prealign")
+    found = cache.get(fixed, moving)  # NiftyReg's defaults
+    again = AffineCache(tmp_path / "prealign")
+    np.testing.assert_array_equal(again.get(fixed, moving), found)
+    assert (cache.runs, again.runs) == (1, 0) and len(list((tmp_path / "prealign").iterdir())) == 1
+    points = np.random.default_rng(10).uniform([-10, -8, -8], [8, 9, 6], size=(30, 3))
+    error = np.linalg.norm(frames.apply_affine(found, points) - frames.apply_affine(truth, points), axis=1)
+    assert error.max() < 1.0, error  # half a voxel
+
+    torch.manual_seed(0)
+    module = VoxelMorphModule(channels=[4, 8], unet_out_channels=4, final_conv_channels=[4], spacing_mm=2.0,
+                              pre_align="affine").eval()
+    module.pre_align_cache = cache
+    field = module.register(moving, fixed)
+    assert cache.runs == 1
+    np.testing.assert_allclose(field.fixed_to_moving(points).points, frames.apply_affine(found, points), atol=0.05)
+    warped = field.warp(moving["mask"])[0].numpy() > 0.5
+    assert dice(warped, f_mask) > 0.93 > dice(m_mask, f_mask) + 0.1

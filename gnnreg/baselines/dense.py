@@ -5,7 +5,13 @@ and predicts a displacement ``u`` on the FIXED grid, in voxels along the crop ax
 
     warped(x) = moving(x + u(x))            x a fixed-crop voxel position
 
-so a fixed voxel ``x`` corresponds to the moving voxel ``x + u(x)``. Hence
+so a fixed voxel ``x`` corresponds to the moving voxel ``x + u(x)``. With an affine pre-alignment
+(:mod:`gnnreg.baselines.prealign`) the network sees the moving crop already resampled through a
+voxel map ``V`` (fixed-crop voxel -> moving-crop voxel, 4x4) and the composed map is
+
+    fixed voxel x  ->  moving voxel V (x + u(x))
+
+(``warp(..., affine=V)``, ``DenseField(..., affine=V)``; ``V`` = identity without one). Hence
 
 * images and masks go moving -> fixed by resampling (:func:`warp`, ``grid_sample``);
 * points go fixed -> moving by sampling ``u`` (:meth:`DenseField.fixed_to_moving`, exact up to
@@ -72,9 +78,10 @@ def _to_grid(points_vox: torch.Tensor, shape: tuple[int, int, int]) -> torch.Ten
 
 
 def warp(volume: torch.Tensor, displacement: torch.Tensor, mode: str = "bilinear",
-         padding_mode: str = "border") -> torch.Tensor:
-    """``warped(x) = volume(x + u(x))``: resample moving ``volume`` (B, C, X, Y, Z) onto the fixed
-    grid through ``displacement`` (B, 3, X, Y, Z), voxels along (i, j, k)."""
+         padding_mode: str = "border", affine: torch.Tensor | None = None) -> torch.Tensor:
+    """``warped(x) = volume(V (x + u(x)))``: resample moving ``volume`` (B, C, X, Y, Z) onto the
+    fixed grid through ``displacement`` (B, 3, X, Y, Z), voxels along (i, j, k), composed with the
+    pre-alignment's voxel map ``affine`` (B, 4, 4) fixed voxel -> moving voxel when given."""
     if volume.ndim != 5 or displacement.ndim != 5 or displacement.shape[1] != 3:
         raise ValueError(f"warp: expected volume (B, C, X, Y, Z) and displacement (B, 3, X, Y, Z), got "
                          f"{tuple(volume.shape)} and {tuple(displacement.shape)}")
@@ -82,8 +89,13 @@ def warp(volume: torch.Tensor, displacement: torch.Tensor, mode: str = "bilinear
         raise ValueError(f"warp: volume {tuple(volume.shape)} and displacement {tuple(displacement.shape)} "
                          "must share batch size and grid")
     shape = tuple(displacement.shape[2:])
-    positions = identity_grid(shape, displacement.device, displacement.dtype) + displacement
-    grid = _to_grid(positions.permute(0, 2, 3, 4, 1), shape)
+    positions = (identity_grid(shape, displacement.device, displacement.dtype) + displacement).permute(0, 2, 3, 4, 1)
+    if affine is not None:
+        a = torch.as_tensor(affine, dtype=positions.dtype, device=positions.device)
+        if a.shape != (volume.shape[0], 4, 4):
+            raise ValueError(f"warp: affine must be (B, 4, 4) with B = {volume.shape[0]}, got {tuple(a.shape)}")
+        positions = torch.einsum("bij,bxyzj->bxyzi", a[:, :3, :3], positions) + a[:, None, None, None, :3, 3]
+    grid = _to_grid(positions, shape)
     return F.grid_sample(volume.to(displacement.dtype), grid, mode=mode, padding_mode=padding_mode,
                          align_corners=frames.ALIGN_CORNERS)
 
@@ -100,7 +112,8 @@ def sample_field(displacement: torch.Tensor, points_vox: torch.Tensor) -> torch.
 @dataclass
 class DenseField:
     """A displacement ``u`` (3, X, Y, Z) on the fixed crop grid (voxels, ``float64`` on the CPU),
-    with both crops' voxel -> world affines.
+    with both crops' voxel -> world affines and the pre-alignment's voxel map ``affine`` (fixed
+    voxel -> moving voxel, applied after ``u``; None = identity).
 
     Point transfers return :class:`TransferResult`; ``outside_hull`` flags points that left the
     fixed grid (where ``u`` is extended by its border value) or whose inversion did not converge.
@@ -109,6 +122,7 @@ class DenseField:
     displacement: torch.Tensor
     fixed_to_world: np.ndarray
     moving_to_world: np.ndarray
+    affine: np.ndarray | None = None
 
     def __post_init__(self):
         u = torch.as_tensor(self.displacement).detach()
@@ -119,6 +133,9 @@ class DenseField:
         self.displacement = u.double().cpu()
         self.fixed_to_world = np.asarray(self.fixed_to_world, dtype=np.float64)
         self.moving_to_world = np.asarray(self.moving_to_world, dtype=np.float64)
+        self.affine = np.eye(4) if self.affine is None else np.asarray(self.affine, dtype=np.float64)
+        if self.affine.shape != (4, 4):
+            raise ValueError(f"DenseField: affine must be 4x4, got {self.affine.shape}")
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -132,18 +149,18 @@ class DenseField:
         return sample_field(self.displacement, torch.from_numpy(vox)).numpy()
 
     def fixed_to_moving(self, points_world) -> TransferResult:
-        """World points of the fixed image -> the moving image: ``M_m (x + u(x))``, x = M_f^-1 p."""
+        """World points of the fixed image -> the moving image: ``M_m V (x + u(x))``, x = M_f^-1 p."""
         p = _points(points_world)
         x = frames.world_to_voxel(self.fixed_to_world, p)
-        moved = frames.voxel_to_world(self.moving_to_world, x + self._u(x))
+        moved = frames.voxel_to_world(self.moving_to_world @ self.affine, x + self._u(x))
         return TransferResult(moved, ~self._inside(x))
 
     def moving_to_fixed(self, points_world, max_iter: int = 200, tol_vox: float = 1e-4) -> TransferResult:
         """World points of the moving image -> the fixed image: solve ``x + u(x) = q`` for the
-        fixed voxel x (q = the point's moving voxel) by the fixed-point iteration ``x <- q - u(x)``
-        from ``x = q``; returns ``M_f x``."""
+        fixed voxel x (q = ``V^-1`` of the point's moving voxel) by the fixed-point iteration
+        ``x <- q - u(x)`` from ``x = q``; returns ``M_f x``."""
         p = _points(points_world)
-        q = frames.world_to_voxel(self.moving_to_world, p)
+        q = frames.world_to_voxel(self.moving_to_world @ self.affine, p)
         x = q.copy()
         for _ in range(max_iter):
             x_new = q - self._u(x)
@@ -161,7 +178,8 @@ class DenseField:
         if v.ndim != 4 or tuple(v.shape[1:]) != self.shape:
             raise ValueError(f"DenseField.warp: volume must be (C, {', '.join(map(str, self.shape))}), "
                              f"got {tuple(v.shape)}")
-        return warp(v[None].double(), self.displacement[None], mode=mode)[0]
+        return warp(v[None].double(), self.displacement[None], mode=mode,
+                    affine=torch.from_numpy(self.affine)[None])[0]
 
 
 def _points(points) -> np.ndarray:

@@ -28,9 +28,8 @@ import nibabel as nib
 import numpy as np
 
 from gnnreg.baselines import niftyreg as nr
-from gnnreg.baselines.dense import item_crop_to_world
+from gnnreg.baselines.prealign import crop_centre, write_centred
 from gnnreg.baselines.reference import ReferenceImage
-from gnnreg.mesh.frames import voxel_to_world
 from gnnreg.registration.interpolator import TransferResult
 from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
 
@@ -100,7 +99,7 @@ class NiftyRegMethod(RegistrationMethod):
         return nr.niftyreg_version()
 
     def _register(self, fixed: dict, moving: dict, tmp: Path) -> nr.F3DResult:
-        paths = [_write(item, tmp / f"{role}.nii.gz") for item, role in ((fixed, "fixed"), (moving, "moving"))]
+        paths = [write_centred(item, tmp / f"{role}.nii.gz") for item, role in ((fixed, "fixed"), (moving, "moving"))]
         return nr.register_f3d(paths[0], paths[1], tmp, similarity=self.similarity,
                                bending_energy=self.bending_energy, affine_init=self.affine_init,
                                threads=self.threads, extra_args=self.extra_args)
@@ -115,12 +114,13 @@ class NiftyRegMethod(RegistrationMethod):
         with self._tempdir() as name:
             tmp = Path(name)
             result = self._register(target, ref.item(), tmp)
-            ref_mask = _write({"image": ref.mask, "crop_to_world": ref.crop_to_world}, tmp / "reference_mask.nii.gz")
+            ref_mask = write_centred({"image": ref.mask, "crop_to_world": ref.crop_to_world},
+                                     tmp / "reference_mask.nii.gz")
             warped = nr.resample(result.fixed, ref_mask, result.cpp, tmp / "warped_mask.nii.gz", "nearest",
                                  threads=self.threads)
             mask = np.asarray(nib.load(warped).dataobj) > 0.5
             field = nr.DeformationField.load(result.deformation)
-        c_ref, c_tgt = _centre(ref.item()), _centre(target)
+        c_ref, c_tgt = crop_centre(ref.item()), crop_centre(target)
 
         def transfer(points) -> TransferResult:
             moved = _moving_to_fixed(field, _as_points(points) - c_ref)
@@ -131,33 +131,13 @@ class NiftyRegMethod(RegistrationMethod):
     def pairwise(self, source: dict, target: dict) -> PointTransfer:
         with self._tempdir() as name:
             field = nr.DeformationField.load(self._register(source, target, Path(name)).deformation)
-        c_src, c_tgt = _centre(source), _centre(target)
+        c_src, c_tgt = crop_centre(source), crop_centre(target)
 
         def transfer(points) -> TransferResult:
             moved = _fixed_to_moving(field, _as_points(points) - c_src)
             return TransferResult(moved.points + c_tgt, moved.outside_hull)
 
         return transfer
-
-
-def _centre(item: dict) -> np.ndarray:
-    """World position of the crop's centre (the vertebral centroid the crop was cut around)."""
-    shape = np.asarray(item["image"].shape[1:], dtype=np.float64)
-    return voxel_to_world(item_crop_to_world(item), (shape - 1) / 2)
-
-
-def _write(item: dict, path: Path) -> Path:
-    """The crop as NIfTI in its *centred* frame: world mm translated so the crop centre is the origin.
-
-    Crops of different patients lie anywhere in their scanners' world frames; NiftyReg registers in
-    world space, so without this shared origin f3d would start from non-overlapping images. Every
-    crop is centred on its vertebra, so this is the same centre alignment the networks see; points
-    are moved into and out of the centred frames by :func:`_centre`."""
-    from data_modules.io import save_nifti
-
-    affine = item_crop_to_world(item).copy()
-    affine[:3, 3] -= _centre(item)
-    return save_nifti(np.asarray(item["image"][0], dtype=np.float32), affine, path)
 
 
 def _as_points(points) -> np.ndarray:

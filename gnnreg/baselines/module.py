@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import importlib
 from functools import partial
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -81,6 +82,14 @@ class DenseRegistrationModule(L.LightningModule):
     fractional over a band of ~3 sigma, where the field gets a gradient of the right sign. This is
     our departure from the references (VoxelMorph has no BCE term; DeepReg smooths after the warp).
 
+    ``pre_align`` (``none``, the default, or ``affine``) puts NiftyReg's ``reg_aladin`` affine
+    (:mod:`gnnreg.baselines.prealign`, flags ``pre_align_args``) before the network, as VoxelMorph's
+    and Hu et al.'s pipelines put an affine step before theirs: the moving crop is resampled through
+    it, the network predicts the residual displacement, and the composed map carries images and
+    points (:class:`DenseField` with ``affine``). Image-only at training and inference alike; one
+    ``reg_aladin`` run per training sample (its world affine serves every shifted crop of it, kept
+    in memory for the run) and one per registered pair.
+
     Inputs are padded (replicating the border, on the high side of each axis so voxel indices are
     unchanged) to the next multiple of :attr:`size_multiple` and the field is cropped back: the
     cpu crop 48x48x32 thus fits a U-Net of any depth, the paper's 192x192x128 needs no padding up
@@ -103,6 +112,8 @@ class DenseRegistrationModule(L.LightningModule):
         normalize_intensity: bool = True,
         intensity_window: list[float] | None = None,
         smooth_before_warp: bool = False,
+        pre_align: str = "none",
+        pre_align_args: list[str] = (),
         lr: float = 1e-4,
         weight_decay: float = 0.0,
     ):
@@ -121,9 +132,14 @@ class DenseRegistrationModule(L.LightningModule):
                                              or not float(intensity_window[0]) < float(intensity_window[1])):
             raise ValueError(f"{type(self).__name__}: intensity_window must be [low, high] with low < high, "
                              f"got {intensity_window}")
+        if pre_align not in ("none", "affine"):
+            raise ValueError(f"{type(self).__name__}: pre_align={pre_align!r}; choose 'none' or 'affine'")
         if ncc_window < 1 or ncc_window % 2 == 0:
             raise ValueError(f"{type(self).__name__}: ncc_window must be a positive odd integer, got {ncc_window}")
         self.reference: ReferenceImage | None = None
+        #: reg_aladin's world affines (target mm -> reference mm) of the reference onto each sample
+        self._pre_affines: dict[tuple[str, str], np.ndarray] = {}
+        self.pre_align_cache = None  # an AffineCache, next to the prepared data once set_data ran
         self._label = (None if label_loss == "none"
                        else losses.multiscale(losses.LABEL_LOSSES[label_loss], list(label_scales)))
         self._image = {"none": None, "ssd": losses.ssd_loss,
@@ -159,11 +175,29 @@ class DenseRegistrationModule(L.LightningModule):
                              f"{spacing}: a checkpoint from an incompatible config")
         if self.reference is None:
             self.reference = ReferenceImage.from_datamodule(dm)
+        self._use_cache_of(dm)
+        if self.hparams.get("pre_align", "none") != "none":
+            # one reg_aladin run per training sample, on its centred crop, before the first step
+            for item in dm.dataset_for("train", train=False):
+                self.pre_alignment(self.reference.item(), item)
+
+    def _use_cache_of(self, dm) -> None:
+        """Keep pre-alignments next to the DataModule's prepared data (shared by every baseline)."""
+        from gnnreg.baselines.prealign import AffineCache
+
+        root = getattr(getattr(dm, "cache", None), "root", None)
+        if self.hparams.get("pre_align", "none") != "none" and root is not None:
+            folder = Path(root) / "prealign"
+            if self.pre_align_cache is None or self.pre_align_cache.folder != folder:
+                self.pre_align_cache = AffineCache(folder)
 
     def registration_method(self, datamodule=None, name: str | None = None):
-        """This model as an evaluation method (its reference comes from the checkpoint)."""
+        """This model as an evaluation method (its reference comes from the checkpoint; a
+        DataModule only lends its cache folder to the pre-alignment)."""
         from gnnreg.baselines.methods import DenseFieldMethod
 
+        if datamodule is not None:
+            self._use_cache_of(datamodule)
         return DenseFieldMethod(self, name=name)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
@@ -214,30 +248,38 @@ class DenseRegistrationModule(L.LightningModule):
         span = image.amax(dim=(2, 3, 4), keepdim=True) - lo
         return (image - lo) / torch.where(span > 0, span, torch.ones_like(span))
 
-    def loss_terms(self, moving_image, moving_mask, fixed_image, fixed_mask) -> tuple[torch.Tensor, dict]:
+    def loss_terms(self, moving_image, moving_mask, fixed_image, fixed_mask,
+                   affine: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+        """The loss of one batch; ``affine`` (B, 4, 4): the pre-alignment's fixed voxel -> moving
+        voxel maps (the network then sees the moving image resampled through them, and every warp
+        composes them with its displacement in one resampling)."""
         self._check_pair(moving_image, fixed_image)
         # rescaled once: the network and the image term see the same [0, 1] images
         moving_image, fixed_image = self.intensity(moving_image), self.intensity(fixed_image)
-        u = self._displacement(moving_image, fixed_image)
+        seen = moving_image if affine is None else warp(moving_image, torch.zeros_like(fixed_image).expand(
+            -1, 3, -1, -1, -1), affine=affine)
+        u = self._displacement(seen, fixed_image)
         hp = self.hparams
         terms = {"smooth": self._smooth(u)}
         total = hp.lambda_smooth * terms["smooth"]
         if self._label is not None:
-            terms["label"] = self._label_term(moving_mask, u, fixed_mask)
+            terms["label"] = self._label_term(moving_mask, u, fixed_mask, affine)
             total = total + hp.lambda_label * terms["label"]
         if self._image is not None:
-            terms["image"] = self._image(warp(moving_image, u), fixed_image)
+            terms["image"] = self._image(warp(moving_image, u, affine=affine), fixed_image)
             total = total + hp.lambda_image * terms["image"]
         return total, terms
 
-    def _label_term(self, moving_mask: torch.Tensor, u: torch.Tensor, fixed_mask: torch.Tensor) -> torch.Tensor:
+    def _label_term(self, moving_mask: torch.Tensor, u: torch.Tensor, fixed_mask: torch.Tensor,
+                    affine: torch.Tensor | None = None) -> torch.Tensor:
         """The label loss of the warped moving mask against the fixed one, multi-scale over
         ``label_scales``: both smoothed after the warp, or with ``smooth_before_warp`` the moving mask
         smoothed before it (see the class docstring)."""
         if not self.hparams.get("smooth_before_warp"):
-            return self._label(warp(moving_mask, u), fixed_mask)
+            return self._label(warp(moving_mask, u, affine=affine), fixed_mask)
         base = losses.LABEL_LOSSES[self.hparams.label_loss]
-        return torch.stack([base(warp(losses.gaussian_smooth(moving_mask, s), u), losses.gaussian_smooth(fixed_mask, s))
+        return torch.stack([base(warp(losses.gaussian_smooth(moving_mask, s), u, affine=affine),
+                                 losses.gaussian_smooth(fixed_mask, s))
                             for s in self.hparams.label_scales]).mean()
 
     def _reference_batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -247,10 +289,58 @@ class DenseRegistrationModule(L.LightningModule):
         mask = self.reference.mask.to(self.device)[None].expand(n, -1, -1, -1, -1)
         return image, mask
 
+    def _batch_items(self, batch: dict) -> list[dict]:
+        """The batch's samples as crop dicts (``case`` / ``vertebra`` kept when the batch has them)."""
+        items = []
+        for b in range(batch["image"].shape[0]):
+            item = {"image": batch["image"][b], "mask": batch["mask"][b], "model_to_world": batch["model_to_world"][b]}
+            for key in ("case", "vertebra"):
+                if key in batch:
+                    item[key] = batch[key][b]
+            if "targets" in batch:
+                item["targets"], item["target_names"] = batch["targets"][b], batch["target_names"][b]
+            items.append(item)
+        return items
+
+    def pre_alignment(self, moving: dict, fixed: dict) -> np.ndarray | None:
+        """``pre_align: affine``: the world map fixed mm -> moving mm by ``reg_aladin``
+        (:func:`gnnreg.baselines.prealign.aladin_affine`); None without pre-alignment. Kept in memory
+        per sample when ``moving`` is the reference and ``fixed`` names its ``case`` and
+        ``vertebra`` (a world affine holds for every crop of that sample)."""
+        if self.hparams.get("pre_align", "none") == "none":
+            return None
+        from gnnreg.baselines.prealign import AffineCache
+
+        key = None
+        if moving.get("reference") and "case" in fixed and "vertebra" in fixed:
+            key = (str(fixed["case"]), str(fixed["vertebra"]))
+            if key in self._pre_affines:
+                return self._pre_affines[key]
+        if self.pre_align_cache is None:
+            self.pre_align_cache = AffineCache()
+        affine = self.pre_align_cache.get(fixed, moving, args=list(self.hparams.get("pre_align_args") or ()),
+                                          threads=torch.get_num_threads())
+        if key is not None:
+            self._pre_affines[key] = affine
+        return affine
+
+    def _voxel_maps(self, items: list[dict], moving: dict) -> torch.Tensor | None:
+        """(B, 4, 4) fixed voxel -> moving voxel maps of the pre-alignment, or None without it."""
+        from gnnreg.baselines.prealign import voxel_map
+
+        maps = []
+        for item in items:
+            affine = self.pre_alignment(moving, item)
+            if affine is None:
+                return None
+            maps.append(voxel_map(affine, item_crop_to_world(item), item_crop_to_world(moving)))
+        return torch.as_tensor(np.stack(maps), dtype=torch.float32, device=self.device)
+
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         n = batch["image"].shape[0]
         image, mask = self._reference_batch(n)
-        total, terms = self.loss_terms(image, mask, batch["image"], batch["mask"])
+        affine = self._voxel_maps(self._batch_items(batch), self.reference.item())
+        total, terms = self.loss_terms(image, mask, batch["image"], batch["mask"], affine)
         self.log("train/loss", total, prog_bar=True, batch_size=n)
         for name, value in terms.items():
             self.log(f"train/{name}", value, batch_size=n)
@@ -260,11 +350,21 @@ class DenseRegistrationModule(L.LightningModule):
     @torch.no_grad()
     def register(self, moving: dict, fixed: dict) -> DenseField:
         """Register two crop dicts (``image`` (1, X, Y, Z) and ``model_to_world`` or
-        ``crop_to_world``): the field on ``fixed``'s grid, mapping it into ``moving``."""
+        ``crop_to_world``): the field on ``fixed``'s grid, mapping it into ``moving`` (through the
+        pre-alignment when there is one)."""
         m = moving["image"].float().to(self.device)[None]
         f = fixed["image"].float().to(self.device)[None]
+        fixed_to_world, moving_to_world = item_crop_to_world(fixed), item_crop_to_world(moving)
+        affine = self.pre_alignment(moving, fixed)
+        vox = None
+        if affine is not None:
+            from gnnreg.baselines.prealign import voxel_map
+
+            vox = voxel_map(affine, fixed_to_world, moving_to_world)
+            m = warp(m, torch.zeros(1, 3, *f.shape[2:], device=self.device),
+                     affine=torch.as_tensor(vox, dtype=torch.float32, device=self.device)[None])
         u = self(m, f)[0]
-        return DenseField(u, item_crop_to_world(fixed), item_crop_to_world(moving))
+        return DenseField(u, fixed_to_world, moving_to_world, vox)
 
     def evaluate_item(self, item: dict, centre: bool = False) -> dict:
         """Dice of the warped reference mask and the mean TRE-reference for one target crop; with
@@ -284,11 +384,7 @@ class DenseRegistrationModule(L.LightningModule):
         return row
 
     def _eval_step(self, batch: dict, prefix: str) -> None:
-        for b in range(batch["image"].shape[0]):
-            item = {"image": batch["image"][b], "mask": batch["mask"][b],
-                    "model_to_world": batch["model_to_world"][b]}
-            if "targets" in batch:
-                item["targets"], item["target_names"] = batch["targets"][b], batch["target_names"][b]
+        for item in self._batch_items(batch):
             for key, value in self.evaluate_item(item).items():
                 self.log(f"{prefix}/{key}", float(value), batch_size=1, prog_bar=True)
             if prefix == "val":  # the floor the convergence figure draws (gnnreg experiment aggregate)
@@ -302,9 +398,10 @@ class DenseRegistrationModule(L.LightningModule):
         self._eval_step(batch, "test")
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
-        image, _ = self._reference_batch(batch["image"].shape[0])
+        fields = [self.register(self.reference.item(), item) for item in self._batch_items(batch)]
         return {"case": batch["case"], "vertebra": batch["vertebra"],
-                "displacement": self(image, batch["image"]).detach().cpu()}
+                "displacement": torch.stack([f.displacement for f in fields]).float(),
+                "affine": torch.stack([torch.from_numpy(f.affine) for f in fields])}
 
     def configure_optimizers(self):
         return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)

@@ -39,8 +39,9 @@ class ReferenceImage:
                    None if ref is None else ref.subregion)
 
     def item(self) -> dict:
-        """A crop dict of the reference for :meth:`DenseRegistrationModule.register`."""
-        return {"image": self.image, "mask": self.mask, "crop_to_world": self.crop_to_world}
+        """A crop dict of the reference for :meth:`DenseRegistrationModule.register` (``reference``
+        marks it, so the module keeps its pre-alignment onto each named sample)."""
+        return {"image": self.image, "mask": self.mask, "crop_to_world": self.crop_to_world, "reference": True}
 
     def __post_init__(self):
         self.image, self.mask = (torch.as_tensor(v).float().cpu() for v in (self.image, self.mask))
