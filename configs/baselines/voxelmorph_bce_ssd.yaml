@@ -39,12 +39,13 @@ model:
     unet_out_channels: 16                # official: 32
     final_conv_channels: [8, 8]          # official: [16, 16]
     integration_steps: 7
-    integration_downsize: 2              # VoxelMorph's int_downsize default
+    integration_downsize: 1              # VoxelMorph: int_downsize 2; at 2 mm a 4 mm field misses the processes (header)
     smoothness: gradient
     lambda_smooth: 0.01
+    pre_align: affine                    # reg_aladin (NiftyReg defaults) first, as VoxelMorph/Hu et al. (issue 15)
     lr: 0.001                            # VoxelMorph default 1e-4; 10x for the cpu budget
     label_loss: bce
-    label_scales: [1, 2, 4]              # Gaussian sigmas (voxels), smoothed before the warp (header)
+    label_scales: [0.5, 1, 2]            # Gaussian sigmas (voxels), smoothed before the warp (header)
     smooth_before_warp: true
     intensity_window: [0.25, 0.75]       # HU -250..1250 (header); VoxelMorph: per-volume [0, 1]
     image_loss: ssd

@@ -18,6 +18,7 @@ model:
     intensity_window: [0.25, 0.75]       # HU -250..1250; see voxelmorph_bce_ssd.yaml
     smoothness: bending
     lambda_smooth: 0.5
+    pre_align: affine                    # reg_aladin (NiftyReg defaults) first, as VoxelMorph/Hu et al. (issue 15)
     lr: 0.001                            # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget
     label_loss: bce
     image_loss: ssd

@@ -22,6 +22,7 @@ model:
     label_scales: [0, 1, 2, 4, 8]        # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
     smoothness: bending
     lambda_smooth: 0.5
+    pre_align: affine                    # reg_aladin (NiftyReg defaults) first, as VoxelMorph/Hu et al. (issue 15)
     lr: 0.0003                           # DeepReg default 1e-5 (GPU, many epochs); 1e-3 collapsed (header)
     intensity_window: [0.25, 0.75]       # HU -250..1250; per-image min/max differs with air in the crop
     label_loss: dice
