@@ -31,6 +31,22 @@
 # Dice 58.4 / 70.3 / 71.1 %, TRE 6.90 / 5.75 / 4.83 mm at steps 169 / 339 / 509; test Dice 77.8 %
 # (centre 61.7 %), TRE-reference 4.80 mm (-36 % vs 7.46 mm: the issue's TRE bar met, its Dice bar
 # of 85 % not), TRE-pair 6.87 mm (centre 5.06 mm: worse).
+# Second pass (issue 15, at 61df0a7): it underfit, not overfit -- train Dice ~ val Dice ~ 70 % at 300
+# steps -- and most of what was missing is pose, as for Ours (issue 11). reg_aladin's affine alone
+# (reference crop -> target crop, NiftyReg defaults, no network) gives test Dice 76.4 %, TRE-reference
+# 3.66 mm (val 80.8 % / 3.11 mm) against centre alignment's 61.6 % / 7.29 mm. Hence pre_align: affine
+# (the affine step VoxelMorph's and Hu et al.'s pipelines put before the network; the network sees the
+# reference resampled through it). 300 steps each, test Dice / TRE-reference / TRE-pair (centre 5.06):
+#   pre-alignment, integration_downsize 2, scales [1, 2, 4]:   80.2 % / 3.54 / 4.23 mm
+#   + integration_downsize 1 (field on the 2 mm crop grid):     82.5 % / 3.10 / 3.92 mm
+#   + label scales [0.5, 1, 2] instead (downsize 2):            80.7 % / 3.10 / 4.45 mm
+#   reg_aladin -speeeeed (2.3 s instead of 8.5 s per pair):     78.8 % / 3.64 mm (affine alone 75.1 / 4.06)
+# Both changes together (this config): val Dice 85.0 % at step 305 (table in
+# configs/experiments/cpu/voxelmorph_bce_ssd.yaml), against 81.1 % for pre-alignment alone.
+# As shipped (its 500-step cpu budget, `gnnreg experiment run voxelmorph_bce_ssd`, 2 threads, 15.5 min fit +
+# evaluation at 8889ea7 on a 2.0 GHz 2-core Xeon): val Dice 85.3 % at step 458; test Dice 86.7 % (centre
+# 61.7 %), TRE-reference 3.34 mm (-54 % vs 7.29 mm), TRE-pair 3.59 mm (centre 5.06 mm): both of the issue's
+# bars met.
 run_dir: runs/cpu/voxelmorph_bce_ssd
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
