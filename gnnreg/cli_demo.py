@@ -59,7 +59,8 @@ def cmd_demo(argv: list[str]) -> int:
     p.add_argument("--out", type=Path, default=Path("runs/demo"))
     p.add_argument("--baseline", default="none",
                    help="also train and evaluate a learning baseline, configs/baselines/<name>.yaml (e.g. "
-                        "voxelmorph_bce_ssd, about 3 min more on 2 cores), or 'none' (default: the 15-minute demo; "
+                        "voxelmorph_bce_ssd: reg_aladin pre-alignment of every crop, then the profile's steps; "
+                        "an estimated ~25 min more on 2 cores), or 'none' (default: the 15-minute demo; "
                         "every learning baseline, at its own budget, is in `make ablation-all`)")
     p.add_argument("--baseline-steps", type=int, default=None, help="override the baseline's max_steps")
     p.add_argument("--n-pairs", type=int, default=100)

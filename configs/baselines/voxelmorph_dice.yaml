@@ -22,6 +22,11 @@
 # centre alignment, but TRE-reference does not improve on it: the single whole-vertebra label
 # fixes the surface only and the field roughens as it fits it (gradient smoothness 0.14-0.41 at
 # step 300). Below the issue's bar (Dice >= 80 %, TRE -30 %) at this budget.
+# With reg_aladin pre-alignment and integration_downsize 1 (issue 15, second pass; its 400-step budget, at
+# 8889ea7, 2 threads beside the test suite, 30 min fit + evaluation): val Dice 80.8 % at step 33 -> 94.6 % at
+# 373, val TRE-reference best at step 67 (2.76 mm) and 4.0-4.3 mm from step 237; test Dice 94.2 % (centre
+# 61.7 %), TRE-reference 4.78 mm (-34 % vs 7.29; the affine alone gives 3.66), TRE-pair 3.59 mm (centre
+# 5.06): a Dice-only field slides tissue inside the single whole-vertebra label.
 run_dir: runs/cpu/voxelmorph_dice
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule

@@ -19,6 +19,10 @@
 # 68.1 %, 5.42 / 7.53 / 4.77 / 4.51 mm. It learns (TRE below centre alignment on test and train
 # from step 50) but is noisy at lr 1e-3 and far from the issue's 85 %; a longer budget and a lower
 # lr were not tried (no time).
+# With reg_aladin pre-alignment (issue 15, second pass; the profile's 200 steps, at 8889ea7, 2 threads beside
+# the test suite, 28.6 min fit + evaluation, ~3.6 s a step alone): val Dice 71.4 / 80.9 / 74.3 % at steps
+# 50 / 101 / 152 (unsteady at lr 1e-3); test Dice 82.2 % (centre 61.7 %; the issue's 85 % bar not met),
+# TRE-reference 2.51 mm (-66 % vs 7.29), TRE-pair 2.93 mm (centre 5.06): the best TRE of the learning baselines.
 run_dir: runs/cpu/weaklysup_bce
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule

@@ -7,6 +7,10 @@
 # Issue 15 (527d47e): WeaklySup-BCE's settings (labels smoothed before the warp at [1, 2, 4, 8], a
 # fixed intensity window, which the SSD term needs: per-image min/max made the reference's and a
 # target's tissue values differ, SSD 0.175 at the identity on one VoxelMorph pair); not trained here.
+# With reg_aladin pre-alignment (issue 15, second pass; the profile's 200 steps, at 8889ea7, 2 threads, 15.9 min
+# fit + evaluation): val Dice 80.6 % at step 169; test Dice 82.6 % (centre 61.7 %; the issue's 85 % bar not
+# met: label scales [1, 2, 4, 8] not re-tuned as VoxelMorph-BCE-SSD's were), TRE-reference 2.80 mm (-62 % vs
+# 7.29), TRE-pair 3.07 mm (centre 5.06).
 run_dir: runs/cpu/weaklysup_bce_ssd
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
