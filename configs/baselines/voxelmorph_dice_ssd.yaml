@@ -13,6 +13,10 @@
 # 5.37 / 6.38 / 6.71 / 5.67 mm; test 64.7 / 65.9 / 67.3 / 69.9 / 72.5 / 73.7 %, TRE 7.61 / 6.78 /
 # 7.17 / 7.78 / 10.64 / 6.89 mm. As VoxelMorph-Dice: Dice rises, TRE-reference stays at centre
 # alignment's (SSD does not hold the interior); below the issue's bar at this budget.
+# With reg_aladin pre-alignment and integration_downsize 1 (issue 15, second pass; its 300-step budget, at
+# 8889ea7, 2 threads, 11 min fit + evaluation): val Dice 80.8 % at step 33 -> 92.8 % at 271, val
+# TRE-reference best at step 135 (2.88 mm), 3.97 mm at 271; test Dice 91.8 % (centre 61.7 %), TRE-reference
+# 4.07 mm (-44 % vs 7.29), TRE-pair 3.13 mm (centre 5.06).
 run_dir: runs/cpu/voxelmorph_dice_ssd
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
