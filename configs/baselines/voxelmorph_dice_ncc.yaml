@@ -7,6 +7,9 @@
 # plus local NCC; the shared 200-step budget is kept until its curve is measured.
 # Issue 15 (527d47e): VoxelMorph-Dice's settings (Keras he_normal init, the fixed intensity window,
 # int_downsize 2); not trained here.
+# With reg_aladin pre-alignment and integration_downsize 1 (issue 15, second pass; its 200-step budget, at
+# 5026aa2+, 2 threads, 8.3 min fit + evaluation): val Dice 74.8 / 81.1 / 81.4 % at steps 50 / 101 / 152; test
+# Dice 84.0 % (centre 61.7 %), TRE-reference 2.89 mm (-60 % vs 7.29), TRE-pair 3.38 mm (centre 5.06).
 run_dir: runs/cpu/voxelmorph_dice_ncc
 model:
   class_path: gnnreg.baselines.voxelmorph.VoxelMorphModule
