@@ -67,8 +67,8 @@ clean:
 # (the cpu profile gives those the first seed only). Measured on 2 quiet cores with the cpu profile's
 # budget (configs/experiments/cpu.yaml, 200 steps): ~1.5 min per ablation run, ~1 min per NiftyReg
 # variant; the learning baselines at their own budgets (configs/experiments/cpu/<name>.yaml, 200-500 steps)
-# took 15-16 min each on a 2.0 GHz 2-core Xeon (issue 15), after ~10 min of reg_aladin pre-alignment paid once
-# -- about three hours in all there. `make baselines-all` runs only the
+# took 8-16 min each (fit + evaluation) on a 2.0 GHz 2-core Xeon (issue 15; 28-30 min while the test suite
+# shared the cores), after ~10 min of reg_aladin pre-alignment paid once -- an estimated three hours in all there. `make baselines-all` runs only the
 # learning baselines; `make ablation-aggregate` rebuilds the tables from the finished runs.
 SEEDS ?= 0 1
 LEARNING_BASELINES ?= weaklysup_bce weaklysup_dice weaklysup_bce_ssd voxelmorph_bce_ssd voxelmorph_dice \
