@@ -124,3 +124,21 @@ def test_umeyama_and_least_squares_against_exact_maps():
     np.testing.assert_allclose(icp.least_squares_affine(x, icp.apply(aff, x)), aff, atol=1e-10)
     rigid = icp.umeyama(x, icp.apply(truth, x), scaling=False)
     np.testing.assert_allclose(np.linalg.det(rigid[:3, :3]), 1.0, atol=1e-10)
+
+
+def test_surface_overlap_counts_both_sides_so_surplus_or_missing_target_surface_halves_one_term():
+    from scipy.spatial import cKDTree
+
+    src = _bumpy_surface()
+
+    def overlap(tgt):
+        return icp.surface_overlap(cKDTree(tgt).query(src)[0], cKDTree(src).query(tgt)[0], 3.0)
+
+    assert overlap(src) == pytest.approx(1.0)
+    # a mask that also holds a second, far surface (a neighbouring vertebra's piece): only the
+    # target side drops, to 1/2, so the symmetric overlap is 3/4 where the target side alone read 1/2
+    assert overlap(np.concatenate([src, src + np.array([200.0, 0.0, 0.0])])) == pytest.approx(0.75)
+    # a target missing half of the surface: the source side drops instead
+    half = src[src[:, 0] > np.median(src[:, 0])]
+    assert overlap(half) == pytest.approx(0.75, abs=0.03)
+    assert overlap(src + np.array([200.0, 0.0, 0.0])) == 0.0

@@ -139,19 +139,26 @@ class PoseChecks:
     """Plausibility of a fitted pose; a stage that fails one falls back to the previous stage.
 
     ``max_residual_mm``: the trimmed symmetric mean surface distance after the fit;
-    ``min_overlap``: the fraction of target points within ``overlap_mm`` of the moved source;
+    ``min_overlap``: the symmetric overlap (:func:`surface_overlap`) at ``overlap_mm``;
     ``max_rotation_deg``: the rotation angle of the linear part's polar factor;
     ``scale_range``: the cube root of the determinant; ``max_anisotropy``: the ratio of the
     largest to the smallest singular value of the linear part.
 
-    ``min_overlap`` 0.5, measured (issue 11): accepted fits of a phantom-trained model's U-Net
-    masks reach 0.62-0.85 on held-out phantoms and on 5 of 6 real lumbar vertebrae; the failed real
-    one (TotalSegmentator L5, U-Net Dice 0.70) 0.27-0.34. At 0.6 one held-out phantom's good affine
-    fit (0.5999) fell back to centre alignment and its TRE-reference went from ~1.5 to 8.9 mm.
+    The defaults catch gross failures only (measured, issue 11): a fit that fails a check is
+    replaced by a lower stage, down to centre alignment, and the GNN, trained on posed references,
+    does worse from centre alignment than from an imperfect pose. A 200-step phantom model's U-Net
+    masks (Dice 0.67-0.82) on 6 real lumbar vertebrae: accepting every geometrically plausible fit
+    took the deformed mesh's Dice from 0.667 to 0.718 (TotalSegmentator L1 0.52 -> 0.67, L5
+    0.42 -> 0.58); its fits there read residual 2.4-4.3 mm and overlap 0.32-0.66. On a held-out
+    phantom whose U-Net mask held surplus surface (target coverage 0.47, reference coverage 0.74)
+    the rejected affine fit lay 3.2 mm from the ground-truth surface's pose, the centre alignment
+    it fell back to 10.2 mm (that vertebra's TRE-reference: 10.2 mm). Earlier thresholds, 4 mm and an overlap of
+    0.6 then 0.5 on the target side alone, rejected both kinds of fit. The rotation, scale and
+    anisotropy bounds are what keep an ICP off a wrong minimum.
     """
 
-    max_residual_mm: float = 4.0
-    min_overlap: float = 0.5
+    max_residual_mm: float = 6.0
+    min_overlap: float = 0.3
     overlap_mm: float = 3.0
     max_rotation_deg: float = 35.0
     scale_range: tuple[float, float] = (0.7, 1.45)
@@ -254,13 +261,23 @@ def _project(affine: np.ndarray, stage: str) -> np.ndarray:
     return homogeneous(scale * u @ vt, affine[:3, 3])
 
 
+def surface_overlap(d_fwd: np.ndarray, d_bwd: np.ndarray, overlap_mm: float) -> float:
+    """The symmetric surface overlap of a fit: the mean of the fraction of moved source points
+    within ``overlap_mm`` of the target (``d_fwd``: their closest-point distances) and the fraction
+    of target points within ``overlap_mm`` of the moved source (``d_bwd``) -- symmetric as the
+    ICP's correspondences and residual are, so neither surplus target surface (a U-Net mask that
+    also holds pieces of the neighbouring vertebrae) nor a target missing a process alone reads
+    as a failed fit."""
+    return 0.5 * (float(np.mean(d_fwd <= overlap_mm)) + float(np.mean(d_bwd <= overlap_mm)))
+
+
 def _score(src, tgt, tgt_tree, affine, trim, overlap_mm):
     moved = apply(affine, src)
     d_fwd, _ = tgt_tree.query(moved)
     d_bwd, _ = cKDTree(moved).query(tgt)
     residual = 0.5 * (np.sort(d_fwd)[: max(1, int(len(d_fwd) * (1 - trim)))].mean()
                       + np.sort(d_bwd)[: max(1, int(len(d_bwd) * (1 - trim)))].mean())
-    return float(residual), float(np.mean(d_bwd <= overlap_mm))
+    return float(residual), surface_overlap(d_fwd, d_bwd, overlap_mm)
 
 
 def rotation_starts(angle_deg: float) -> list[np.ndarray]:
@@ -288,8 +305,8 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     ``start_points`` points; ``max_points`` subsamples both sets (seeded): the points every fit is
     scored and checked on. The ICP iterations run on at most ``icp_points`` of those (``None``:
     all of them): the nearest-neighbour queries are most of the stage's time, and the scores stay
-    on the denser sets because the overlap check counts target points near a *source point*, so it
-    reads lower on a sparser source. With ``target_normals`` (M, 3) the updates are
+    on the denser sets because the overlap check counts points near the other surface's *points*, so it
+    reads lower on a sparser set. With ``target_normals`` (M, 3) the updates are
     point-to-plane (:func:`solve_increment`), which converges where point-to-point locks onto the
     vertex sampling. Each stage starts from the previous one's fit; the highest stage
     whose fit passes ``checks`` (``None``: :class:`PoseChecks`' defaults) is returned, else

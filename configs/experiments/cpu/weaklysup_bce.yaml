@@ -1,7 +1,11 @@
 # weaklysup_bce's own budget in the cpu profile (issue 15), merged after configs/baselines/weaklysup_bce.yaml by
-# `gnnreg experiment` / `make ablation-all`. WeaklySup's LocalNet costs ~3.6 s a step here (2.0 GHz 2-core
-# Xeon, 2 threads: 2.4x VoxelMorph's), so the profile's 200 steps are kept; validation every 3 epochs
-# (~51 steps) draws the convergence figure (results/cpu/figures/convergence_weaklysup_bce.png).
+# `gnnreg experiment` / `make ablation-all`. At the profile's 200 steps (measured at 8889ea7) it reached test
+# Dice 82.2 %, under the issue's 85 % bar, with an unsteady validation Dice (71 / 81 / 74 % at steps 50 / 101 /
+# 152); 400 steps test whether the budget is what is missing. A step costs ~3.6 s on a 2.0 GHz 2-core Xeon
+# (2 threads, 2.4x VoxelMorph's): MONAI's LocalNet keeps DeepReg's 7^3 kernels in its full-resolution block,
+# and their two 8 -> 8 convolutions alone take ~1.3 s of a 2.5 s one-thread forward + backward on an AMD EPYC.
+# Validation every 3 epochs (~51 steps) draws the convergence figure
+# (results/cpu/figures/convergence_weaklysup_bce.png).
 trainer:
-  max_steps: 200
+  max_steps: 400
   check_val_every_n_epoch: 3
