@@ -23,6 +23,10 @@
 # the test suite, 28.6 min fit + evaluation, ~3.6 s a step alone): val Dice 71.4 / 80.9 / 74.3 % at steps
 # 50 / 101 / 152 (unsteady at lr 1e-3); test Dice 82.2 % (centre 61.7 %; the issue's 85 % bar not met),
 # TRE-reference 2.51 mm (-66 % vs 7.29), TRE-pair 2.93 mm (centre 5.06): the best TRE of the learning baselines.
+# Twice the budget (400 steps, configs/experiments/cpu/weaklysup_bce.yaml, at 79e64c1 on an AMD EPYC) does not reach
+# the bar either: validation Dice flat at 80-82 % from step 50, test Dice 83.2 %, TRE-reference 2.50 mm, TRE-pair 3.45.
+# The plateau is not the budget. Not tested: it may be the loss itself, averaged over label scales up to
+# 8 voxels (16 mm) where a boundary that is off by a voxel costs little, and bending energy at 0.5.
 run_dir: runs/cpu/weaklysup_bce
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
