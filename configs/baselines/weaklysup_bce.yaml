@@ -25,8 +25,11 @@
 # TRE-reference 2.51 mm (-66 % vs 7.29), TRE-pair 2.93 mm (centre 5.06): the best TRE of the learning baselines.
 # Twice the budget (400 steps, configs/experiments/cpu/weaklysup_bce.yaml, at 79e64c1 on an AMD EPYC) does not reach
 # the bar either: validation Dice flat at 80-82 % from step 50, test Dice 83.2 %, TRE-reference 2.50 mm, TRE-pair 3.45.
-# The plateau is not the budget. Not tested: it may be the loss itself, averaged over label scales up to
-# 8 voxels (16 mm) where a boundary that is off by a voxel costs little, and bending energy at 0.5.
+# The plateau is not the budget but the label scales: a BCE averaged over Gaussians up to 8 voxels (16 mm) barely
+# charges a boundary a voxel off. With VoxelMorph-BCE-SSD's [0.5, 1, 2] the same 200 steps give val Dice 74.3 / 80.8 /
+# 84.1 % at steps 50 / 101 / 152, still rising, test Dice 84.0 %, TRE-reference 2.54 mm, TRE-pair 3.45 mm (one-off fit
+# at 79e64c1). Kept at [1, 2, 4, 8] here because the tables are measured with it; a 400-step run with [0.5, 1, 2]
+# was not finished (session time).
 run_dir: runs/cpu/weaklysup_bce
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
