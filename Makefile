@@ -64,11 +64,11 @@ clean:
 # a killed fit resumes from its last.ckpt), tables in results/$(PROFILE)/tables/. Data: data/phantoms
 # (written as `make demo` does when missing; GNNREG_DATA_ROOT moves it). The default set is Table 3's
 # rows for every seed, NiftyReg-SSD/NMI, and the seven learning baselines of the appendix tables
-# (the cpu profile gives those the first seed only). Measured on 2 quiet cores with the cpu profile's
-# budget (configs/experiments/cpu.yaml, 200 steps): ~1.5 min per ablation run, ~1 min per NiftyReg
-# variant; the learning baselines at their own budgets (configs/experiments/cpu/<name>.yaml, 200-500 steps)
-# took 8-16 min each (fit + evaluation) on a 2.0 GHz 2-core Xeon (issue 15; 28-30 min while the test suite
-# shared the cores), after ~10 min of reg_aladin pre-alignment paid once -- an estimated three hours in all there. `make baselines-all` runs only the
+# (the cpu profile gives those the first seed only). Measured: the whole default set (31 runs) took 2 h 0 min
+# on a 2-core AMD EPYC (2 threads) at fc30679, partly beside a second job: ~75 s per ablation run (fit +
+# evaluation), ~2.5 min per NiftyReg variant (100 pairs), the learning baselines at their own budgets
+# (configs/experiments/cpu/<name>.yaml, 200-500 steps) 3-26 min each (VoxelMorph ~0.5 s a step alone,
+# WeaklySup's LocalNet ~2.5 s a one-thread forward + backward), after the reg_aladin pre-alignment paid once. `make baselines-all` runs only the
 # learning baselines; `make ablation-aggregate` rebuilds the tables from the finished runs.
 SEEDS ?= 0 1
 LEARNING_BASELINES ?= weaklysup_bce weaklysup_dice weaklysup_bce_ssd voxelmorph_bce_ssd voxelmorph_dice \
