@@ -4,6 +4,7 @@ recovered whatever the vertex order, outlier blobs are trimmed, and implausible 
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from gnnreg.mesh import icp
@@ -127,8 +128,6 @@ def test_umeyama_and_least_squares_against_exact_maps():
 
 
 def test_surface_overlap_counts_both_sides_so_surplus_or_missing_target_surface_halves_one_term():
-    from scipy.spatial import cKDTree
-
     src = _bumpy_surface()
 
     def overlap(tgt):

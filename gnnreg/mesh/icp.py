@@ -152,9 +152,9 @@ class PoseChecks:
     0.42 -> 0.58); its fits there read residual 2.4-4.3 mm and overlap 0.32-0.66. On a held-out
     phantom whose U-Net mask held surplus surface (target coverage 0.47, reference coverage 0.74)
     the rejected affine fit lay 3.2 mm from the ground-truth surface's pose, the centre alignment
-    it fell back to 10.2 mm (that vertebra's TRE-reference: 10.2 mm). Earlier thresholds, 4 mm and an overlap of
-    0.6 then 0.5 on the target side alone, rejected both kinds of fit. The rotation, scale and
-    anisotropy bounds are what keep an ICP off a wrong minimum.
+    it fell back to 10.2 mm (that vertebra's TRE-reference: 10.2 mm). Earlier thresholds, 4 mm and
+    an overlap of 0.6 then 0.5 on the target side alone, rejected both kinds of fit. The rotation,
+    scale and anisotropy bounds are what keep an ICP off a wrong minimum.
     """
 
     max_residual_mm: float = 6.0
@@ -305,8 +305,8 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     ``start_points`` points; ``max_points`` subsamples both sets (seeded): the points every fit is
     scored and checked on. The ICP iterations run on at most ``icp_points`` of those (``None``:
     all of them): the nearest-neighbour queries are most of the stage's time, and the scores stay
-    on the denser sets because the overlap check counts points near the other surface's *points*, so it
-    reads lower on a sparser set. With ``target_normals`` (M, 3) the updates are
+    on the denser sets because the overlap check counts points near the other surface's *points*,
+    so it reads lower on a sparser set. With ``target_normals`` (M, 3) the updates are
     point-to-plane (:func:`solve_increment`), which converges where point-to-point locks onto the
     vertex sampling. Each stage starts from the previous one's fit; the highest stage
     whose fit passes ``checks`` (``None``: :class:`PoseChecks`' defaults) is returned, else
