@@ -64,6 +64,28 @@ def test_fit_pose_recovers_a_known_map_whatever_the_vertex_order(kind):
         assert np.abs(icp.apply(lower.affine, src) - icp.apply(truth, src)).max() > 10 * err
 
 
+
+def test_fit_pose_iterates_on_a_subsample_and_polishes_on_every_point():
+    """Coarse-to-fine (the pose stage's setting): the stages iterate on ``icp_points`` of the
+    points, whose closest points are only approximate partners, then the requested stage polishes
+    on all of them and recovers the map as the full-density fit does."""
+    rng = np.random.default_rng(3)
+    mesh = _bumpy_mesh()
+    src = np.asarray(mesh.vertices)
+    truth = _transform("affine", rng)
+    tgt, normals = _moved(mesh, truth, rng.permutation(len(src)))
+    extent = np.ptp(tgt, axis=0).max()
+
+    def error(**kw):
+        fit = icp.fit_pose(src, tgt, "affine", target_normals=normals, trim=0.05, iterations=(60, 60, 60),
+                           max_points=10**6, icp_points=len(src) // 4, **kw)
+        assert fit.stage == "affine"
+        return np.abs(icp.apply(fit.affine, src) - icp.apply(truth, src)).max()
+
+    coarse, polished = error(), error(polish_iterations=20)
+    assert polished < 1e-3 * extent, (polished, extent)
+    assert coarse > 10 * polished, (coarse, polished)
+
 def test_fit_pose_trims_outlier_blobs():
     rng = np.random.default_rng(2)
     mesh = _bumpy_mesh()

@@ -222,6 +222,12 @@ def _quantile(d: np.ndarray, q: float) -> float:
     return float(np.partition(d, k)[k])
 
 
+def _kept(d: np.ndarray, trim: float) -> np.ndarray:
+    """The closest-point distances ``d`` that the trimmed fit and its score keep (a boolean mask):
+    all but the worst ``trim`` fraction."""
+    return d <= _quantile(d, 1.0 - trim)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product of (N, 3) arrays (np.cross without its axis handling)."""
     return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
@@ -233,8 +239,7 @@ def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: cKDTree, t
     normals or None, trimmed Chamfer distance)."""
     d_fwd, i_fwd = tgt_tree.query(moved)
     d_bwd, i_bwd = cKDTree(moved, balanced_tree=False, compact_nodes=False).query(tgt)
-    keep_f = d_fwd <= _quantile(d_fwd, 1.0 - trim)
-    keep_b = d_bwd <= _quantile(d_bwd, 1.0 - trim)
+    keep_f, keep_b = _kept(d_fwd, trim), _kept(d_bwd, trim)
     src_idx = np.concatenate([np.flatnonzero(keep_f), i_bwd[keep_b]])
     tgt_idx = np.concatenate([i_fwd[keep_f], np.flatnonzero(keep_b)])
     normals = None if tgt_normals is None else tgt_normals[tgt_idx]
@@ -275,8 +280,7 @@ def _score(src, tgt, tgt_tree, affine, trim, overlap_mm):
     moved = apply(affine, src)
     d_fwd, _ = tgt_tree.query(moved)
     d_bwd, _ = cKDTree(moved).query(tgt)
-    residual = 0.5 * (np.sort(d_fwd)[: max(1, int(len(d_fwd) * (1 - trim)))].mean()
-                      + np.sort(d_bwd)[: max(1, int(len(d_bwd) * (1 - trim)))].mean())
+    residual = 0.5 * (d_fwd[_kept(d_fwd, trim)].mean() + d_bwd[_kept(d_bwd, trim)].mean())
     return float(residual), surface_overlap(d_fwd, d_bwd, overlap_mm)
 
 
@@ -294,8 +298,8 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
              target_normals: np.ndarray | None = None, trim: float = 0.1,
              iterations: Sequence[int] = (15, 15, 15), start_angle_deg: float = 15.0, start_iterations: int = 5,
              start_points: int = 600,
-             max_points: int = 2000, icp_points: int | None = None, checks: PoseChecks | None = None,
-             seed: int = 0) -> PoseFit:
+             max_points: int = 2000, icp_points: int | None = None, polish_iterations: int = 0,
+             tol: float = 1e-4, checks: PoseChecks | None = None, seed: int = 0) -> PoseFit:
     """Fit ``source`` points (N, 3) onto ``target`` points (M, 3) (any order, any counts) by
     centroid alignment, then trimmed symmetric ICP through the stages up to ``mode``
     (``rigid`` | ``similarity`` | ``affine``; ``none`` returns the centroid translation).
@@ -306,7 +310,9 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     scored and checked on. The ICP iterations run on at most ``icp_points`` of those (``None``:
     all of them): the nearest-neighbour queries are most of the stage's time, and the scores stay
     on the denser sets because the overlap check counts points near the other surface's *points*,
-    so it reads lower on a sparser set. With ``target_normals`` (M, 3) the updates are
+    so it reads lower on a sparser set. With ``polish_iterations`` the requested stage then goes on
+    for up to that many iterations on all the scored points (coarse to fine). ``tol``: a stage stops
+    when its trimmed Chamfer distance changes by less than this fraction. With ``target_normals`` (M, 3) the updates are
     point-to-plane (:func:`solve_increment`), which converges where point-to-point locks onto the
     vertex sampling. Each stage starts from the previous one's fit; the highest stage
     whose fit passes ``checks`` (``None``: :class:`PoseChecks`' defaults) is returned, else
@@ -340,10 +346,12 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
         fine_tree = cKDTree(fine_tgt)
     c_src, c_tgt = source.mean(axis=0), target.mean(axis=0)
     centroid = homogeneous(np.eye(3), c_tgt - c_src)
-    residual, overlap = _score(src, tgt, tgt_tree, centroid, trim, checks.overlap_mm)
-    best = PoseFit(centroid, "centroid", residual, overlap, "centroid" if mode == "none" else mode)
+    def centroid_fit(rejected: dict[str, str]) -> PoseFit:  # scored only when it is the answer
+        residual, overlap = _score(src, tgt, tgt_tree, centroid, trim, checks.overlap_mm)
+        return PoseFit(centroid, "centroid", residual, overlap, "centroid" if mode == "none" else mode, rejected)
+
     if mode == "none":
-        return best
+        return centroid_fit({})
     # rotation starts about the source centroid, each refined briefly, on a coarse subsample
     coarse_src = src[_sample(len(src), start_points, rng)]
     coarse = _sample(len(tgt), start_points, rng)
@@ -352,20 +360,22 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     candidates = []
     for rot in rotation_starts(start_angle_deg):
         start = homogeneous(rot, c_tgt - rot @ c_src)
-        fitted = _icp(coarse_src, coarse_tgt, coarse_n, coarse_tree, start, "rigid", start_iterations, trim)
+        fitted = _icp(coarse_src, coarse_tgt, coarse_n, coarse_tree, start, "rigid", start_iterations, trim, tol)
         candidates.append((_score(coarse_src, coarse_tgt, coarse_tree, fitted, trim, checks.overlap_mm)[0], fitted))
     affine = min(candidates, key=lambda c: c[0])[1]
     fits = []
     for stage, n_iter in zip(STAGES[1:], iterations, strict=True):
-        affine = _icp(fine_src, fine_tgt, fine_n, fine_tree, affine, stage, n_iter, trim)
-        fits.append((stage, affine, *_score(src, tgt, tgt_tree, affine, trim, checks.overlap_mm)))
+        affine = _icp(fine_src, fine_tgt, fine_n, fine_tree, affine, stage, n_iter, trim, tol)
+        if stage == mode and polish_iterations and fine_src is not src:
+            affine = _icp(src, tgt, tgt_n, tgt_tree, affine, stage, polish_iterations, trim, tol)
+        fits.append((stage, affine))
         if stage == mode:
             break
     rejected = {}
-    for stage, affine, residual, overlap in reversed(fits):  # the highest stage that passes
+    for stage, affine in reversed(fits):  # the highest stage that passes (lower ones scored only then)
+        residual, overlap = _score(src, tgt, tgt_tree, affine, trim, checks.overlap_mm)
         why = checks.failures(affine, residual, overlap)
         if not why:
             return PoseFit(affine, stage, residual, overlap, mode, rejected)
         rejected[stage] = ", ".join(why)
-    best.rejected = rejected
-    return best
+    return centroid_fit(rejected)

@@ -26,12 +26,16 @@ log = logging.getLogger(__name__)
 
 MODES = icp.MODES
 TARGETS = ("gt", "predicted")
-#: points the ICP iterates on and the rotation starts are fitted on (:func:`gnnreg.mesh.icp.fit_pose`).
-#: Measured on the validation split (a trained model's U-Net masks, 30 pairs): 300 points for the
-#: starts leave TRE-reference / TRE-pair at 2.08 / 2.00 mm (600: 2.08 / 1.99) and the fit 0.18 ->
-#: 0.15 s; iterating on 1000 instead of all 2000 scored points would reach 0.10 s but costs
-#: 0.1 mm of TRE-pair (2.10 / 2.12), so the iterations keep every scored point.
-ICP_POINTS: int | None = None
+#: points the ICP iterates on, the polishing iterations on every scored point (2000) after them,
+#: and the points the rotation starts are fitted on (:func:`gnnreg.mesh.icp.fit_pose`). Measured on
+#: validation phantoms (a trained model's U-Net masks, 30 pairs): 300 points for the starts leave
+#: TRE-reference / TRE-pair at 2.08 / 2.00 mm (600: 2.08 / 1.99) and the fit 0.18 -> 0.15 s.
+#: Iterating on 1000 of the 2000 points without polishing cost 0.1 mm of TRE-pair there (2.10 /
+#: 2.12); on 700 points with 3 polishing iterations (10 held-out vertebrae of seed 7, the demo's
+#: 600-step model, 30 pairs) TRE-reference / TRE-pair read 1.98 / 2.02 mm against 1.99 / 2.04 with
+#: every iteration on all 2000, and the fit takes about a third less time (benchmarks/registration_speed.py).
+ICP_POINTS: int | None = 700
+POLISH_ITERATIONS = 3
 START_POINTS = 300
 
 
@@ -66,7 +70,7 @@ class PoseStage:
 
     def __init__(self, mode: str = "none", crop_size=None, spacing: float = 1.0, trim: float = 0.1,
                  checks: icp.PoseChecks | None = None, icp_points: int | None = ICP_POINTS,
-                 start_points: int = START_POINTS):
+                 polish_iterations: int = POLISH_ITERATIONS, start_points: int = START_POINTS):
         if mode not in MODES:
             raise ValueError(f"pose_init: expected one of {MODES}, got {mode!r}")
         self.mode = mode
@@ -75,6 +79,7 @@ class PoseStage:
         self.trim = float(trim)
         self.checks = checks or icp.PoseChecks()
         self.icp_points, self.start_points = icp_points, int(start_points)
+        self.polish_iterations = int(polish_iterations)
 
     @property
     def enabled(self) -> bool:
@@ -93,7 +98,8 @@ class PoseStage:
         fit = icp.fit_pose(np.asarray(reference_model, dtype=np.float64) * half,
                            np.asarray(target_model, dtype=np.float64) * half, self.mode,
                            target_normals=target_normals, trim=self.trim, checks=self.checks,
-                           icp_points=self.icp_points, start_points=self.start_points)
+                           icp_points=self.icp_points, polish_iterations=self.polish_iterations,
+                           start_points=self.start_points)
         # model = mm / half: the linear part is unchanged, the translation scales
         pose = fit.affine.copy() if fit.stage != "centroid" else np.eye(4)
         pose[:3, 3] /= half
