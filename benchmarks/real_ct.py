@@ -17,6 +17,14 @@ centre). Per vertebra it prints
 - ``cut``: the fraction of the vertebra's voxels outside the network's crop (0 = whole vertebra inside).
 
 The labels are not manual ground truth (TotalSegmentator's are its model's output; see SOURCE.md).
+
+Then the pairs of issue 11 (TotalSegmentator L1 -> L2, ..., L4 -> L5 and TPTBox L3 -> TotalSegmentator
+L3): TRE-pair (mm, mean over the 10 sub-region centroids) of Ours (pairwise through the reference,
+Sec. 2), of Affine ICP of the two U-Net masks' surfaces and of the two given masks' (issue 11's
+floor), and of aligning the two given masks' centroids. Each vertebra's 10 target points are the
+centroids of its ground-truth surface's vertices per sub-region, as for the phantoms; the labels come
+from the planes that ``gnnreg subregions propose`` proposes (:func:`data_modules.subregions.propose_labels`,
+unreviewed) on every vertebra alike, so the pairs compare like with like.
 Exits 0 with a note when the real data are absent.
 """
 
@@ -61,8 +69,27 @@ def case_record(case: RealCase):
     return CaseRecord(case.name, case.name, case.image, case.labels, label_names=dict(LABEL_NAMES[case.label_names]))
 
 
-def evaluate_case(model, case: RealCase) -> list[dict]:
-    """One row per vertebra of ``case`` (see the module docstring)."""
+#: the real pairs (source, target) as (case name, vertebra), issue 11
+PAIRS = [(("TotalSegmentator", f"L{i}"), ("TotalSegmentator", f"L{i + 1}")) for i in range(1, 5)] + [
+    (("TPTBox", "L3"), ("TotalSegmentator", "L3"))]
+
+
+@dataclass
+class RealVertebra:
+    """One real vertebra: its ground-truth surface (world mm), target points, mask centroid, and
+    the model's segmentation of it."""
+
+    verts: np.ndarray
+    normals: np.ndarray
+    points: np.ndarray        # (10, 3) sub-region centroids, SUBREGIONS order
+    centroid: np.ndarray      # of the given mask, world mm
+    seg: object               # gnnreg.registration.inference.Segmentation
+    unet_surface: tuple[np.ndarray, np.ndarray] | None  # the U-Net mask's (verts, normals), world mm
+
+
+def evaluate_case(model, case: RealCase, vertebrae: dict | None = None) -> list[dict]:
+    """One row per vertebra of ``case`` (see the module docstring); with ``vertebrae`` (a dict)
+    also records each one's :class:`RealVertebra` there, keyed by (case name, vertebra)."""
     from data_modules.io import load_volume
     from data_modules.preprocess import prepare_case
     from gnnreg.evaluation.metrics import dice, point_set_assd
@@ -75,6 +102,8 @@ def evaluate_case(model, case: RealCase) -> list[dict]:
         seg = segment(model, image, sample.crop_centre)
         m = sample.margin
         truth = sample.mask[tuple(slice(m, m + c) for c in model.config.crop_size)] > 0
+        if vertebrae is not None:
+            vertebrae[(case.name, sample.vertebra)] = real_vertebra(model, labels, sample, seg)
         rows.append({
             "case": case.name, "vertebra": sample.vertebra,
             "unet_dice": dice(seg.seg_logits > 0, truth),
@@ -83,6 +112,73 @@ def evaluate_case(model, case: RealCase) -> list[dict]:
             "cut": sample.cut_fraction,
         })
     return rows
+
+
+def real_vertebra(model, labels, sample, seg) -> RealVertebra:
+    """The ground truth and the model's outputs of one prepared real vertebra."""
+    from data_modules.preprocess import SUBREGIONS, available_targets
+    from data_modules.subregions import propose_labels
+    from gnnreg.mesh import frames
+    from gnnreg.model.pose_stage import surface_from_logits
+
+    mask = labels.array == sample.label
+    name = f"{labels.path} {sample.vertebra}"
+    targets = available_targets(sample.verts, propose_labels(mask, labels.affine, sample.verts, name))
+    missing = [n for n in SUBREGIONS if n not in targets]
+    if missing:
+        raise ValueError(f"{name}: no vertices proposed for sub-regions {missing}")
+    ijk = np.argwhere(mask)
+    centroid = frames.apply_affine(labels.affine, ijk.mean(axis=0))
+    cfg = model.config
+    found = surface_from_logits(seg.seg_logits, cfg.crop_size, cfg.spacing)
+    unet = None
+    if found is not None:
+        m2w = seg.crop_to_world @ np.linalg.inv(frames.model_frame(cfg.crop_size, cfg.spacing))
+        normals = found[1] @ m2w[:3, :3].T  # a similarity: normals rotate
+        unet = frames.apply_affine(m2w, found[0]), normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    return RealVertebra(np.asarray(sample.verts, np.float64), np.asarray(sample.normals, np.float64),
+                        np.stack([targets[n] for n in SUBREGIONS]), centroid, seg, unet)
+
+
+def pair_tre(vertebrae: dict) -> list[dict]:
+    """TRE-pair (mm, mean over the sub-regions) of each method on each of :data:`PAIRS` present."""
+    from gnnreg.mesh import icp
+    from gnnreg.registration.correspondence import pairwise_through_reference
+    from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
+
+    def tre(mapped, truth):
+        return float(np.linalg.norm(mapped - truth, axis=1).mean())
+
+    rows = []
+    for s_key, t_key in PAIRS:
+        if s_key not in vertebrae or t_key not in vertebrae:
+            continue
+        s, t = vertebrae[s_key], vertebrae[t_key]
+        zero = np.zeros_like(s.seg.verts_world)  # R = (v_t1, v_t2): the reference's position cancels
+        src, dst = pairwise_through_reference(zero, s.seg.verts_world, t.seg.verts_world)
+        row = {"pair": f"{s_key[0]} {s_key[1]} -> {t_key[0]} {t_key[1]}",
+               "Ours": tre(PiecewiseLinearInterpolator(src, dst)(s.points).points, t.points)}
+        if s.unet_surface is not None and t.unet_surface is not None:
+            fit = icp.fit_pose(s.unet_surface[0], *t.unet_surface[:1], "affine", target_normals=t.unet_surface[1])
+            row["Affine ICP"] = tre(icp.apply(fit.affine, s.points), t.points)
+        fit = icp.fit_pose(s.verts, t.verts, "affine", target_normals=t.normals)
+        row["Affine ICP (GT masks)"] = tre(icp.apply(fit.affine, s.points), t.points)
+        row["centre alignment"] = tre(s.points + (t.centroid - s.centroid), t.points)
+        rows.append(row)
+    return rows
+
+
+PAIR_METHODS = ("Ours", "Affine ICP", "Affine ICP (GT masks)", "centre alignment")
+
+
+def format_pairs(rows: list[dict]) -> str:
+    lines = ["| pair | " + " | ".join(PAIR_METHODS) + " |", "|---|" + "---|" * len(PAIR_METHODS)]
+    for r in rows:
+        lines.append(f"| {r['pair']} | " + " | ".join(f"{r[m]:.2f}" if m in r else "-" for m in PAIR_METHODS) + " |")
+    if rows:
+        means = [np.mean([r[m] for r in rows if m in r]) if any(m in r for r in rows) else np.nan for m in PAIR_METHODS]
+        lines.append("| mean | " + " | ".join(f"{v:.2f}" for v in means) + " |")
+    return "\n".join(lines)
 
 
 def format_table(rows: list[dict]) -> str:
@@ -113,8 +209,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = model.config
     print(f"{args.checkpoint}: {cfg.spacing} mm, crop {'x'.join(map(str, cfg.crop_size))} voxels, "
           f"centred on the {cfg.crop_centre}; preprocessing from {cfg.source}")
-    rows = [row for case in cases for row in evaluate_case(model, case)]
+    vertebrae: dict = {}
+    rows = [row for case in cases for row in evaluate_case(model, case, vertebrae)]
     print(format_table(rows))
+    print("\nTRE-pair (mm, mean of the 10 sub-region centroids; proposed sub-region labels):")
+    print(format_pairs(pair_tre(vertebrae)))
     return 0
 
 

@@ -263,3 +263,44 @@ def test_real_ct_benchmark_skips_cleanly_without_the_real_data(tmp_path, capsys)
     assert real_cases(tmp_path) == []
     assert main([str(tmp_path / "no.ckpt"), "--real", str(tmp_path)]) == 0
     assert capsys.readouterr().out.startswith(f"skipped: no real CTs under {tmp_path}")
+
+
+def test_real_ct_pair_tre_against_a_known_rigid_map():
+    """The real-CT pair table's arithmetic: a target that is the source turned by 10 degrees and
+    shifted is carried exactly by a perfect Ours correspondence and by Affine ICP of the two
+    surfaces, while centre alignment is off by the rotation's lever arm."""
+    import sys
+
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from real_ct import PAIRS, RealVertebra, format_pairs, pair_tre
+
+    from gnnreg.registration.inference import Segmentation
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    rng = np.random.default_rng(0)
+    bumps = rng.uniform(0.97, 1.03, (len(sphere.vertices), 1))
+    verts = np.asarray(sphere.vertices) * np.array([40.0, 30.0, 20.0]) * bumps
+    mesh = trimesh.Trimesh(verts, sphere.faces, process=False)
+    rot = Rotation.from_rotvec(np.deg2rad(10.0) * np.array([0.0, 0.0, 1.0])).as_matrix()
+    shift = np.array([3.0, -2.0, 60.0])
+    points = np.array([[30.0, 0.0, 0.0], [0.0, 20.0, 5.0], [-10.0, -15.0, 8.0], [0.0, 0.0, 0.0]])
+
+    def vertebra(r, t):
+        moved = verts @ r.T + t
+        seg = Segmentation(moved, sphere.faces, None, t, np.eye(4), np.zeros((2, 2, 2)))
+        return RealVertebra(moved, np.asarray(mesh.vertex_normals) @ r.T, points @ r.T + t, moved.mean(axis=0),
+                            seg, None)
+
+    (src_key, tgt_key) = PAIRS[0]
+    rows = pair_tre({src_key: vertebra(np.eye(3), np.zeros(3)), tgt_key: vertebra(rot, shift)})
+    assert len(rows) == 1
+    row = rows[0]
+    assert row["Ours"] < 1e-6 and row["Affine ICP (GT masks)"] < 1e-2
+    lever = np.linalg.norm((points - verts.mean(axis=0))[:, :2], axis=1)  # distance from the turn's axis
+    expected = np.mean(2 * lever * np.sin(np.deg2rad(10.0) / 2))  # a 10-degree turn about the centroid
+    assert abs(row["centre alignment"] - expected) < 1e-6
+    assert "Affine ICP" not in row  # no U-Net surfaces given
+    assert format_pairs(rows).splitlines()[2].split(" | ")[2] == "-"
