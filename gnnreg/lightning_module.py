@@ -73,6 +73,9 @@ class GNNRegModule(L.LightningModule):
     the vertebra's own (:mod:`data_modules.reference`); pairs are unchanged (they never use the
     reference mesh's points).
 
+    ``residual`` (our addition): ``"free"`` (the paper) or ``"normal"``, each GNN step's
+    displacement projected onto the vertex normals (:class:`gnnreg.model.CNNGNN`).
+
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
     """
@@ -110,6 +113,7 @@ class GNNRegModule(L.LightningModule):
         lambda_part: float = 0.0,
         lambda_target: float = 0.0,
         reference_landmarks: str = "mesh",
+        residual: str = "free",
     ):
         super().__init__()
         self.save_hyperparameters()

@@ -285,6 +285,29 @@ def test_one_training_step_moves_mesh_and_gradients_reach_all_modules():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
+
+def test_normal_residual_moves_every_vertex_along_its_normal_only():
+    """``residual: normal``: each step's displacement is the free one projected onto the vertex
+    normals of the mesh it moves (the same heads give the free displacement's normal part)."""
+    v, f = _sphere(2)
+    image = _image()
+    free, normal = _tiny_net(), _tiny_net(residual="normal")
+    _randomise_heads(free)
+    _randomise_heads(normal)
+    out_free, out = free(image, v, f), normal(image, v, f)
+    start = out["gnn_start"]
+    d_free = out_free["meshes"][0] - start
+    n = batched_vertex_normals(start, f)
+    step = out["meshes"][0] - start
+    assert step.abs().max() > 1e-3
+    torch.testing.assert_close(step, (d_free * n).sum(-1, keepdim=True) * n)
+    for before, after in zip(out["meshes"][:-1], out["meshes"][1:], strict=True):
+        moved, n = after - before, batched_vertex_normals(before, f)
+        tangential = moved - (moved * n).sum(-1, keepdim=True) * n
+        assert tangential.abs().max() < 1e-6
+    with pytest.raises(ValueError, match="residual"):
+        _tiny_net(residual="tangent")
+
 def test_any_topology_and_batch_matches_single_samples():
     net = _tiny_net()
     _randomise_heads(net)

@@ -26,6 +26,10 @@ def batched_vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Te
     return topology.vertex_normals(verts.transpose(0, 1), faces).transpose(0, 1)
 
 
+#: the GNN step's displacement: as predicted (the paper) or along the vertex normals only
+RESIDUALS = ("free", "normal")
+
+
 class CNNGNN(nn.Module):
     """CNN + GNN registration network.
 
@@ -49,6 +53,10 @@ class CNNGNN(nn.Module):
             next step (Vox2Cortex's ``PROPAGATE_COORDS``). The first step's "previous GNN
             features" of Eq. 2 are always the vertex coordinates.
         deep_supervision: also return the U-Net's coarser logits (``seg_logits_aux``).
+        residual: ``"free"`` (the paper: each step's displacement as the GNN predicts it) or
+            ``"normal"`` (our addition, issue 11: each step's displacement projected onto the
+            current vertex normals, so the GNN moves the surface but cannot slide vertices along it;
+            the correspondence along the surface is then the pose stage's).
 
     ``forward(image, verts, faces, edge_index=None, pose=None)`` takes the image (B, 1, D, H, W),
     the reference mesh in the model frame -- ``verts`` (V, 3) or (B, V, 3) -- and its ``faces`` (F, 3); any
@@ -81,8 +89,12 @@ class CNNGNN(nn.Module):
         global_pose: str = "none",
         propagate_coords: bool = True,
         deep_supervision: bool = False,
+        residual: str = "free",
     ):
         super().__init__()
+        if residual not in RESIDUALS:
+            raise ValueError(f"residual: expected one of {RESIDUALS}, got {residual!r}")
+        self.residual = residual
         if steps < 1:
             raise ValueError(f"steps: need at least one deformation step, got {steps}")
         if len(alphas) == 0:
@@ -157,8 +169,11 @@ class CNNGNN(nn.Module):
             meshes.append(v)
         f_gnn = gnn_start = v
         for step in self.steps:
-            f_cnn = sample_features(maps, v, batched_vertex_normals(v, faces), alphas, model_to_norm)
+            normals = batched_vertex_normals(v, faces)
+            f_cnn = sample_features(maps, v, normals, alphas, model_to_norm)
             h, displacement = step(f_cnn, f_gnn, edge_index)
+            if self.residual == "normal":
+                displacement = (displacement * normals).sum(dim=-1, keepdim=True) * normals
             v = v + displacement
             meshes.append(v)
             f_gnn = torch.cat([h, v], dim=-1) if self.propagate_coords else h
