@@ -28,21 +28,22 @@
 # The plateau is not the budget but the label scales: a BCE averaged over Gaussians up to 8 voxels (16 mm) barely
 # charges a boundary a voxel off. With VoxelMorph-BCE-SSD's [0.5, 1, 2] the same 200 steps give val Dice 74.3 / 80.8 /
 # 84.1 % at steps 50 / 101 / 152, still rising, test Dice 84.0 %, TRE-reference 2.54 mm, TRE-pair 3.45 mm (one-off fit
-# at 79e64c1). Kept at [1, 2, 4, 8] here because the tables are measured with it; a 400-step run with [0.5, 1, 2]
-# was not finished (session time).
+# at 79e64c1). 400 steps with [0.5, 1, 2] at lr 1e-3 (at 0a07a98): val Dice 74.3 / 80.8 / 84.1 / 78.3 / 82.0 / 81.1 /
+# 83.9 % at steps 50-356 (unsteady), test Dice 83.7 %, TRE-reference 2.54 mm, TRE-pair 3.30 mm. Hence lr 3e-4 with
+# [0.5, 1, 2] (issue 15, fourth pass; measured by the make ablation-all re-run, figures below when it has finished).
 run_dir: runs/cpu/weaklysup_bce
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
   init_args:
     num_channel_initial: 8               # cpu width; DeepReg/paper scale: 32
     extract_levels: [0, 1, 2, 3]
-    label_scales: [1, 2, 4, 8]           # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
+    label_scales: [0.5, 1, 2]            # voxels at 2 mm; Hu et al.: 0..32 at ~0.5-0.8 mm (header: 4, 8 blur the boundary)
     smooth_before_warp: true             # header: scale 0 / smoothing after the warp give no gradient
     intensity_window: [0.25, 0.75]       # HU -250..1250; per-image min/max differs with air in the crop
     smoothness: bending
     lambda_smooth: 0.5
     pre_align: affine                    # reg_aladin (NiftyReg defaults) first, as VoxelMorph/Hu et al. (issue 15)
-    lr: 0.001                            # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget
+    lr: 0.0003                           # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget (header)
     label_loss: bce
     image_loss: none
     lambda_label: 1.0

@@ -11,13 +11,19 @@
 # fit + evaluation): val Dice 80.6 % at step 169; test Dice 82.6 % (centre 61.7 %; the issue's 85 % bar not
 # met: label scales [1, 2, 4, 8] not re-tuned as VoxelMorph-BCE-SSD's were), TRE-reference 2.80 mm (-62 % vs
 # 7.29), TRE-pair 3.07 mm (centre 5.06).
+# Label scales [0.5, 1, 2] instead of [1, 2, 4, 8] (see weaklysup_bce.yaml) and 400 steps (issue 15, third pass, at
+# 0a07a98 on a 2-core AMD EPYC, fit 19 min partly beside evaluations): validation Dice 33.6 / 83.0 / 65.0 / 81.7 /
+# 81.5 / 82.3 / 82.4 % at steps 50 / 101 / 152 / 203 / 254 / 305 / 356 (unsteady at lr 1e-3: the SSD term's first
+# steps throw the field off, then it recovers); the best validation checkpoint (step 102) gives test Dice 85.6 %
+# (the issue's 85 % bar met; 80.9 % with [1, 2, 4, 8] at 200 steps), TRE-reference 2.55 mm (-65 % vs 7.29),
+# TRE-pair 3.43 mm (centre 5.06).
 run_dir: runs/cpu/weaklysup_bce_ssd
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
   init_args:
     num_channel_initial: 8               # cpu width; DeepReg/paper scale: 32
     extract_levels: [0, 1, 2, 3]
-    label_scales: [1, 2, 4, 8]           # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
+    label_scales: [0.5, 1, 2]            # voxels at 2 mm; Hu et al.: 0..32 at ~0.5-0.8 mm (header)
     smooth_before_warp: true             # see weaklysup_bce.yaml
     intensity_window: [0.25, 0.75]       # HU -250..1250; see voxelmorph_bce_ssd.yaml
     smoothness: bending

@@ -13,13 +13,15 @@
 # the loaded machine, 470 s), steps 50/100/150: val Dice 66.0 / 67.0 / 69.2 %, TRE 5.74 / 5.39 /
 # 5.78 mm; test 67.0 / 70.6 / 71.2 %, TRE 6.44 / 5.87 / 7.14 mm. Stable (no collapse as at 1e-3)
 # and rising, but slow: below the issue's bar (Dice >= 85 %) at any budget measured so far.
+# Issue 15, fourth pass: label scales [0, 1, 2] instead of [0, 1, 2, 4, 8] (the BCE variants' finding: Gaussians
+# up to 8 voxels barely charge a boundary a voxel off) and 400 steps; measured by the make ablation-all re-run.
 run_dir: runs/cpu/weaklysup_dice
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
   init_args:
     num_channel_initial: 8               # cpu width; DeepReg/paper scale: 32
     extract_levels: [0, 1, 2, 3]
-    label_scales: [0, 1, 2, 4, 8]        # voxels at 2 mm (Hu et al.: 0..32 voxels at ~0.5-0.8 mm)
+    label_scales: [0, 1, 2]              # voxels at 2 mm; Hu et al.: 0..32 at ~0.5-0.8 mm (see weaklysup_bce.yaml)
     smoothness: bending
     lambda_smooth: 0.5
     pre_align: affine                    # reg_aladin (NiftyReg defaults) first, as VoxelMorph/Hu et al. (issue 15)

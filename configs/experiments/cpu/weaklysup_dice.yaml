@@ -1,7 +1,8 @@
 # weaklysup_dice's own budget in the cpu profile (issue 15), merged after configs/baselines/weaklysup_dice.yaml by
-# `gnnreg experiment` / `make ablation-all`. WeaklySup's LocalNet costs ~3.6 s a step here (2.0 GHz 2-core
-# Xeon, 2 threads: 2.4x VoxelMorph's), so the profile's 200 steps are kept; validation every 3 epochs
+# `gnnreg experiment` / `make ablation-all`. 400 steps with label scales [0, 1, 2] (issue 15, third pass: 200
+# steps with [0, 1, 2, 4, 8] stayed under 85 % Dice; see the baseline's header), ~19 min on a 2-core AMD EPYC
+# (2.5-3 s a step, LocalNet's full-resolution 7^3 kernels: see weaklysup_bce.yaml); validation every 3 epochs
 # (~51 steps) draws the convergence figure (results/cpu/figures/convergence_weaklysup_dice.png).
 trainer:
-  max_steps: 200
+  max_steps: 400
   check_val_every_n_epoch: 3
