@@ -49,8 +49,6 @@ class VertebraDataModule(L.LightningDataModule):
         split: subject fractions per split; ``seed`` draws it.
         augment_rotation_deg / augment_scale: random rotation (per axis, degrees) and scale
             (relative) of training crops.
-        augment_intensity: strength of the random blur, contrast, shift and noise of training crops
-            (:func:`data_modules.dataset.augment_intensity`; 0 = off).
         reference_pool: also build a reference-like mesh for every training vertebra (the
             "variable reference" ablation draws from it).
     """
@@ -80,7 +78,6 @@ class VertebraDataModule(L.LightningDataModule):
         num_workers: int = 0,
         augment_rotation_deg: float = 0.0,
         augment_scale: float = 0.0,
-        augment_intensity: float = 0.0,
         reference_pool: bool = False,
     ):
         super().__init__()
@@ -104,7 +101,6 @@ class VertebraDataModule(L.LightningDataModule):
         self.num_workers = int(num_workers)
         self.augment_rotation_deg = float(augment_rotation_deg)
         self.augment_scale = float(augment_scale)
-        self.augment_intensity = float(augment_intensity)
         self.reference_pool_enabled = bool(reference_pool)
         self.samples: dict[str, list[Path]] = {}
         self.splits: dict[str, list[str]] = {}
@@ -206,7 +202,7 @@ class VertebraDataModule(L.LightningDataModule):
         return VertebraDataset(
             self.samples.get(split, []), self.preprocess.crop_size, self.preprocess.spacing, train=train,
             seed=self.seed, rotation_deg=self.augment_rotation_deg if train else 0.0,
-            scale=self.augment_scale if train else 0.0, intensity=self.augment_intensity if train else 0.0)
+            scale=self.augment_scale if train else 0.0)
 
     def _loader(self, split: str, train: bool) -> torch.utils.data.DataLoader:
         return torch.utils.data.DataLoader(

@@ -1,6 +1,6 @@
 """Torch datasets over prepared vertebrae: the crop the network sees and its ground truth in the
 model frame (``gnnreg.mesh.frames``), with the paper's random offset from the vertebral centre and
-optional rotation/scale and intensity augmentation for training."""
+optional rotation/scale augmentation for training."""
 
 from __future__ import annotations
 
@@ -20,24 +20,6 @@ def _translate(t) -> np.ndarray:
     m = np.eye(4)
     m[:3, 3] = t
     return m
-
-
-def augment_intensity(image: np.ndarray, rng: np.random.Generator, strength: float) -> np.ndarray:
-    """Random appearance of a training crop (our addition, not in the paper): a domain randomisation
-    for CT of other scanners and patients than the training set's. At ``strength`` s: a Gaussian blur
-    of sigma U(0, s) voxels (slice thickness, reconstruction kernel), a contrast factor U(1 - 0.3 s,
-    1 + 0.3 s) about the crop's median (soft tissue; bone density differs between patients), a shift
-    U(-0.03 s, 0.03 s) (~90 HU of the default window at s = 1) and Gaussian noise of sigma U(0, 0.03 s);
-    clipped to the prepared [0, 1]. The geometry (mask, mesh) is untouched."""
-    out = np.asarray(image, dtype=np.float32)
-    sigma = rng.uniform(0.0, strength)
-    if sigma > 0.05:
-        out = ndimage.gaussian_filter(out, sigma, mode="nearest")
-    pivot = float(np.median(out))
-    out = pivot + (out - pivot) * rng.uniform(1 - 0.3 * strength, 1 + 0.3 * strength)
-    out = out + rng.uniform(-0.03 * strength, 0.03 * strength)
-    out = out + rng.normal(0.0, rng.uniform(0.0, 0.03 * strength), size=out.shape)
-    return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
 def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: float,
@@ -95,7 +77,7 @@ def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: 
 
 class VertebraDataset(torch.utils.data.Dataset):
     def __init__(self, paths: list[Path], crop_size, spacing: float, train: bool = False, seed: int = 0,
-                 rotation_deg: float = 0.0, scale: float = 0.0, intensity: float = 0.0, in_memory: bool = True):
+                 rotation_deg: float = 0.0, scale: float = 0.0, in_memory: bool = True):
         self.paths = list(paths)
         self.crop_size = tuple(int(c) for c in crop_size)
         self.spacing = float(spacing)
@@ -103,7 +85,6 @@ class VertebraDataset(torch.utils.data.Dataset):
         self.seed = seed
         self.rotation_deg = rotation_deg
         self.scale = scale
-        self.intensity = float(intensity)
         self._cache: dict[int, VertebraSample] = {}
         self.in_memory = in_memory
         self._epoch_draws = 0
@@ -130,10 +111,7 @@ class VertebraDataset(torch.utils.data.Dataset):
         if self.rotation_deg > 0 or self.scale > 0:
             rot = Rotation.from_rotvec(np.deg2rad(rng.uniform(-self.rotation_deg, self.rotation_deg, 3)))
             augment = rot.as_matrix() * rng.uniform(1 - self.scale, 1 + self.scale)
-        item = crop_item(s, self.crop_size, self.spacing, offset=offset, augment=augment)
-        if self.intensity > 0:  # drawn after the geometry, so intensity 0 keeps every other draw
-            item["image"] = torch.from_numpy(augment_intensity(item["image"][0].numpy(), rng, self.intensity))[None]
-        return item
+        return crop_item(s, self.crop_size, self.spacing, offset=offset, augment=augment)
 
 
 def collate(items: list[dict]) -> dict:

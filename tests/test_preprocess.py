@@ -1,17 +1,15 @@
 """Preprocessing: resampling keeps world positions, meshes are closed and outward, target points
 are the category centroids, crops and augmentation keep the mesh/world relation, splits keep
-subjects apart, the cache never goes stale, intensity augmentation changes the image only, and bad
-input fails clearly."""
+subjects apart, the cache never goes stale, and bad input fails clearly."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from data_modules.cache import SampleCache, case_key
-from data_modules.dataset import VertebraDataset, augment_intensity, crop_item
+from data_modules.dataset import crop_item
 from data_modules.datasets.folder import read_folder_dataset
 from data_modules.errors import DataError
 from data_modules.io import Volume, save_nifti
@@ -89,33 +87,6 @@ def test_crop_item_model_frame_round_trip(phantom_root):
         idx = np.clip(np.rint(vox).astype(int), 0, np.array(crop) - 1)
         near = [mask[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2, max(k - 1, 0):k + 2] for i, j, k in idx[::25]]
         assert np.mean([n.any() and not n.all() for n in near]) > 0.9
-
-
-def test_intensity_augmentation_changes_the_image_only(phantom_root):
-    (rec, *_) = read_folder_dataset(phantom_root)
-    (s,) = prepare_case(rec, PreprocessConfig(spacing=2.0, crop_size=(48, 48, 32), margin=2))
-
-    def item(intensity):
-        torch.manual_seed(3)
-        ds = VertebraDataset(["unused"], (48, 48, 32), 2.0, train=True, seed=1, intensity=intensity)
-        ds._cache[0] = s
-        return ds[0]
-
-    plain, again, aug, aug2 = item(0.0), item(0.0), item(1.0), item(1.0)
-    for key in ("image", "mask", "verts", "normals", "model_to_world"):
-        assert torch.equal(plain[key], again[key])  # off: the geometry draws are unchanged
-        assert torch.equal(aug[key], aug2[key])  # seeded: deterministic
-    for key in ("mask", "verts", "normals", "model_to_world"):
-        assert torch.equal(plain[key], aug[key])  # the geometry is untouched
-    diff = (aug["image"] - plain["image"]).abs()
-    assert diff.mean() > 1e-3 and aug["image"].min() >= 0 and aug["image"].max() <= 1
-    # the bone stays brighter than the soft tissue: the mask's mean intensity keeps its lead
-    inside = aug["mask"] > 0.5
-    assert aug["image"][inside].mean() > aug["image"][~inside].mean() + 0.05
-    # a constant image is only shifted (contrast about its median, blur of a constant): its spread is
-    # the noise's, at most 0.03 * strength
-    out = augment_intensity(np.full((20, 20, 20), 0.4, np.float32), np.random.default_rng(0), 1.0)
-    assert abs(float(np.median(out)) - 0.4) <= 0.03 + 1e-3 and float(out.std()) <= 0.03 + 1e-3
 
 
 def test_split_has_no_subject_leakage():
