@@ -14,7 +14,12 @@
 # 5.78 mm; test 67.0 / 70.6 / 71.2 %, TRE 6.44 / 5.87 / 7.14 mm. Stable (no collapse as at 1e-3)
 # and rising, but slow: below the issue's bar (Dice >= 85 %) at any budget measured so far.
 # Issue 15, fourth pass: label scales [0, 1, 2] instead of [0, 1, 2, 4, 8] (the BCE variants' finding: Gaussians
-# up to 8 voxels barely charge a boundary a voxel off) and 400 steps; measured by the make ablation-all re-run.
+# up to 8 voxels barely charge a boundary a voxel off) and 400 steps. Measured in the make ablation-all re-run
+# (fitted at b8a4b4d, 2-core AMD EPYC, 6.4 min alone): validation Dice 82.0 / 81.0 / 81.9 / 85.0 / 85.1 / 85.7 / 85.4 %
+# at steps 50 / 101 / 152 / 203 / 254 / 305 / 356 (TRE-reference 3.0 / 3.4 / 3.3 / 2.7 / 2.7 / 2.7 / 2.9 mm): steady
+# and still rising at lr 3e-4. The best validation checkpoint (lowest TRE-reference, step 255) gives test Dice 87.4 %
+# (the issue's 85 % bar met; 83.1 % with [0, 1, 2, 4, 8] at 200 steps), TRE-reference 2.90 mm (-60 % vs 7.29),
+# TRE-pair 3.00 mm (centre 5.06).
 run_dir: runs/cpu/weaklysup_dice
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
