@@ -33,8 +33,8 @@
 # [0.5, 1, 2] (issue 15, fourth pass). Measured in the make ablation-all re-run (fitted at b8a4b4d, 2-core AMD EPYC,
 # 400 steps, 48 min wall beside other runs): validation Dice 83.0 / 74.7 / 81.9 / 81.0 / 80.5 / 81.8 / 80.7 % at steps
 # 50 / 101 / 152 / 203 / 254 / 305 / 356 (TRE-reference 2.7-4.9 mm): lr 3e-4 does not steady it, the curve is flat
-# from step 50 as at 1e-3. The best validation checkpoint (step 51) gives test Dice 85.3 % (the issue's 85 % bar met,
-# narrowly: 83.7 % at lr 1e-3), TRE-reference 2.35 mm (-68 % vs centre alignment's 7.29), TRE-pair 3.36 mm (5.06).
+# from step 50 as at 1e-3. The last checkpoint (step 400, what `gnnreg experiment` evaluates) gives test Dice 85.3 %
+# (the issue's 85 % bar met, narrowly: 83.7 % at lr 1e-3), TRE-reference 2.35 mm (-68 % vs centre alignment's 7.29), TRE-pair 3.36 mm (5.06).
 run_dir: runs/cpu/weaklysup_bce
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule

@@ -17,7 +17,7 @@
 # up to 8 voxels barely charge a boundary a voxel off) and 400 steps. Measured in the make ablation-all re-run
 # (fitted at b8a4b4d, 2-core AMD EPYC, 6.4 min alone): validation Dice 82.0 / 81.0 / 81.9 / 85.0 / 85.1 / 85.7 / 85.4 %
 # at steps 50 / 101 / 152 / 203 / 254 / 305 / 356 (TRE-reference 3.0 / 3.4 / 3.3 / 2.7 / 2.7 / 2.7 / 2.9 mm): steady
-# and still rising at lr 3e-4. The best validation checkpoint (lowest TRE-reference, step 255) gives test Dice 87.4 %
+# and still rising at lr 3e-4. The last checkpoint (step 400, what `gnnreg experiment` evaluates) gives test Dice 87.4 %
 # (the issue's 85 % bar met; 83.1 % with [0, 1, 2, 4, 8] at 200 steps), TRE-reference 2.90 mm (-60 % vs 7.29),
 # TRE-pair 3.00 mm (centre 5.06).
 run_dir: runs/cpu/weaklysup_dice

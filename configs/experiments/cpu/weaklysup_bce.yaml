@@ -6,7 +6,7 @@
 # 50 / 101 / 152 / 203 / 254 / 305 / 356 (flat from step 50; TRE-reference 3.1-3.8 mm against centre alignment's
 # 5.33), test Dice 83.2 %, TRE-reference 2.50 mm, TRE-pair 3.45 mm. Kept at 400 because the tables are that run's;
 # 200 steps would reach the same plateau in half the time. With label scales [0.5, 1, 2] and lr 3e-4 (issue 15, fourth pass) the
-# curve is as flat (best validation at step 51; test Dice 85.3 %, see the baseline's header); 400 steps are kept. A step costs ~3.6 s on a 2.0 GHz 2-core Xeon
+# curve is as flat (test Dice 85.3 % at step 400, see the baseline's header); 400 steps are kept. A step costs ~3.6 s on a 2.0 GHz 2-core Xeon
 # (2 threads, 2.4x VoxelMorph's): MONAI's LocalNet keeps DeepReg's 7^3 kernels in its full-resolution block,
 # and their two 8 -> 8 convolutions alone take ~1.3 s of a 2.5 s one-thread forward + backward on an AMD EPYC.
 # Validation every 3 epochs (~51 steps) draws the convergence figure
