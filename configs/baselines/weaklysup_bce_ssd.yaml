@@ -14,9 +14,16 @@
 # Label scales [0.5, 1, 2] instead of [1, 2, 4, 8] (see weaklysup_bce.yaml) and 400 steps (issue 15, third pass, at
 # 0a07a98 on a 2-core AMD EPYC, fit 19 min partly beside evaluations): validation Dice 33.6 / 83.0 / 65.0 / 81.7 /
 # 81.5 / 82.3 / 82.4 % at steps 50 / 101 / 152 / 203 / 254 / 305 / 356 (unsteady at lr 1e-3: the SSD term's first
-# steps throw the field off, then it recovers); the best validation checkpoint (step 102) gives test Dice 85.6 %
-# (the issue's 85 % bar met; 80.9 % with [1, 2, 4, 8] at 200 steps), TRE-reference 2.55 mm (-65 % vs 7.29),
-# TRE-pair 3.43 mm (centre 5.06).
+# steps throw the field off, then it recovers); the last checkpoint (step 400, what `gnnreg experiment` evaluates)
+# gave test Dice 85.6 % (80.9 % with [1, 2, 4, 8] at 200 steps), TRE-reference 2.55 mm (-65 % vs 7.29), TRE-pair
+# 3.43 mm (centre 5.06). Re-run in the make ablation-all re-run (fitted at b8a4b4d, another 2-core AMD EPYC, 6 min
+# alone): validation 70.4 / 83.1 / 81.3 / 82.6 / 84.6 / 65.0 / 85.2 % at steps 50 ... 356 (unsteady), test Dice
+# 83.0 %, TRE-reference 3.06 mm, TRE-pair 2.90 mm: the run depends on the machine's CPU kernels by +-2.5 % Dice.
+# Hence lr 3e-4, as the other two WeaklySup variants (issue 15, fourth pass, same run): validation 82.0 / 67.2 /
+# 82.9 / 82.0 / 83.1 / 83.2 / 83.4 % (steadier over the second half: mean 82.9 % over the last four against 79.4 %),
+# test Dice 84.4 % (the issue's 85 % bar missed by 0.6 %), TRE-reference 2.48 mm (-66 %), TRE-pair 3.38 mm. The SSD
+# term is its only difference from WeaklySup-BCE (85.3 %, no dips): its first steps throw the field off (the dips at
+# steps 50-101 at either lr); its weight was not re-tuned (no time).
 run_dir: runs/cpu/weaklysup_bce_ssd
 model:
   class_path: gnnreg.baselines.weaklysup.WeaklySupModule
@@ -29,7 +36,7 @@ model:
     smoothness: bending
     lambda_smooth: 0.5
     pre_align: affine                    # reg_aladin (NiftyReg defaults) first, as VoxelMorph/Hu et al. (issue 15)
-    lr: 0.001                            # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget
+    lr: 0.0003                           # DeepReg default 1e-5 (GPU, many epochs); raised for the cpu budget (header)
     label_loss: bce
     image_loss: ssd
     lambda_label: 1.0
