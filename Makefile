@@ -69,8 +69,10 @@ clean:
 # evaluation), ~2.5 min per NiftyReg variant (100 pairs), the learning baselines at their own budgets
 # (configs/experiments/cpu/<name>.yaml, 200-500 steps) 3-26 min each (VoxelMorph ~0.5 s a step alone,
 # WeaklySup's LocalNet ~2.5 s a one-thread forward + backward), after the reg_aladin pre-alignment paid
-# once. Since then WeaklySup-Dice and -BCE-SSD train 400 steps instead of 200 (~19 min each alone): about
-# 20 min more. `make baselines-all` runs only the learning baselines; `make ablation-aggregate` rebuilds the
+# once. Re-run at b8a4b4d on a faster 2-core AMD EPYC (all 31 runs, the three WeaklySup variants at 400 steps): fit +
+# evaluation summed over the runs 105 min, 55 of them WeaklySup-BCE's beside other jobs (its two siblings took ~6 min
+# each alone), so about an hour alone: 68-91 s per ablation run, NiftyReg-SSD 55 s and -NMI 149 s, VoxelMorph 2-3 min
+# each, the reg_aladin pre-alignment ~7 min once. `make baselines-all` runs only the learning baselines; `make ablation-aggregate` rebuilds the
 # tables from the finished runs.
 SEEDS ?= 0 1
 LEARNING_BASELINES ?= weaklysup_bce weaklysup_dice weaklysup_bce_ssd voxelmorph_bce_ssd voxelmorph_dice \
