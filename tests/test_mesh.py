@@ -23,7 +23,14 @@ from gnnreg.mesh.labels import (
     vertex_labels_from_volume,
     write_planes,
 )
-from gnnreg.mesh.surface import check_closed_manifold, mask_to_mesh, smooth_reference
+from gnnreg.mesh.surface import (
+    check_closed_manifold,
+    laplacian_smooth,
+    largest_component,
+    mask_to_mesh,
+    smooth_reference,
+    volume_and_centre,
+)
 
 ID = {name: i + 1 for i, name in enumerate(SUBREGIONS)}
 
@@ -394,3 +401,27 @@ def test_planes_file_round_trip_and_validation(tmp_path):
     path.write_text('{"format": "other", "planes": {}}')
     with pytest.raises(ValueError, match="L1_planes.json.*format"):
         read_planes(path)
+
+
+def test_laplacian_smooth_is_trimeshs_volume_constrained_filter():
+    """The faster smoothing of every mask surface equals ``trimesh.smoothing.filter_laplacian``
+    (same operator, steps and volume rescaling) to rounding, on a closed surface and on a noisy
+    mask's open, many-component one (the pose stage's predicted masks); the volume and centre of
+    mass match trimesh's mass properties."""
+    from skimage.measure import marching_cubes
+
+    rng = np.random.default_rng(3)
+    mask = ball_mask((30, 26, 22), (14.0, 12.5, 10.0), 8.0) | (rng.random((30, 26, 22)) < 0.02)
+    verts, faces, _, _ = marching_cubes(np.pad(mask, 1).astype(np.float32), level=0.5)
+    noisy = trimesh.Trimesh(verts * np.array([1.0, 0.8, 1.3]), faces[:, ::-1], process=False)
+    for mesh in (largest_component(noisy), noisy):
+        expected = mesh.copy()
+        trimesh.smoothing.filter_laplacian(expected, lamb=0.5, iterations=7, volume_constraint=True)
+        got = laplacian_smooth(mesh, 0.5, 7)
+        np.testing.assert_array_equal(got.faces, mesh.faces)
+        np.testing.assert_allclose(got.vertices, expected.vertices, rtol=0, atol=1e-10)
+        assert np.abs(got.vertices - mesh.vertices).max() > 0.1  # it did smooth
+    closed = largest_component(noisy)
+    volume, centre = volume_and_centre(closed.vertices, closed.faces)
+    assert volume == pytest.approx(closed.volume, rel=1e-12)
+    np.testing.assert_allclose(centre, closed.center_mass, atol=1e-9)
