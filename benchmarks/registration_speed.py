@@ -110,11 +110,13 @@ def main() -> None:
     mode = cfg["model"]["init_args"].get("pose_init", "none")
     stage = PoseStage(mode if mode != "none" else "affine", dm.preprocess.crop_size, spacing)
     ref_model = ours.reference.verts_model
-    pose_times = []
+    pose_times, surface_times = [], []
     for item in items:
         logits = item["mask"][0].numpy() * 2.0 - 1.0
         t = time.perf_counter()
-        stage(ref_model, [surface_from_logits(logits, dm.preprocess.crop_size, spacing)])
+        surface = surface_from_logits(logits, dm.preprocess.crop_size, spacing)
+        surface_times.append(time.perf_counter() - t)
+        stage(ref_model, [surface])
         pose_times.append(time.perf_counter() - t)
     header = " | ".join(f"all pairs N={n} (s)" for n in args.n)
     # peak RSS is the process's high-water mark after the method ran (methods run in this order)
@@ -124,8 +126,10 @@ def main() -> None:
         cells = [f"{totals[n][0]:.1f}{' est.' if totals[n][1] else ''}" if n in totals else "-" for n in args.n]
         print(f"| {name} | {pp:.3f} | {rss:.2f} | " + " | ".join(cells) + " |")
     median = sorted(pose_times)[len(pose_times) // 2]
+    icp_times = sorted(p - s for p, s in zip(pose_times, surface_times, strict=True))
     print(f"\npose stage ({stage.mode}: surface of the mask + ICP) per vertebra: median {median:.3f} s, "
-          f"max {max(pose_times):.3f} s over {len(pose_times)} vertebrae")
+          f"max {max(pose_times):.3f} s over {len(pose_times)} vertebrae (median surface "
+          f"{sorted(surface_times)[len(items) // 2]:.3f} s, ICP {icp_times[len(items) // 2]:.3f} s)")
     if args.json:
         table = [{"method": name, "time_per_pair_s": pp, "peak_rss_GiB": rss,
                   **{f"all_pairs_N{n}_s": totals[n][0] for n in totals}} for name, pp, rss, _, totals in rows]

@@ -163,3 +163,34 @@ def test_surface_overlap_counts_both_sides_so_surplus_or_missing_target_surface_
     half = src[src[:, 0] > np.median(src[:, 0])]
     assert overlap(half) == pytest.approx(0.75, abs=0.03)
     assert overlap(src + np.array([200.0, 0.0, 0.0])) == 0.0
+
+
+def test_the_kdtree_finds_scipys_nearest_points_and_works_in_a_forked_worker():
+    """The ICP's k-d tree (pykdtree) returns the exact nearest points, as scipy's cKDTree, and a
+    forked DataLoader-like worker (torch set to one thread, as DataLoader workers are) can still
+    query after its parent ran both torch's OpenMP pool and the queries."""
+    import multiprocessing
+
+    import torch
+
+    rng = np.random.default_rng(4)
+    data, queries = rng.normal(size=(3000, 3)) * 20, rng.normal(size=(2000, 3)) * 25
+    d, i = icp.KDTree(data).query(queries)
+    d_ref, i_ref = cKDTree(data).query(queries)
+    np.testing.assert_array_equal(i.astype(np.int64), i_ref)
+    np.testing.assert_allclose(d, d_ref, rtol=1e-12)
+    torch.nn.functional.conv3d(torch.rand(1, 4, 24, 24, 24), torch.rand(4, 4, 3, 3, 3))
+    child = multiprocessing.get_context("fork").Process(target=_query_in_worker, args=(data, queries))
+    child.start()
+    child.join(timeout=60)
+    if child.is_alive():
+        child.kill()
+        pytest.fail("a forked worker hung in its first k-d tree query")
+    assert child.exitcode == 0
+
+
+def _query_in_worker(data, queries):
+    import torch
+
+    torch.set_num_threads(1)
+    icp.KDTree(data).query(queries)

@@ -10,8 +10,10 @@ iteration:
 * affine -- ordinary least squares of ``y ~ A x + t``.
 
 Correspondences are symmetric (every source point to its nearest target point and every target
-point to its nearest moved source point, by :class:`scipy.spatial.cKDTree`), so the map cannot
-shrink the source into one part of the target. The worst ``trim`` fraction of each direction is
+point to its nearest moved source point), so the map cannot shrink the source into one part of the
+target. The closest points come from pykdtree's k-d tree (exact, as scipy's ``cKDTree``, which
+gave the same neighbours and distances on the pose stage's surfaces in 3-4x the time: the queries
+were two thirds of a fit). The worst ``trim`` fraction of each direction is
 dropped (outlier blobs, a missing process). Several rotation starts about the centroid are tried
 with a short rigid fit, and the one with the lowest trimmed Chamfer distance is refined.
 
@@ -22,12 +24,35 @@ Units are the caller's (the checks are in millimetres, so give points in mm).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+
+
+def _load_kdtree():
+    """pykdtree's ``KDTree``. Its queries run in OpenMP. Once torch is loaded, they run in torch's
+    OpenMP runtime (torch loads it globally first) and follow torch's thread count, which a
+    DataLoader worker sets to 1. Loaded before torch, pykdtree uses a libgomp of its own, which
+    reads ``OMP_NUM_THREADS`` once, when it loads; that is set to one thread here. A process
+    forked from one whose OpenMP pool has run hangs in its next parallel region unless it runs one
+    thread (seen here with torch's own convolutions as with the queries)."""
+    saved = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        from pykdtree.kdtree import KDTree
+    finally:
+        if saved is None:
+            del os.environ["OMP_NUM_THREADS"]
+        else:
+            os.environ["OMP_NUM_THREADS"] = saved
+    return KDTree
+
+
+KDTree = _load_kdtree()
+
 
 #: the pose stages in order; ``centroid`` is the translation between the two centroids
 STAGES = ("centroid", "rigid", "similarity", "affine")
@@ -234,11 +259,11 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
-def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: cKDTree, trim: float):
+def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: KDTree, trim: float):
     """Symmetric trimmed closest-point pairs: (indices into the source, target points, target
     normals or None, trimmed Chamfer distance)."""
     d_fwd, i_fwd = tgt_tree.query(moved)
-    d_bwd, i_bwd = cKDTree(moved, balanced_tree=False, compact_nodes=False).query(tgt)
+    d_bwd, i_bwd = KDTree(moved).query(tgt)
     keep_f, keep_b = _kept(d_fwd, trim), _kept(d_bwd, trim)
     src_idx = np.concatenate([np.flatnonzero(keep_f), i_bwd[keep_b]])
     tgt_idx = np.concatenate([i_fwd[keep_f], np.flatnonzero(keep_b)])
@@ -279,7 +304,7 @@ def surface_overlap(d_fwd: np.ndarray, d_bwd: np.ndarray, overlap_mm: float) -> 
 def _score(src, tgt, tgt_tree, affine, trim, overlap_mm):
     moved = apply(affine, src)
     d_fwd, _ = tgt_tree.query(moved)
-    d_bwd, _ = cKDTree(moved).query(tgt)
+    d_bwd, _ = KDTree(moved).query(tgt)
     residual = 0.5 * (d_fwd[_kept(d_fwd, trim)].mean() + d_bwd[_kept(d_bwd, trim)].mean())
     return float(residual), surface_overlap(d_fwd, d_bwd, overlap_mm)
 
@@ -336,14 +361,14 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     keep = _sample(len(target), max_points, rng)
     tgt = target[keep]
     tgt_n = None if target_normals is None else target_normals[keep]
-    tgt_tree = cKDTree(tgt)
+    tgt_tree = KDTree(tgt)
     if icp_points is None or icp_points >= max(len(src), len(tgt)):
         fine_src, fine_tgt, fine_n, fine_tree = src, tgt, tgt_n, tgt_tree
     else:
         fine_src = src[_sample(len(src), icp_points, rng)]
         fine = _sample(len(tgt), icp_points, rng)
         fine_tgt, fine_n = tgt[fine], None if tgt_n is None else tgt_n[fine]
-        fine_tree = cKDTree(fine_tgt)
+        fine_tree = KDTree(fine_tgt)
     c_src, c_tgt = source.mean(axis=0), target.mean(axis=0)
     centroid = homogeneous(np.eye(3), c_tgt - c_src)
     def centroid_fit(rejected: dict[str, str]) -> PoseFit:  # scored only when it is the answer
@@ -356,7 +381,7 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     coarse_src = src[_sample(len(src), start_points, rng)]
     coarse = _sample(len(tgt), start_points, rng)
     coarse_tgt, coarse_n = tgt[coarse], None if tgt_n is None else tgt_n[coarse]
-    coarse_tree = cKDTree(coarse_tgt)
+    coarse_tree = KDTree(coarse_tgt)
     candidates = []
     for rot in rotation_starts(start_angle_deg):
         start = homogeneous(rot, c_tgt - rot @ c_src)
