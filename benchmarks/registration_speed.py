@@ -49,6 +49,8 @@ def main() -> None:
     p.add_argument("--n", type=int, nargs="+", default=[5, 10, 20])
     p.add_argument("--niftyreg-max-pairs", type=int, default=20)
     p.add_argument("--skip-niftyreg", action="store_true")
+    p.add_argument("--skip-voxelmorph", action="store_true",
+                   help="leave VoxelMorph out (its reg_aladin pre-alignment of every pair is most of the run)")
     p.add_argument("--cache-dir", help="the prepared-data cache (default: the profile's)")
     p.add_argument("--device", default="cpu", help="where the networks run (cpu, cuda)")
     p.add_argument("--json", type=Path, help="also write the table's rows here")
@@ -72,8 +74,9 @@ def main() -> None:
     vxm.set_data(dm)
     ours.to(args.device)
     vxm.to(args.device)
-    methods = {"Ours": GNNRegMethod(ours, dm.preprocess.crop_size, spacing),
-               "VoxelMorph": vxm.registration_method(dm)}
+    methods = {"Ours": GNNRegMethod(ours, dm.preprocess.crop_size, spacing)}
+    if not args.skip_voxelmorph:
+        methods["VoxelMorph"] = vxm.registration_method(dm)
     ref = dm.reference_mesh
     methods["Affine ICP (GT masks)"] = AffineICPMethod(ref.verts, ref.faces, dm.preprocess.crop_size, spacing, "gt")
     if not args.skip_niftyreg:
