@@ -466,3 +466,32 @@ def test_training_poses_are_fitted_once_per_vertebra_and_carried_into_every_crop
     # and the carried pose is not simply the first crop's model-frame pose (the crops differ)
     moved_mm = np.linalg.norm(posed(carried.affine) - posed(module._gt_poses(ref, first).affine), axis=1) * half
     assert moved_mm.mean() > 3.0
+
+
+@pytest.mark.parametrize("depth", [28, 27])
+def test_the_unets_split_convolution_equals_torchs_in_values_and_gradients(depth):
+    """A single CPU volume that torch would convolve with its slow kernel is convolved as two
+    depth halves with a halo, in one oneDNN batch: the same outputs and gradients (input, weight,
+    bias) as ``nn.Conv3d`` to float rounding, for even and odd depths; a batch of two is left to torch."""
+    from torch import nn
+
+    from gnnreg.model.unet import Conv3d
+
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("no oneDNN in this torch build: nothing is split")
+    torch.manual_seed(0)
+    ref = nn.Conv3d(16, 16, 3, padding=1)
+    split = Conv3d(16, 16, 3, padding=1)
+    split.load_state_dict(ref.state_dict())
+    x = torch.rand(1, 16, depth, 28, 16)
+    assert split._split_pays(x, split.weight, split.bias)
+    assert not split._split_pays(torch.cat([x, x]), split.weight, split.bias)
+    x_ref, x_split = x.clone().requires_grad_(), x.clone().requires_grad_()
+    y_ref, y_split = ref(x_ref), split(x_split)
+    assert y_split.shape == y_ref.shape
+    cotangent = torch.rand_like(y_ref)
+    (y_ref * cotangent).sum().backward()
+    (y_split * cotangent).sum().backward()
+    for a, b in ((y_split, y_ref), (x_split.grad, x_ref.grad), (split.weight.grad, ref.weight.grad),
+                 (split.bias.grad, ref.bias.grad)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))

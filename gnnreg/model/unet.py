@@ -28,15 +28,55 @@ def _norm(kind: str, channels: int) -> nn.Module:
     raise ValueError(f"norm: expected one of {NORMS}, got {kind!r}")
 
 
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` that convolves a single CPU volume as two halves in a batch.
+
+    For a batch of one float32 volume, torch's CPU heuristic sends a 3-D convolution whose
+    ``N * C * D * H`` is at most 20480 (and whose kernel is at most 3 wide) to its unvectorised
+    "slow" im2col kernel instead of oneDNN. At the cpu profile's inner levels (16 or 32 channels
+    on 28 x 28 x 16 or 14 x 14 x 8 voxels) that made forward + backward 3-6x slower than oneDNN
+    (benchmarks/model_speed.py). Here such a volume is split along depth into two halves, each
+    with the padding's halo of neighbouring slices, and the pair is convolved as a batch of two,
+    which torch gives to oneDNN: every output voxel is the same sum over the same inputs and
+    weights (equal to float rounding), and autograd carries the backward through the slices.
+    The weights, their names and the checkpoints are those of ``nn.Conv3d``.
+    """
+
+    def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        if not self._split_pays(x, weight, bias):
+            return super()._conv_forward(x, weight, bias)
+        depth, pad = x.shape[2], self.padding[0]
+        half = (depth + 1) // 2
+        padded = F.pad(x, (0, 0, 0, 0, pad, pad))
+        pair = torch.cat([padded[:, :, :half + 2 * pad], padded[:, :, depth - half:]])
+        out = F.conv3d(pair, weight, bias, 1, (0, *self.padding[1:]), 1, 1)
+        # the second half's outputs are depth - half .. depth - 1; an odd depth shares one slice
+        return torch.cat([out[:1], out[1:, :, 2 * half - depth:]], dim=2)
+
+    def _split_pays(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> bool:
+        if (x.device.type != "cpu" or x.dtype != torch.float32 or x.dim() != 5 or x.shape[0] != 1
+                or self.padding_mode != "zeros" or isinstance(self.padding, str) or self.groups != 1
+                or any(s != 1 for s in self.stride) or any(d != 1 for d in self.dilation)
+                or 2 * self.padding[0] != self.kernel_size[0] - 1 or x.shape[2] < 2 * self.kernel_size[0]
+                or not torch.backends.mkldnn.is_available()):
+            return False
+        try:  # torch's own choice for this call (a private function: without it, no split)
+            backend = torch._C._select_conv_backend(x, weight, bias, self.stride, self.padding, self.dilation,
+                                                    False, (0, 0, 0), self.groups, None)
+        except (AttributeError, RuntimeError, TypeError):
+            return False
+        return backend == torch._C._ConvBackend.Slow3d
+
+
 class ResidualBlock3D(nn.Module):
     """Two 3x3x3 convolutions with normalisation and LeakyReLU, plus a skip that is a 1x1x1
     projection (with the same stride) whenever the channel count or resolution changes."""
 
     def __init__(self, in_channels: int, out_channels: int, stride: int = 1, norm: str = "instance"):
         super().__init__()
-        self.conv1 = nn.Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False)
+        self.conv1 = Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False)
         self.norm1 = _norm(norm, out_channels)
-        self.conv2 = nn.Conv3d(out_channels, out_channels, 3, padding=1, bias=False)
+        self.conv2 = Conv3d(out_channels, out_channels, 3, padding=1, bias=False)
         self.norm2 = _norm(norm, out_channels)
         self.act = nn.LeakyReLU(0.01, inplace=True)
         if stride != 1 or in_channels != out_channels:
