@@ -129,6 +129,13 @@ def _setup(name: str, device: str, crop_override, overrides=()):
         "case": ["bench"], "vertebra": ["L1"],
         "model_to_world": torch.as_tensor(np.diag([half, half, half, 1.0])[None], device=device),
     }
+    if getattr(getattr(module, "pose_stage", None), "enabled", False):
+        # An untrained U-Net's mask is noise, and its surface's size swings with float rounding
+        # (0.2 or 1.2 s of marching cubes and ICP before and after a change of rounding only): the
+        # inference pose stage fits the vertebra-sized ground-truth surface instead.
+        # benchmarks/registration_speed.py times the marching cubes of real masks.
+        surface = (gt.cpu().numpy(), batch["normals"][0].cpu().numpy())
+        module.pose_stage.predicted_targets = lambda logits: [surface] * len(logits)
     return cfg, crop, spacing, module, batch, len(verts)
 
 
