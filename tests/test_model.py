@@ -495,3 +495,30 @@ def test_the_unets_split_convolution_equals_torchs_in_values_and_gradients(depth
     for a, b in ((y_split, y_ref), (x_split.grad, x_ref.grad), (split.weight.grad, ref.weight.grad),
                  (split.bias.grad, ref.bias.grad)):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+
+
+@pytest.mark.parametrize("stride, bias", [(1, True), (2, False)])
+def test_the_unets_pointwise_convolution_is_the_matrix_product(stride, bias):
+    """A 1 x 1 x 1 convolution on the CPU (skips, head) runs as ``W @ x`` on every stride-th
+    voxel: the same outputs and gradients as ``nn.Conv3d``."""
+    from torch import nn
+
+    from gnnreg.model.unet import Conv3d
+
+    torch.manual_seed(1)
+    ref = nn.Conv3d(8, 3, 1, stride=stride, bias=bias)
+    fast = Conv3d(8, 3, 1, stride=stride, bias=bias)
+    fast.load_state_dict(ref.state_dict())
+    x = torch.rand(2, 8, 11, 10, 9)
+    assert fast._pointwise(x)
+    x_ref, x_fast = x.clone().requires_grad_(), x.clone().requires_grad_()
+    y_ref, y_fast = ref(x_ref), fast(x_fast)
+    assert y_fast.shape == y_ref.shape
+    cotangent = torch.rand_like(y_ref)
+    (y_ref * cotangent).sum().backward()
+    (y_fast * cotangent).sum().backward()
+    pairs = [(y_fast, y_ref), (x_fast.grad, x_ref.grad), (fast.weight.grad, ref.weight.grad)]
+    if bias:
+        pairs.append((fast.bias.grad, ref.bias.grad))
+    for a, b in pairs:
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))

@@ -29,7 +29,7 @@ def _norm(kind: str, channels: int) -> nn.Module:
 
 
 class Conv3d(nn.Conv3d):
-    """``nn.Conv3d`` that convolves a single CPU volume as two halves in a batch.
+    """``nn.Conv3d`` with two CPU fast paths: a single volume as two halves in a batch, and 1 x 1 x 1 as a product.
 
     For a batch of one float32 volume, torch's CPU heuristic sends a 3-D convolution whose
     ``N * C * D * H`` is at most 20480 (and whose kernel is at most 3 wide) to its unvectorised
@@ -39,10 +39,20 @@ class Conv3d(nn.Conv3d):
     with the padding's halo of neighbouring slices, and the pair is convolved as a batch of two,
     which torch gives to oneDNN: every output voxel is the same sum over the same inputs and
     weights (equal to float rounding), and autograd carries the backward through the slices.
+    A 1 x 1 x 1 convolution of several channels on the CPU (the skips' projections, the head) is
+    the matrix product it is, ``W (C_out x C_in) @ x (C_in x voxels)`` on every ``stride``-th
+    voxel: the cpu profile's head (8 -> 1 channels at full resolution) took 16 ms forward +
+    backward in oneDNN, 0.6 ms as a BLAS product; the 16 -> 8 skip 10.8 -> 8.1 ms.
     The weights, their names and the checkpoints are those of ``nn.Conv3d``.
     """
 
     def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        if self._pointwise(x):
+            x = x[:, :, ::self.stride[0], ::self.stride[1], ::self.stride[2]]
+            out = torch.matmul(weight.reshape(weight.shape[0], weight.shape[1]), x.reshape(*x.shape[:2], -1))
+            if bias is not None:
+                out = out + bias[:, None]
+            return out.reshape(x.shape[0], weight.shape[0], *x.shape[2:])
         if not self._split_pays(x, weight, bias):
             return super()._conv_forward(x, weight, bias)
         depth, pad = x.shape[2], self.padding[0]
@@ -52,6 +62,12 @@ class Conv3d(nn.Conv3d):
         out = F.conv3d(pair, weight, bias, 1, (0, *self.padding[1:]), 1, 1)
         # the second half's outputs are depth - half .. depth - 1; an odd depth shares one slice
         return torch.cat([out[:1], out[1:, :, 2 * half - depth:]], dim=2)
+
+    def _pointwise(self, x: torch.Tensor) -> bool:
+        # one input channel (the CT) is an outer product: torch's kernels are faster there
+        return (x.device.type == "cpu" and x.dim() == 5 and self.kernel_size == (1, 1, 1) and self.groups == 1
+                and self.in_channels > 1
+                and self.dilation == (1, 1, 1) and not isinstance(self.padding, str) and self.padding == (0, 0, 0))
 
     def _split_pays(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> bool:
         if (x.device.type != "cpu" or x.dtype != torch.float32 or x.dim() != 5 or x.shape[0] != 1
@@ -81,7 +97,7 @@ class ResidualBlock3D(nn.Module):
         self.act = nn.LeakyReLU(0.01, inplace=True)
         if stride != 1 or in_channels != out_channels:
             self.skip = nn.Sequential(
-                nn.Conv3d(in_channels, out_channels, 1, stride=stride, bias=False), _norm(norm, out_channels)
+                Conv3d(in_channels, out_channels, 1, stride=stride, bias=False), _norm(norm, out_channels)
             )
         else:
             self.skip = nn.Identity()
@@ -169,9 +185,9 @@ class ResidualUNet3D(nn.Module):
             self.upsample.append(nn.ConvTranspose3d(prev, ch, kernel_size=2, stride=2))
             self.decoder.append(ResidualBlock3D(ch + skip, ch, norm=norm))
             prev = ch
-        self.head = nn.Conv3d(prev, out_channels, 1)
+        self.head = Conv3d(prev, out_channels, 1)
         self.aux_heads = (
-            nn.ModuleList(nn.Conv3d(ch, out_channels, 1) for ch in decoder_channels[:-1])
+            nn.ModuleList(Conv3d(ch, out_channels, 1) for ch in decoder_channels[:-1])
             if self.deep_supervision
             else None
         )
