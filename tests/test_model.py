@@ -468,6 +468,23 @@ def test_training_poses_are_fitted_once_per_vertebra_and_carried_into_every_crop
     assert moved_mm.mean() > 3.0
 
 
+def _assert_same_convolution(ref, fast, x):
+    """``fast`` (with ``ref``'s weights) gives ``ref``'s outputs and gradients (input, weight,
+    bias) on ``x``, to float rounding."""
+    fast.load_state_dict(ref.state_dict())
+    x_ref, x_fast = x.clone().requires_grad_(), x.clone().requires_grad_()
+    y_ref, y_fast = ref(x_ref), fast(x_fast)
+    assert y_fast.shape == y_ref.shape
+    cotangent = torch.rand_like(y_ref)
+    (y_ref * cotangent).sum().backward()
+    (y_fast * cotangent).sum().backward()
+    pairs = [(y_fast, y_ref), (x_fast.grad, x_ref.grad), (fast.weight.grad, ref.weight.grad)]
+    if ref.bias is not None:
+        pairs.append((fast.bias.grad, ref.bias.grad))
+    for a, b in pairs:
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+
+
 @pytest.mark.parametrize("depth", [28, 27])
 def test_the_unets_split_convolution_equals_torchs_in_values_and_gradients(depth):
     """A single CPU volume that torch would convolve with its slow kernel is convolved as two
@@ -480,21 +497,11 @@ def test_the_unets_split_convolution_equals_torchs_in_values_and_gradients(depth
     if not torch.backends.mkldnn.is_available():
         pytest.skip("no oneDNN in this torch build: nothing is split")
     torch.manual_seed(0)
-    ref = nn.Conv3d(16, 16, 3, padding=1)
-    split = Conv3d(16, 16, 3, padding=1)
-    split.load_state_dict(ref.state_dict())
+    ref, split = nn.Conv3d(16, 16, 3, padding=1), Conv3d(16, 16, 3, padding=1)
     x = torch.rand(1, 16, depth, 28, 16)
     assert split._split_pays(x, split.weight, split.bias)
     assert not split._split_pays(torch.cat([x, x]), split.weight, split.bias)
-    x_ref, x_split = x.clone().requires_grad_(), x.clone().requires_grad_()
-    y_ref, y_split = ref(x_ref), split(x_split)
-    assert y_split.shape == y_ref.shape
-    cotangent = torch.rand_like(y_ref)
-    (y_ref * cotangent).sum().backward()
-    (y_split * cotangent).sum().backward()
-    for a, b in ((y_split, y_ref), (x_split.grad, x_ref.grad), (split.weight.grad, ref.weight.grad),
-                 (split.bias.grad, ref.bias.grad)):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+    _assert_same_convolution(ref, split, x)
 
 
 @pytest.mark.parametrize("stride, bias", [(1, True), (2, False)])
@@ -506,19 +513,7 @@ def test_the_unets_pointwise_convolution_is_the_matrix_product(stride, bias):
     from gnnreg.model.unet import Conv3d
 
     torch.manual_seed(1)
-    ref = nn.Conv3d(8, 3, 1, stride=stride, bias=bias)
-    fast = Conv3d(8, 3, 1, stride=stride, bias=bias)
-    fast.load_state_dict(ref.state_dict())
+    ref, fast = nn.Conv3d(8, 3, 1, stride=stride, bias=bias), Conv3d(8, 3, 1, stride=stride, bias=bias)
     x = torch.rand(2, 8, 11, 10, 9)
     assert fast._pointwise(x)
-    x_ref, x_fast = x.clone().requires_grad_(), x.clone().requires_grad_()
-    y_ref, y_fast = ref(x_ref), fast(x_fast)
-    assert y_fast.shape == y_ref.shape
-    cotangent = torch.rand_like(y_ref)
-    (y_ref * cotangent).sum().backward()
-    (y_fast * cotangent).sum().backward()
-    pairs = [(y_fast, y_ref), (x_fast.grad, x_ref.grad), (fast.weight.grad, ref.weight.grad)]
-    if bias:
-        pairs.append((fast.bias.grad, ref.bias.grad))
-    for a, b in pairs:
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+    _assert_same_convolution(ref, fast, x)
