@@ -22,6 +22,7 @@ import json
 import resource
 import time
 from pathlib import Path
+from statistics import median_high
 
 import yaml
 
@@ -128,11 +129,11 @@ def main() -> None:
     for name, pp, rss, _, totals in rows:
         cells = [f"{totals[n][0]:.1f}{' est.' if totals[n][1] else ''}" if n in totals else "-" for n in args.n]
         print(f"| {name} | {pp:.3f} | {rss:.2f} | " + " | ".join(cells) + " |")
-    median = sorted(pose_times)[len(pose_times) // 2]
-    icp_times = sorted(p - s for p, s in zip(pose_times, surface_times, strict=True))
+    median = median_high(pose_times)
+    icp_median = median_high(p - s for p, s in zip(pose_times, surface_times, strict=True))
     print(f"\npose stage ({stage.mode}: surface of the mask + ICP) per vertebra: median {median:.3f} s, "
           f"max {max(pose_times):.3f} s over {len(pose_times)} vertebrae (median surface "
-          f"{sorted(surface_times)[len(items) // 2]:.3f} s, ICP {icp_times[len(items) // 2]:.3f} s)")
+          f"{median_high(surface_times):.3f} s, ICP {icp_median:.3f} s)")
     if args.json:
         table = [{"method": name, "time_per_pair_s": pp, "peak_rss_GiB": rss,
                   **{f"all_pairs_N{n}_s": totals[n][0] for n in totals}} for name, pp, rss, _, totals in rows]
