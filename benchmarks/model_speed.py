@@ -341,6 +341,11 @@ def run_one(name: str, device: str, repeats: int, crop_override=None, breakdown:
             train: bool = True, fit_steps: int = 6, overrides=()) -> dict:
     import torch
 
+    try:  # what the gnnreg commands do first (an older checkout lacks it)
+        from gnnreg.runtime import retain_freed_memory
+        retained = retain_freed_memory()
+    except ImportError:
+        retained = False
     cfg, crop, spacing, module, batch, n_verts = _setup(name, device, crop_override, overrides)
     cuda = device.startswith("cuda")
 
@@ -385,7 +390,8 @@ def run_one(name: str, device: str, repeats: int, crop_override=None, breakdown:
                 else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
     res = {"profile": name, "device": device, "crop": "x".join(map(str, crop)), "spacing_mm": spacing,
            "vertices": n_verts, "params": sum(p.numel() for p in module.parameters()), "forward_s": t_fwd,
-           "forward_peak_GiB": fwd_peak, "torch_threads": torch.get_num_threads()}
+           "forward_peak_GiB": fwd_peak, "torch_threads": torch.get_num_threads(),
+           "malloc_retained": retained, "unet_precision": getattr(module.network.unet, "precision", "32")}
     res |= _unet_rate(module.network.unet, batch["image"], sync, best, repeats)
     if not train:
         return res
@@ -495,7 +501,8 @@ def main() -> None:
     if args.json:
         args.json.write_text(json.dumps(merged, indent=1))
     header = ["profile", "device", "crop", "spacing_mm", "vertices", "params", "forward_s", "forward_peak_GiB",
-              "train_step_s", "peak_GiB", "unet_fwd_GFLOP", "unet_forward_s", "unet_GFLOPS"]
+              "train_step_s", "peak_GiB", "unet_fwd_GFLOP", "unet_forward_s", "unet_GFLOPS", "unet_precision",
+              "malloc_retained"]
     print("| code | " + " | ".join(header) + " |")
     print("|---|" + "---|" * len(header))
     for label, prof in merged.items():

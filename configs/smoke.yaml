@@ -25,6 +25,7 @@ model:
     pose_target: gt     # training-time ICP target: the ground-truth surface (or: predicted)
     lambda_part: 3.0    # as the cpu profile
     reference_landmarks: image
+    unet_precision: auto
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

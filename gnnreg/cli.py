@@ -48,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     command, rest = argv[0], argv[1:]
+    from gnnreg.runtime import retain_freed_memory
+
+    retain_freed_memory()  # big tensors: reuse freed pages instead of faulting them in again
     from data_modules.errors import DataError
     from gnnreg.experiments.runner import SIGTERM_STATUS, RunInterrupted
 

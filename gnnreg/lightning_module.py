@@ -76,6 +76,10 @@ class GNNRegModule(L.LightningModule):
     ``residual`` (our addition): ``"free"`` (the paper) or ``"normal"``, each GNN step's
     displacement projected onto the vertex normals (:class:`gnnreg.model.CNNGNN`).
 
+    ``unet_precision``: the U-Net's arithmetic, ``"32"`` (float32, the default), ``"bf16"``
+    (bfloat16 autocast) or ``"auto"`` (bfloat16 where the hardware computes it natively), in
+    training and inference alike (:class:`gnnreg.model.unet.ResidualUNet3D`).
+
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
     """
@@ -114,6 +118,7 @@ class GNNRegModule(L.LightningModule):
         lambda_target: float = 0.0,
         reference_landmarks: str = "mesh",
         residual: str = "free",
+        unet_precision: str = "32",
     ):
         super().__init__()
         self.save_hyperparameters()

@@ -517,3 +517,47 @@ def test_the_unets_pointwise_convolution_is_the_matrix_product(stride, bias):
     x = torch.rand(2, 8, 11, 10, 9)
     assert fast._pointwise(x)
     _assert_same_convolution(ref, fast, x)
+
+
+def test_the_unets_bfloat16_autocast_rounds_only_its_convolutions():
+    """``precision="bf16"``: the same weights give the float32 U-Net's logits and feature maps to
+    bfloat16 rounding (not bit for bit: the convolutions did run in bfloat16), returned as float32,
+    and the parameters' gradients stay float32 and point the same way."""
+    from gnnreg.model.unet import ResidualUNet3D
+
+    torch.manual_seed(0)
+    full = ResidualUNet3D(1, 1, (8, 16))
+    half = ResidualUNet3D(1, 1, (8, 16), precision="bf16")
+    half.load_state_dict(full.state_dict())
+    x = torch.rand(1, 1, 16, 14, 12)
+    (l32, f32), (l16, f16) = full(x), half(x)
+    for a, b in [(l16, l32), *zip(f16, f32, strict=True)]:
+        assert a.dtype == torch.float32 and a.shape == b.shape
+        err = float((a - b).abs().max() / b.abs().max())
+        assert 0 < err < 3e-2, err
+    for logits, features in [(l32, f32), (l16, f16)]:
+        ((logits ** 2).mean() + sum((f ** 2).mean() for f in features)).backward()
+    for p32, p16 in zip(full.parameters(), half.parameters(), strict=True):
+        assert p16.grad.dtype == torch.float32
+        cos = torch.nn.functional.cosine_similarity(p16.grad.flatten(), p32.grad.flatten(), dim=0)
+        assert cos > 0.99, cos
+
+
+def test_unet_precision_auto_follows_the_hardware_and_names_are_checked(monkeypatch):
+    """``auto`` is bfloat16 only where the CPU computes it natively; ``32`` (also as a YAML number)
+    never autocasts; an unknown name is refused, naming the option."""
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.model import unet
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(unet, "_cpu_has_bf16", lambda: False)
+    assert unet.autocast_dtype("auto", cpu) is None
+    assert unet.autocast_dtype("bf16", cpu) is torch.bfloat16
+    monkeypatch.setattr(unet, "_cpu_has_bf16", lambda: True)
+    assert unet.autocast_dtype("auto", cpu) is torch.bfloat16
+    assert unet.autocast_dtype("32", cpu) is None
+    module = GNNRegModule(encoder_channels=[4, 8], unet_precision=32)
+    assert module.network.unet.precision == "32" and module.hparams.unet_precision == 32
+    assert GNNRegModule(encoder_channels=[4, 8], unet_precision="auto").network.unet.precision == "auto"
+    with pytest.raises(ValueError, match="unet_precision"):
+        GNNRegModule(encoder_channels=[4, 8], unet_precision="fp16")

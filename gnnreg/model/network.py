@@ -57,6 +57,8 @@ class CNNGNN(nn.Module):
             ``"normal"`` (our addition, issue 11: each step's displacement projected onto the
             current vertex normals, so the GNN moves the surface but cannot slide vertices along it;
             the correspondence along the surface is then the pose stage's).
+        unet_precision: the U-Net's arithmetic, ``"32"``, ``"bf16"`` or ``"auto"``
+            (:class:`gnnreg.model.unet.ResidualUNet3D`'s ``precision``); the GNN is float32.
 
     ``forward(image, verts, faces, edge_index=None, pose=None)`` takes the image (B, 1, D, H, W),
     the reference mesh in the model frame -- ``verts`` (V, 3) or (B, V, 3) -- and its ``faces`` (F, 3); any
@@ -90,6 +92,7 @@ class CNNGNN(nn.Module):
         propagate_coords: bool = True,
         deep_supervision: bool = False,
         residual: str = "free",
+        unet_precision: str = "32",
     ):
         super().__init__()
         if residual not in RESIDUALS:
@@ -104,7 +107,8 @@ class CNNGNN(nn.Module):
         if global_pose not in ("none", *POSE_MODES):
             raise ValueError(f"global_pose: expected one of {('none', *POSE_MODES)}, got {global_pose!r}")
         self.unet = ResidualUNet3D(
-            1, 1, encoder_channels, decoder_channels, norm=norm, deep_supervision=deep_supervision
+            1, 1, encoder_channels, decoder_channels, norm=norm, deep_supervision=deep_supervision,
+            precision=unet_precision,
         )
         channels = self.unet.feature_channels
         levels = range(len(channels)) if feature_levels is None else feature_levels

@@ -9,6 +9,7 @@ skip connection's size.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import torch
@@ -16,6 +17,33 @@ from torch import nn
 from torch.nn import functional as F
 
 NORMS = ("instance", "batch", "none")
+
+#: the U-Net's arithmetic: float32, bfloat16 autocast, or bfloat16 where the device does it natively
+PRECISIONS = ("32", "bf16", "auto")
+
+
+@functools.cache
+def _cpu_has_bf16() -> bool:
+    try:  # oneDNN's own test for native bfloat16 (AVX512-BF16 / AMX); a private function
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The dtype the U-Net's convolutions run in under ``precision`` on ``device``: ``None`` for
+    float32, ``torch.bfloat16`` for ``"bf16"``, and for ``"auto"`` bfloat16 only where the hardware
+    computes it natively (a CPU with AVX512-BF16 or AMX, a CUDA GPU that supports it; elsewhere
+    bfloat16 is emulated and slower than float32)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unet_precision: expected one of {PRECISIONS}, got {precision!r}")
+    if precision == "32" or device.type not in ("cpu", "cuda"):
+        return None
+    if precision == "auto":
+        native = torch.cuda.is_bf16_supported() if device.type == "cuda" else _cpu_has_bf16()
+        if not native:
+            return None
+    return torch.bfloat16
 
 
 def _norm(kind: str, channels: int) -> nn.Module:
@@ -137,6 +165,11 @@ class ResidualUNet3D(nn.Module):
             levels; ``None`` mirrors the encoder (``encoder_channels[-2::-1]``).
         norm: ``"instance"``, ``"batch"`` or ``"none"``.
         deep_supervision: also predict logits at every decoder level but the finest.
+        precision: ``"32"`` (float32), ``"bf16"`` (the convolutions under bfloat16 autocast) or
+            ``"auto"`` (bfloat16 where the device computes it natively, else float32; see
+            :func:`autocast_dtype`). Parameters, logits and feature maps stay float32 either way,
+            so the GNN, the losses and the optimiser are unchanged; only the convolutions' products
+            round to bfloat16's 8-bit mantissa (accumulated in float32 by oneDNN / cuDNN).
 
     ``forward(x)`` returns ``(logits, features)``: ``logits`` (B, out_channels, D, H, W) and
     ``features``, the maps the GNN may sample, coarse -> fine: ``features[0]`` is the bottleneck
@@ -155,8 +188,12 @@ class ResidualUNet3D(nn.Module):
         decoder_channels: Sequence[int] | None = None,
         norm: str = "instance",
         deep_supervision: bool = False,
+        precision: str = "32",
     ):
         super().__init__()
+        precision = str(precision)  # YAML reads 32 as a number
+        autocast_dtype(precision, torch.device("cpu"))  # validates the name
+        self.precision = precision
         encoder_channels = tuple(int(c) for c in encoder_channels)
         if len(encoder_channels) < 2 or min(encoder_channels) < 1:
             raise ValueError(f"encoder_channels: need >= 2 positive entries, got {encoder_channels}")
@@ -200,6 +237,15 @@ class ResidualUNet3D(nn.Module):
     def forward(self, x: torch.Tensor):
         if x.dim() != 5:
             raise ValueError(f"ResidualUNet3D input: expected (B, C, D, H, W), got shape {tuple(x.shape)}")
+        dtype = autocast_dtype(self.precision, x.device)
+        if dtype is None:
+            return self._forward(x)
+        with torch.autocast(x.device.type, dtype=dtype):
+            out = self._forward(x)
+        logits, features, *aux = out
+        return (logits.float(), [f.float() for f in features], *([[a.float() for a in aux[0]]] if aux else []))
+
+    def _forward(self, x: torch.Tensor):
         skips = []
         for block in self.encoder:
             x = block(x)

@@ -1,0 +1,52 @@
+"""Process-wide settings for CPU throughput, applied by the ``gnnreg`` / ``lightning`` commands.
+
+A 3-D U-Net allocates and frees tensors of hundreds of megabytes on every forward pass (at the
+paper profile a full-resolution 16-channel map of 192 x 192 x 128 voxels is 300 MB in float32).
+glibc's malloc serves every block above 32 MiB with a fresh ``mmap`` and hands it back to the kernel
+on ``free``, so each pass faults in and zeroes those pages again: a paper-size forward on 2 cores
+spent 4-5 s of its 6.6-7.3 s in the kernel (``benchmarks/model_speed.py``). Keeping freed memory in
+the process lets the next pass reuse pages that are already mapped.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+
+# mallopt(3) parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+
+#: set to "system" to keep the C library's own malloc settings
+ENV = "GNNREG_MALLOC"
+
+
+def glibc() -> ctypes.CDLL | None:
+    """The process's C library when it is glibc (the one with ``mallopt``'s parameters above)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return None
+    # glibc names its version; musl or macOS's libc has no gnu_get_libc_version
+    return libc if hasattr(libc, "gnu_get_libc_version") and hasattr(libc, "mallopt") else None
+
+
+def retain_freed_memory() -> bool:
+    """Make glibc's malloc keep freed memory for reuse instead of returning it to the kernel.
+
+    Large blocks come from the heap instead of separate ``mmap`` calls (``M_MMAP_MAX = 0``) and the
+    heap is never trimmed (``M_TRIM_THRESHOLD`` at its maximum), so the resident memory stays at
+    the process's high-water mark (paper-size forward: 2.1-2.3 GiB instead of 1.7 GiB) and a
+    repeated allocation of the same size costs no page faults. Returns whether the settings were
+    applied: ``False`` without glibc (macOS, musl) or when ``GNNREG_MALLOC=system``.
+    """
+    if os.environ.get(ENV, "").strip().lower() == "system":
+        return False
+    libc = glibc()
+    if libc is None:
+        return False
+    mallopt = libc.mallopt
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    mallopt.restype = ctypes.c_int
+    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
