@@ -341,11 +341,15 @@ def run_one(name: str, device: str, repeats: int, crop_override=None, breakdown:
             train: bool = True, fit_steps: int = 6, overrides=()) -> dict:
     import torch
 
-    try:  # what the gnnreg commands do first (an older checkout lacks it)
+    import gnnreg
+
+    retained = False
+    # what the gnnreg commands do first; an older checkout lacks it (and the editable install would
+    # import the current checkout's module in its place)
+    if (Path(gnnreg.__file__).parent / "runtime.py").is_file():
         from gnnreg.runtime import retain_freed_memory
+
         retained = retain_freed_memory()
-    except ImportError:
-        retained = False
     cfg, crop, spacing, module, batch, n_verts = _setup(name, device, crop_override, overrides)
     cuda = device.startswith("cuda")
 

@@ -144,14 +144,15 @@ def match_spatial(x: torch.Tensor, shape: Sequence[int]) -> torch.Tensor:
     return F.pad(x, pad) if any(pad) else x
 
 
-def sampling_layout(feature_map: torch.Tensor) -> torch.Tensor:
+def sampling_layout(feature_map: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
     """``feature_map`` (B, C, D, H, W) in the memory layout the point sampling of Eq. 3 reads
     fastest: on the CPU channels-last (the C values of a voxel side by side, so trilinear
     interpolation of all channels at a point touches 8 cache lines, not 8 per channel; 3x faster
-    ``grid_sample`` forward on a 16 x 96 x 96 x 64 map), elsewhere unchanged. Same values."""
+    ``grid_sample`` forward on a 16 x 96 x 96 x 64 map), elsewhere unchanged. Same values, cast to
+    ``dtype`` when given (in the same copy)."""
     if feature_map.device.type != "cpu":
-        return feature_map
-    return feature_map.contiguous(memory_format=torch.channels_last_3d)
+        return feature_map if dtype is None else feature_map.to(dtype)
+    return feature_map.to(dtype=dtype or feature_map.dtype, memory_format=torch.channels_last_3d)
 
 
 class ResidualUNet3D(nn.Module):
@@ -241,11 +242,11 @@ class ResidualUNet3D(nn.Module):
         if dtype is None:
             return self._forward(x)
         with torch.autocast(x.device.type, dtype=dtype):
-            out = self._forward(x)
-        logits, features, *aux = out
-        return (logits.float(), [f.float() for f in features], *([[a.float() for a in aux[0]]] if aux else []))
+            logits, features, *aux = self._forward(x, layout=False)
+        features = [sampling_layout(f, torch.float32) for f in features]  # one copy: layout and dtype
+        return (logits.float(), features, *([[a.float() for a in aux[0]]] if aux else []))
 
-    def _forward(self, x: torch.Tensor):
+    def _forward(self, x: torch.Tensor, layout: bool = True):
         skips = []
         for block in self.encoder:
             x = block(x)
@@ -256,7 +257,8 @@ class ResidualUNet3D(nn.Module):
             x = block(torch.cat([x, skip], dim=1))
             features.append(x)
         logits = self.head(x)
-        features = [sampling_layout(f) for f in features]
+        if layout:
+            features = [sampling_layout(f) for f in features]
         if self.aux_heads is None:
             return logits, features
         aux = [head(f) for head, f in zip(self.aux_heads, features[1:-1], strict=True)]
