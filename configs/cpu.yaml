@@ -28,6 +28,7 @@ model:
     lambda_part: 3.0    # part-aware Chamfer (issue 11; needs sub-region maps; 0 = the paper's loss)
     reference_landmarks: image   # the reference's points ride on the network's deformation of its own image (mesh = the paper)
     unet_precision: auto   # bfloat16 U-Net where the CPU/GPU does it natively (issue 13; 32 = float32 everywhere)
+    unet_memory_format: channels_last   # faster for this profile's U-Net on the CPU (issue 13; paper: contiguous)
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

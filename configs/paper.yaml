@@ -30,6 +30,7 @@ model:
     lambda_part: 0.0    # the paper's loss; the cpu default's part-aware Chamfer is 3.0 (issue 11)
     reference_landmarks: mesh    # the paper's (v_ref, v_ref + d); the cpu default uses image
     unet_precision: auto   # bfloat16 U-Net where the hardware does it natively (issue 13; 32 = float32)
+    unet_memory_format: contiguous   # channels_last slowed this size's CPU forward (issue 13)
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

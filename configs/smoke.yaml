@@ -26,6 +26,7 @@ model:
     lambda_part: 3.0    # as the cpu profile
     reference_landmarks: image
     unet_precision: auto
+    unet_memory_format: channels_last
     lambda_seg: 1.0
     lambda_chamfer: 1.0
     lambda_norm_inter: 0.01

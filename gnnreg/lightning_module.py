@@ -78,7 +78,9 @@ class GNNRegModule(L.LightningModule):
 
     ``unet_precision``: the U-Net's arithmetic, ``"32"`` (float32, the default), ``"bf16"``
     (bfloat16 autocast) or ``"auto"`` (bfloat16 where the hardware computes it natively), in
-    training and inference alike (:class:`gnnreg.model.unet.ResidualUNet3D`).
+    training and inference alike (:class:`gnnreg.model.unet.ResidualUNet3D`); ``unet_memory_format``
+    its weights' and activations' layout, ``"contiguous"`` or ``"channels_last"`` (which is faster
+    depends on the sizes).
 
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
@@ -119,6 +121,7 @@ class GNNRegModule(L.LightningModule):
         reference_landmarks: str = "mesh",
         residual: str = "free",
         unet_precision: str = "32",
+        unet_memory_format: str = "contiguous",
     ):
         super().__init__()
         self.save_hyperparameters()

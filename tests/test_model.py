@@ -561,3 +561,50 @@ def test_unet_precision_auto_follows_the_hardware_and_names_are_checked(monkeypa
     assert GNNRegModule(encoder_channels=[4, 8], unet_precision="auto").network.unet.precision == "auto"
     with pytest.raises(ValueError, match="unet_precision"):
         GNNRegModule(encoder_channels=[4, 8], unet_precision="fp16")
+
+
+def test_the_unets_channels_last_layout_gives_the_same_outputs_and_gradients():
+    """``memory_format="channels_last"``: weights and activations with the channels innermost, the
+    same logits, feature maps and parameter gradients as the contiguous U-Net to float rounding
+    (float32), including the 1 x 1 x 1 skips and head as the matrix product on channels-last input."""
+    from gnnreg.model.unet import ResidualUNet3D
+
+    torch.manual_seed(0)
+    plain = ResidualUNet3D(1, 1, (4, 8, 16))
+    last = ResidualUNet3D(1, 1, (4, 8, 16), memory_format="channels_last")
+    last.load_state_dict(plain.state_dict())
+    assert last.encoder[1].conv1.weight.is_contiguous(memory_format=torch.channels_last_3d)
+    assert not last.encoder[1].conv1.weight.is_contiguous()
+    x = torch.rand(1, 1, 20, 18, 12)
+    outs = []
+    for net in (plain, last):
+        logits, features = net(x)
+        ((logits ** 2).mean() + sum((f ** 2).mean() for f in features)).backward()
+        outs.append((logits, features))
+    for a, b in [(outs[1][0], outs[0][0]), *zip(outs[1][1], outs[0][1], strict=True)]:
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()))
+    # the scale of the gradients: the 1-channel skip's 1 x 1 x 1 weights feed an instance norm that
+    # cancels their scale, so their gradient is float noise around 0 and only an absolute bound fits
+    scale = max(float(p.grad.abs().max()) for p in plain.parameters())
+    for (name, p), q in zip(plain.named_parameters(), last.parameters(), strict=True):
+        torch.testing.assert_close(q.grad, p.grad, rtol=1e-4, atol=1e-5 * scale,
+                                   msg=lambda m, name=name: f"{name}: {m}")
+    with pytest.raises(ValueError, match="unet_memory_format"):
+        ResidualUNet3D(1, 1, (4, 8), memory_format="nhwc")
+
+
+@pytest.mark.parametrize("stride, bias", [(1, True), (2, False)])
+def test_the_unets_pointwise_convolution_on_channels_last_input(stride, bias):
+    """The matrix-product path of a 1 x 1 x 1 convolution on a channels-last volume (voxel rows
+    times W^T): ``nn.Conv3d``'s outputs and gradients, and a channels-last result."""
+    from torch import nn
+
+    from gnnreg.model.unet import Conv3d
+
+    torch.manual_seed(2)
+    ref, fast = nn.Conv3d(8, 3, 1, stride=stride, bias=bias), Conv3d(8, 3, 1, stride=stride, bias=bias)
+    x = torch.rand(1, 8, 11, 10, 9).contiguous(memory_format=torch.channels_last_3d)
+    assert fast._pointwise(x)
+    fast.load_state_dict(ref.state_dict())
+    assert fast(x).is_contiguous(memory_format=torch.channels_last_3d)
+    _assert_same_convolution(ref, fast, x)

@@ -59,6 +59,7 @@ class CNNGNN(nn.Module):
             the correspondence along the surface is then the pose stage's).
         unet_precision: the U-Net's arithmetic, ``"32"``, ``"bf16"`` or ``"auto"``
             (:class:`gnnreg.model.unet.ResidualUNet3D`'s ``precision``); the GNN is float32.
+        unet_memory_format: ``"contiguous"`` or ``"channels_last"`` (its ``memory_format``).
 
     ``forward(image, verts, faces, edge_index=None, pose=None)`` takes the image (B, 1, D, H, W),
     the reference mesh in the model frame -- ``verts`` (V, 3) or (B, V, 3) -- and its ``faces`` (F, 3); any
@@ -93,6 +94,7 @@ class CNNGNN(nn.Module):
         deep_supervision: bool = False,
         residual: str = "free",
         unet_precision: str = "32",
+        unet_memory_format: str = "contiguous",
     ):
         super().__init__()
         if residual not in RESIDUALS:
@@ -108,7 +110,7 @@ class CNNGNN(nn.Module):
             raise ValueError(f"global_pose: expected one of {('none', *POSE_MODES)}, got {global_pose!r}")
         self.unet = ResidualUNet3D(
             1, 1, encoder_channels, decoder_channels, norm=norm, deep_supervision=deep_supervision,
-            precision=unet_precision,
+            precision=unet_precision, memory_format=unet_memory_format,
         )
         channels = self.unet.feature_channels
         levels = range(len(channels)) if feature_levels is None else feature_levels

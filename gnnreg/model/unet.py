@@ -20,6 +20,8 @@ NORMS = ("instance", "batch", "none")
 
 #: the U-Net's arithmetic: float32, bfloat16 autocast, or bfloat16 where the device does it natively
 PRECISIONS = ("32", "bf16", "auto")
+#: the memory layout of the U-Net's convolution weights and activations
+MEMORY_FORMATS = {"contiguous": torch.contiguous_format, "channels_last": torch.channels_last_3d}
 
 
 @functools.cache
@@ -76,8 +78,16 @@ class Conv3d(nn.Conv3d):
 
     def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if self._pointwise(x):
+            w = weight.reshape(weight.shape[0], weight.shape[1])
+            if x.is_contiguous(memory_format=torch.channels_last_3d) and not x.is_contiguous():
+                # channels innermost: the voxels' rows times W^T, and the result stays channels-last
+                rows = x.permute(0, 2, 3, 4, 1)[:, ::self.stride[0], ::self.stride[1], ::self.stride[2]]
+                out = torch.matmul(rows, w.t())
+                if bias is not None:
+                    out = out + bias
+                return out.permute(0, 4, 1, 2, 3)
             x = x[:, :, ::self.stride[0], ::self.stride[1], ::self.stride[2]]
-            out = torch.matmul(weight.reshape(weight.shape[0], weight.shape[1]), x.reshape(*x.shape[:2], -1))
+            out = torch.matmul(w, x.reshape(*x.shape[:2], -1))
             if bias is not None:
                 out = out + bias[:, None]
             return out.reshape(x.shape[0], weight.shape[0], *x.shape[2:])
@@ -171,6 +181,11 @@ class ResidualUNet3D(nn.Module):
             :func:`autocast_dtype`). Parameters, logits and feature maps stay float32 either way,
             so the GNN, the losses and the optimiser are unchanged; only the convolutions' products
             round to bfloat16's 8-bit mantissa (accumulated in float32 by oneDNN / cuDNN).
+        memory_format: ``"contiguous"`` (N, C, D, H, W) or ``"channels_last"`` (the convolution
+            weights and the activations with the channels innermost). Same values to float
+            rounding; which is faster depends on the sizes (benchmarks/model_speed.py): on 2 CPU
+            cores in bfloat16 channels-last took the cpu profile's U-Net forward + backward from
+            ~0.12 to ~0.09 s but the paper-size forward from 4.1 to 5.7 s.
 
     ``forward(x)`` returns ``(logits, features)``: ``logits`` (B, out_channels, D, H, W) and
     ``features``, the maps the GNN may sample, coarse -> fine: ``features[0]`` is the bottleneck
@@ -190,8 +205,12 @@ class ResidualUNet3D(nn.Module):
         norm: str = "instance",
         deep_supervision: bool = False,
         precision: str = "32",
+        memory_format: str = "contiguous",
     ):
         super().__init__()
+        if memory_format not in MEMORY_FORMATS:
+            raise ValueError(f"unet_memory_format: expected one of {tuple(MEMORY_FORMATS)}, got {memory_format!r}")
+        self.memory_format = MEMORY_FORMATS[memory_format]
         precision = str(precision)  # YAML reads 32 as a number
         autocast_dtype(precision, torch.device("cpu"))  # validates the name
         self.precision = precision
@@ -229,6 +248,7 @@ class ResidualUNet3D(nn.Module):
             if self.deep_supervision
             else None
         )
+        self.to(memory_format=self.memory_format)  # the 5-D convolution weights; a no-op for contiguous
 
     @property
     def feature_channels(self) -> tuple[int, ...]:
@@ -238,6 +258,7 @@ class ResidualUNet3D(nn.Module):
     def forward(self, x: torch.Tensor):
         if x.dim() != 5:
             raise ValueError(f"ResidualUNet3D input: expected (B, C, D, H, W), got shape {tuple(x.shape)}")
+        x = x.contiguous(memory_format=self.memory_format)
         dtype = autocast_dtype(self.precision, x.device)
         if dtype is None:
             return self._forward(x)
