@@ -11,7 +11,6 @@ the process lets the next pass reuse pages that are already mapped.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 
 # mallopt(3) parameters (malloc.h)
@@ -23,9 +22,10 @@ ENV = "GNNREG_MALLOC"
 
 
 def glibc() -> ctypes.CDLL | None:
-    """The process's C library when it is glibc (the one with ``mallopt``'s parameters above)."""
+    """The process's C library when it is glibc (the one with ``mallopt``'s parameters above):
+    the symbols already loaded into this process, so no library search at start-up."""
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc = ctypes.CDLL(None)
     except OSError:
         return None
     # glibc names its version; musl or macOS's libc has no gnu_get_libc_version
