@@ -519,6 +519,13 @@ def test_the_unets_pointwise_convolution_is_the_matrix_product(stride, bias):
     _assert_same_convolution(ref, fast, x)
 
 
+def _unet_forward_backward(net, x):
+    """``net``'s logits and feature maps on ``x``, after back-propagating a loss of all of them."""
+    logits, features = net(x)
+    ((logits ** 2).mean() + sum((f ** 2).mean() for f in features)).backward()
+    return logits, features
+
+
 def test_the_unets_bfloat16_autocast_rounds_only_its_convolutions():
     """``precision="bf16"``: the same weights give the float32 U-Net's logits and feature maps to
     bfloat16 rounding (not bit for bit: the convolutions did run in bfloat16), returned as float32,
@@ -530,13 +537,11 @@ def test_the_unets_bfloat16_autocast_rounds_only_its_convolutions():
     half = ResidualUNet3D(1, 1, (8, 16), precision="bf16")
     half.load_state_dict(full.state_dict())
     x = torch.rand(1, 1, 16, 14, 12)
-    (l32, f32), (l16, f16) = full(x), half(x)
+    (l32, f32), (l16, f16) = _unet_forward_backward(full, x), _unet_forward_backward(half, x)
     for a, b in [(l16, l32), *zip(f16, f32, strict=True)]:
         assert a.dtype == torch.float32 and a.shape == b.shape
         err = float((a - b).abs().max() / b.abs().max())
         assert 0 < err < 3e-2, err
-    for logits, features in [(l32, f32), (l16, f16)]:
-        ((logits ** 2).mean() + sum((f ** 2).mean() for f in features)).backward()
     for p32, p16 in zip(full.parameters(), half.parameters(), strict=True):
         assert p16.grad.dtype == torch.float32
         cos = torch.nn.functional.cosine_similarity(p16.grad.flatten(), p32.grad.flatten(), dim=0)
@@ -576,12 +581,8 @@ def test_the_unets_channels_last_layout_gives_the_same_outputs_and_gradients():
     assert last.encoder[1].conv1.weight.is_contiguous(memory_format=torch.channels_last_3d)
     assert not last.encoder[1].conv1.weight.is_contiguous()
     x = torch.rand(1, 1, 20, 18, 12)
-    outs = []
-    for net in (plain, last):
-        logits, features = net(x)
-        ((logits ** 2).mean() + sum((f ** 2).mean() for f in features)).backward()
-        outs.append((logits, features))
-    for a, b in [(outs[1][0], outs[0][0]), *zip(outs[1][1], outs[0][1], strict=True)]:
+    (l_plain, f_plain), (l_last, f_last) = _unet_forward_backward(plain, x), _unet_forward_backward(last, x)
+    for a, b in [(l_last, l_plain), *zip(f_last, f_plain, strict=True)]:
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()))
     # the scale of the gradients: the 1-channel skip's 1 x 1 x 1 weights feed an instance norm that
     # cancels their scale, so their gradient is float noise around 0 and only an absolute bound fits

@@ -79,14 +79,14 @@ class Conv3d(nn.Conv3d):
     def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if self._pointwise(x):
             w = weight.reshape(weight.shape[0], weight.shape[1])
-            if x.is_contiguous(memory_format=torch.channels_last_3d) and not x.is_contiguous():
+            channels_last = x.is_contiguous(memory_format=torch.channels_last_3d) and not x.is_contiguous()
+            x = x[:, :, ::self.stride[0], ::self.stride[1], ::self.stride[2]]
+            if channels_last:
                 # channels innermost: the voxels' rows times W^T, and the result stays channels-last
-                rows = x.permute(0, 2, 3, 4, 1)[:, ::self.stride[0], ::self.stride[1], ::self.stride[2]]
-                out = torch.matmul(rows, w.t())
+                out = torch.matmul(x.permute(0, 2, 3, 4, 1), w.t())
                 if bias is not None:
                     out = out + bias
                 return out.permute(0, 4, 1, 2, 3)
-            x = x[:, :, ::self.stride[0], ::self.stride[1], ::self.stride[2]]
             out = torch.matmul(w, x.reshape(*x.shape[:2], -1))
             if bias is not None:
                 out = out + bias[:, None]
