@@ -21,7 +21,10 @@ The labels are not manual ground truth (TotalSegmentator's are its model's outpu
 Then the pairs of issue 11 (TotalSegmentator L1 -> L2, ..., L4 -> L5 and TPTBox L3 -> TotalSegmentator
 L3): TRE-pair (mm, mean over the 10 sub-region centroids) of Ours (pairwise through the reference,
 Sec. 2), of Affine ICP of the two U-Net masks' surfaces and of the two given masks' (issue 11's
-floor), and of aligning the two given masks' centroids. Each vertebra's 10 target points are the
+floor), of aligning the two given masks' centroids, and, where the NiftyReg binaries are installed
+(``make install-baselines``), of NiftyReg ``reg_f3d`` with SSD and with NMI between the two
+network crops (centres aligned, :class:`gnnreg.baselines.methods.NiftyRegMethod`, as in the
+evaluation; ``--no-niftyreg`` leaves them out). Each vertebra's 10 target points are the
 centroids of its ground-truth surface's vertices per sub-region, as for the phantoms; the labels come
 from the planes that ``gnnreg subregions propose`` proposes (:func:`data_modules.subregions.propose_labels`,
 unreviewed) on every vertebra alike, so the pairs compare like with like.
@@ -84,6 +87,7 @@ class RealVertebra:
     points: np.ndarray        # (10, 3) sub-region centroids, SUBREGIONS order
     centroid: np.ndarray      # of the given mask, world mm
     seg: object               # gnnreg.registration.inference.Segmentation
+    item: dict                # the network's crop (data_modules.dataset.crop_item), for the image baselines
     unet_surface: tuple[np.ndarray, np.ndarray] | None  # the U-Net mask's (verts, normals), world mm
 
 
@@ -116,6 +120,7 @@ def evaluate_case(model, case: RealCase, vertebrae: dict | None = None) -> list[
 
 def real_vertebra(model, labels, sample, seg) -> RealVertebra:
     """The ground truth and the model's outputs of one prepared real vertebra."""
+    from data_modules.dataset import crop_item
     from data_modules.preprocess import SUBREGIONS, available_targets
     from data_modules.subregions import propose_labels
     from gnnreg.mesh import frames
@@ -137,14 +142,18 @@ def real_vertebra(model, labels, sample, seg) -> RealVertebra:
         normals = found[1] @ m2w[:3, :3].T  # a similarity: normals rotate
         unet = frames.apply_affine(m2w, found[0]), normals / np.linalg.norm(normals, axis=1, keepdims=True)
     return RealVertebra(np.asarray(sample.verts, np.float64), np.asarray(sample.normals, np.float64),
-                        np.stack([targets[n] for n in SUBREGIONS]), centroid, seg, unet)
+                        np.stack([targets[n] for n in SUBREGIONS]), centroid, seg,
+                        crop_item(sample, cfg.crop_size, cfg.spacing), unet)
 
 
-def pair_tre(vertebrae: dict) -> list[dict]:
-    """TRE-pair (mm, mean over the sub-regions) of each method on each of :data:`PAIRS` present."""
+def pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> list[dict]:
+    """TRE-pair (mm, mean over the sub-regions) of each method on each of :data:`PAIRS` present;
+    ``image_methods``: pairwise :class:`gnnreg.registration.methods.RegistrationMethod` s run on
+    the two network crops (a column each, under the method's ``name``); ``phi``: Ours' interpolator
+    (the model's :class:`gnnreg.registration.phi.Phi`; default the paper's)."""
     from gnnreg.mesh import icp
     from gnnreg.registration.correspondence import pairwise_through_reference
-    from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
+    from gnnreg.registration.phi import Phi
 
     def tre(mapped, truth):
         return float(np.linalg.norm(mapped - truth, axis=1).mean())
@@ -157,13 +166,15 @@ def pair_tre(vertebrae: dict) -> list[dict]:
         zero = np.zeros_like(s.seg.verts_world)  # R = (v_t1, v_t2): the reference's position cancels
         src, dst = pairwise_through_reference(zero, s.seg.verts_world, t.seg.verts_world)
         row = {"pair": f"{s_key[0]} {s_key[1]} -> {t_key[0]} {t_key[1]}",
-               "Ours": tre(PiecewiseLinearInterpolator(src, dst)(s.points).points, t.points)}
+               "Ours": tre((phi or Phi())(src, dst)(s.points).points, t.points)}
         if s.unet_surface is not None and t.unet_surface is not None:
             fit = icp.fit_pose(s.unet_surface[0], *t.unet_surface[:1], "affine", target_normals=t.unet_surface[1])
             row["Affine ICP"] = tre(icp.apply(fit.affine, s.points), t.points)
         fit = icp.fit_pose(s.verts, t.verts, "affine", target_normals=t.normals)
         row["Affine ICP (GT masks)"] = tre(icp.apply(fit.affine, s.points), t.points)
         row["centre alignment"] = tre(s.points + (t.centroid - s.centroid), t.points)
+        for method in image_methods:
+            row[method.name] = tre(method.pairwise(s.item, t.item)(s.points).points, t.points)
         rows.append(row)
     return rows
 
@@ -172,11 +183,13 @@ PAIR_METHODS = ("Ours", "Affine ICP", "Affine ICP (GT masks)", "centre alignment
 
 
 def format_pairs(rows: list[dict]) -> str:
-    lines = ["| pair | " + " | ".join(PAIR_METHODS) + " |", "|---|" + "---|" * len(PAIR_METHODS)]
+    methods = list(PAIR_METHODS) + [m for r in rows for m in r if m not in PAIR_METHODS and m != "pair"]
+    methods = list(dict.fromkeys(methods))
+    lines = ["| pair | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for r in rows:
-        lines.append(f"| {r['pair']} | " + " | ".join(f"{r[m]:.2f}" if m in r else "-" for m in PAIR_METHODS) + " |")
+        lines.append(f"| {r['pair']} | " + " | ".join(f"{r[m]:.2f}" if m in r else "-" for m in methods) + " |")
     if rows:
-        means = [np.mean([r[m] for r in rows if m in r]) if any(m in r for r in rows) else np.nan for m in PAIR_METHODS]
+        means = [np.mean([r[m] for r in rows if m in r]) if any(m in r for r in rows) else np.nan for m in methods]
         lines.append("| mean | " + " | ".join(f"{v:.2f}" for v in means) + " |")
     return "\n".join(lines)
 
@@ -194,10 +207,26 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def niftyreg_methods(threads: int) -> tuple:
+    """NiftyReg-SSD and -NMI as the evaluation runs them (pairwise only), or () with a note when
+    the binaries are not installed."""
+    from gnnreg.baselines import niftyreg as nr
+    from gnnreg.baselines.methods import NiftyRegMethod
+
+    try:
+        nr.find_binaries()
+    except nr.NiftyRegNotFound:
+        print("NiftyReg columns left out: its binaries are not installed (make install-baselines)")
+        return ()
+    return tuple(NiftyRegMethod(None, similarity, threads=threads) for similarity in ("ssd", "nmi"))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", type=Path, help="a phantom-trained gnnreg checkpoint (.ckpt)")
     p.add_argument("--real", type=Path, default=REAL, help=f"real data folder (default {REAL})")
+    p.add_argument("--no-niftyreg", action="store_true", help="leave out the NiftyReg columns")
+    p.add_argument("--threads", type=int, default=2, help="NiftyReg's OpenMP threads (default 2)")
     args = p.parse_args(argv)
     cases = real_cases(args.real)
     if not cases:
@@ -213,7 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = [row for case in cases for row in evaluate_case(model, case, vertebrae)]
     print(format_table(rows))
     print("\nTRE-pair (mm, mean of the 10 sub-region centroids; proposed sub-region labels):")
-    print(format_pairs(pair_tre(vertebrae)))
+    print(f"Ours' Phi: {model.phi.kind}" + (f", smoothing {model.phi.smoothing:g}" if model.phi.smoothing else ""))
+    print(format_pairs(pair_tre(vertebrae, () if args.no_niftyreg else niftyreg_methods(args.threads), model.phi)))
     return 0
 
 

@@ -94,7 +94,7 @@ def main() -> None:
             pairs = list(itertools.permutations(range(n), 2))
             if name == "Ours":
                 method._cache.clear()
-                method._triangulations.clear()
+                method._bases.clear()
                 t = time.perf_counter()
                 for i, j in pairs:
                     method.pairwise(items[i], items[j])(items[i]["targets"].double().numpy())

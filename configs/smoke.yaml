@@ -25,6 +25,8 @@ model:
     pose_target: gt     # training-time ICP target: the ground-truth surface (or: predicted)
     lambda_part: 3.0    # as the cpu profile
     reference_landmarks: image
+    interpolator: thin_plate     # as the cpu profile
+    interpolator_smoothing: 20.0
     unet_precision: auto
     unet_memory_format: channels_last
     lambda_seg: 1.0

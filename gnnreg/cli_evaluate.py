@@ -46,6 +46,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--n-pairs", type=int, default=100, help="random ordered test pairs for TRE-pair (paper: 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random pairs")
     p.add_argument("--wandb", action="store_true", help="log tables and figures to wandb (offline by default)")
+    p.add_argument("--interpolator", choices=["piecewise_linear", "thin_plate"], default=None,
+                   help="carry Ours' points with this Phi, not the checkpoint's own (the paper's: piecewise_linear)")
+    p.add_argument("--interpolator-smoothing", type=float, default=None,
+                   help="the thin-plate Phi's smoothing per vertex pair (with --interpolator thin_plate)")
     return p
 
 
@@ -58,11 +62,18 @@ def cmd_evaluate(argv: list[str]) -> int:
         parser().error("give at least one --checkpoint, --niftyreg, --affine-icp or --centre-alignment")
     if args.name and len(args.name) != len(args.checkpoint):
         parser().error("--name must be given once per --checkpoint")
+    if args.interpolator_smoothing is not None and args.interpolator != "thin_plate":
+        parser().error("--interpolator-smoothing needs --interpolator thin_plate")
+    phi = None
+    if args.interpolator is not None:
+        from gnnreg.registration.phi import Phi
+
+        phi = Phi(args.interpolator, args.interpolator_smoothing or 0.0)
     rep = run_evaluation(args.config, args.out, checkpoints=args.checkpoint, names=args.name,
                          niftyreg=args.niftyreg, niftyreg_threads=args.niftyreg_threads,
                          niftyreg_affine_init=args.niftyreg_affine_init, centre_alignment=args.centre_alignment,
                          affine_icp=args.affine_icp,
                          split=args.split, n_pairs=args.n_pairs, seed=args.seed, wandb=args.wandb,
-                         data_overrides=data_overrides)
+                         data_overrides=data_overrides, phi=phi)
     print_report(rep, args.out)
     return 0

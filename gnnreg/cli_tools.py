@@ -226,7 +226,7 @@ def cmd_transfer(argv: list[str]) -> int:
     target = segment(model, tgt_volume, tgt_centre)
     if not from_reference:
         source = segment(model, src_volume, src_centre)
-    moved = carry_points(points.points, reference_world, target, source)
+    moved = carry_points(points.points, reference_world, target, source, model.phi)
     flags = {"outside_hull": moved.outside_hull,
              "outside_image": ~inside_image(moved.points, tgt_volume, args.image_margin_mm)}
     summary = {"source": str(args.source), "target": str(args.target), "checkpoint": str(args.checkpoint),

@@ -20,6 +20,7 @@ from gnnreg.model import CNNGNN
 from gnnreg.model.pose_stage import PoseResult, PoseStage
 from gnnreg.model.reference import ReferenceState
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, triangulate
+from gnnreg.registration.phi import Phi
 
 #: what carries the reference's own points to a target (see ``reference_landmarks``)
 REFERENCE_LANDMARKS = ("mesh", "image")
@@ -122,9 +123,12 @@ class GNNRegModule(L.LightningModule):
         residual: str = "free",
         unet_precision: str = "32",
         unet_memory_format: str = "contiguous",
+        interpolator: str = "piecewise_linear",
+        interpolator_smoothing: float = 0.0,
     ):
         super().__init__()
         self.save_hyperparameters()
+        self.phi = Phi(interpolator, interpolator_smoothing)  # how points ride on the correspondence
         if reference_landmarks not in REFERENCE_LANDMARKS:
             raise ValueError(f"reference_landmarks: expected one of {REFERENCE_LANDMARKS}, got {reference_landmarks!r}")
         if pose_target not in ("gt", "predicted"):
@@ -365,8 +369,8 @@ class GNNRegModule(L.LightningModule):
                    "assd": point_set_assd(pred_world, gt_world)}
             ref = self.reference
             if ref.targets_world is not None and "targets" in batch:
-                src, tri = self._landmarks()
-                moved = PiecewiseLinearInterpolator(src, pred_world, triangulation=tri)(ref.targets_world).points
+                src, basis = self._landmarks()
+                moved = self.phi(src, pred_world, basis)(ref.targets_world).points
                 names = batch["target_names"][b]
                 truth = batch["targets"][b].numpy()
                 errors = [np.linalg.norm(moved[ref.target_names.index(n)] - truth[i])
@@ -376,14 +380,14 @@ class GNNRegModule(L.LightningModule):
         return rows
 
     def _landmarks(self):
-        """(the landmark frame, its Delaunay) that carry the reference's target points in
-        :meth:`evaluate_batch`, as the evaluation does (``reference_landmarks``); with ``"image"``
-        computed once per validation / test epoch, since it depends on the weights."""
-        if self.hparams.reference_landmarks == "mesh":
+        """(the landmark frame, its ``Phi`` basis) that carry the reference's target points in
+        :meth:`evaluate_batch`, as the evaluation does (``reference_landmarks``, ``interpolator``);
+        with ``"image"`` computed once per validation / test epoch, since it depends on the weights."""
+        if self.hparams.reference_landmarks == "mesh" and self.phi.kind == "piecewise_linear":
             return self.reference.verts_world, self._reference_triangulation(self.reference)
         if self._epoch_landmarks is None:
             src = self.landmark_frame()
-            self._epoch_landmarks = (src, triangulate(src))
+            self._epoch_landmarks = (src, self.phi.basis(src))
         return self._epoch_landmarks
 
     def on_validation_epoch_start(self) -> None:

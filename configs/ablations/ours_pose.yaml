@@ -8,3 +8,5 @@ model:
     pose_target: gt
     lambda_part: 0.0
     reference_landmarks: mesh
+    interpolator: piecewise_linear
+    interpolator_smoothing: 0.0

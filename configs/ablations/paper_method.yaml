@@ -1,8 +1,10 @@
 # The paper's method (Table 3's eight rows start from it): no classical pose stage before the GNN
-# and no part-aware Chamfer, and the reference's points carried from the reference mesh, whatever the
-# profile's default (configs/cpu.yaml turns all three to ours; issue 11). The runner applies this file before each paper row's own override.
+# and no part-aware Chamfer, the reference's points carried from the reference mesh and Sec. 2's
+# piecewise linear Phi, whatever the profile's default (configs/cpu.yaml turns all four to ours; issue 11). The runner applies this file before each paper row's own override.
 model:
   init_args:
     pose_init: none
     lambda_part: 0.0
     reference_landmarks: mesh
+    interpolator: piecewise_linear
+    interpolator_smoothing: 0.0

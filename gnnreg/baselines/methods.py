@@ -71,15 +71,16 @@ class NiftyRegMethod(RegistrationMethod):
     ``reg_f3d`` with ``similarity`` (``"ssd"`` as in the paper, or ``"nmi"``), ``bending_energy``,
     an optional ``reg_aladin`` affine initialisation and ``threads`` OpenMP threads, and keeps only
     the dense deformation field in memory. The reference mask is resampled nearest-neighbour onto
-    the target grid (``reg_resample -inter 0``).
+    the target grid (``reg_resample -inter 0``). ``reference=None`` makes a pairwise-only method
+    (its :meth:`reference_to_target` refuses), e.g. for pairs outside any data module.
     """
 
-    def __init__(self, reference: ReferenceImage, similarity: Literal["ssd", "nmi"] = "ssd",
+    def __init__(self, reference: ReferenceImage | None, similarity: Literal["ssd", "nmi"] = "ssd",
                  bending_energy: float = 0.001, affine_init: bool = False, threads: int = 1,
                  workdir: str | Path | None = None, extra_args: tuple[str, ...] = (), name: str | None = None):
         if similarity not in ("ssd", "nmi"):
             raise ValueError(f"NiftyRegMethod: similarity must be 'ssd' or 'nmi', got {similarity!r}")
-        if reference.verts_world is None:
+        if reference is not None and reference.verts_world is None:
             raise ValueError("NiftyRegMethod: the reference has no mesh vertices")
         self.reference = reference
         self.similarity = similarity
@@ -111,6 +112,8 @@ class NiftyRegMethod(RegistrationMethod):
 
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         ref = self.reference
+        if ref is None:
+            raise ValueError(f"{self.name}: built without a reference (pairwise only)")
         with self._tempdir() as name:
             tmp = Path(name)
             result = self._register(target, ref.item(), tmp)

@@ -24,12 +24,13 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
                    niftyreg_affine_init: bool = False, centre_alignment: bool = False,
                    affine_icp: Sequence[str] = (), split: str = "test",
                    n_pairs: int = 100, seed: int = 0, wandb: bool = False,
-                   data_overrides: Sequence[str] = ()) -> dict:
+                   data_overrides: Sequence[str] = (), phi=None) -> dict:
     """Evaluate each checkpoint (row name ``names[k]``, default: the model's own), NiftyReg with each
     similarity in ``niftyreg``, Affine ICP on each surface in ``affine_icp`` (``unet``: the first
     checkpoint's U-Net masks; ``gt``: the label masks; :mod:`gnnreg.registration.affine_icp`) and,
     with ``centre_alignment``, the no-registration floor on the
-    ``split`` of ``config``'s data (``data_overrides``: ``--data.KEY VALUE`` pairs); write the run
+    ``split`` of ``config``'s data (``data_overrides``: ``--data.KEY VALUE`` pairs), every CNN-GNN
+    checkpoint with ``phi`` (a :class:`gnnreg.registration.phi.Phi`) instead of its own when given; write the run
     folder ``out`` and return :func:`~gnnreg.evaluation.report.write_report`'s dict. Raises
     ``ValueError``/``FileNotFoundError`` naming the file on bad input."""
     import numpy as np
@@ -52,6 +53,8 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
     methods, versions, segmenters = [], {}, []
     for k, ckpt in enumerate(checkpoints):
         module = load_module(ckpt)
+        if phi is not None and hasattr(module, "phi"):
+            module.phi = phi
         check_compatible(module, dm, ckpt)
         _check_same_reference(module, dm, ckpt)
         methods.append(module.registration_method(dm, name=names[k] if names else None))
@@ -87,7 +90,8 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
         os.environ.setdefault("WANDB_MODE", "offline")
         run = wandb_lib.init(project="gnnreg", name=f"evaluate-{out.name}", dir=str(out), job_type="evaluate")
     info = run_info(seed) | {"checkpoints": [str(c) for c in checkpoints], "config": str(config), "split": split,
-                             "n_items": len(items), "method_versions": versions}
+                             "n_items": len(items), "method_versions": versions,
+                             "interpolator": None if phi is None else {"kind": phi.kind, "smoothing": phi.smoothing}}
     rep = write_report(results, out, items, reference, ref.faces, [m.name for m in methods], info, run)
     if run is not None:
         run.finish()

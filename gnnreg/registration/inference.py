@@ -21,8 +21,9 @@ closed surface, ray parity along the grid's last axis, which an affine map prese
 resampled, so there is no second interpolation and no choice between nearest and linear: each
 original voxel gets the exact inside/outside answer of the predicted surface.
 
-Points. Phi (:class:`~gnnreg.registration.interpolator.PiecewiseLinearInterpolator`) over the
-paper's correspondences (Sec. 2, :mod:`gnnreg.registration.correspondence`):
+Points. The model's Phi (:mod:`gnnreg.registration.phi`: the paper's piecewise linear interpolator,
+or the smoothing thin-plate spline) over the paper's correspondences (Sec. 2,
+:mod:`gnnreg.registration.correspondence`):
 reference -> image ``(v_ref, v_ref + d)``, image 1 -> image 2 through the reference
 ``(v_t1, v_t1 - d_t1 + d_t2)``.
 """
@@ -51,7 +52,8 @@ from gnnreg.mesh import frames
 from gnnreg.mesh.voxelize import mesh_to_mask
 from gnnreg.registration.checkpoint import load_module
 from gnnreg.registration.correspondence import pairwise_through_reference, reference_to_target
-from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, TransferResult
+from gnnreg.registration.interpolator import TransferResult
+from gnnreg.registration.phi import Phi
 
 __all__ = ["LABEL_NAMES", "InferenceConfig", "Segmentation", "TrainedModel", "carry_points", "inside_image",
            "load_model", "mesh_mask", "prepare_crop", "segment",
@@ -105,6 +107,11 @@ class TrainedModel:
         """World vertices that carry the reference's own points (the module's ``reference_landmarks``)."""
         frame = getattr(self.module, "landmark_frame", None)
         return self.module.reference.verts_world if frame is None else frame()
+
+    @property
+    def phi(self) -> Phi:
+        """The module's ``Phi`` (its ``interpolator``; the paper's piecewise linear one if it has none)."""
+        return getattr(self.module, "phi", None) or Phi()
 
 
 def _run_data_settings(checkpoint: Path, spacing: float) -> tuple[dict, str]:
@@ -264,14 +271,15 @@ def mesh_mask(verts_world: np.ndarray, faces: np.ndarray, affine: np.ndarray, sh
 
 
 def carry_points(points: np.ndarray, reference_world: np.ndarray, target: Segmentation,
-                 source: Segmentation | None = None) -> TransferResult:
-    """Carry world points into ``target``'s image with Phi: from the reference's world frame when
-    ``source`` is None (``R = (v_ref, v_ref + d)``), else from ``source``'s image through the
-    reference (``R = (v_t1, v_t1 - d_t1 + d_t2)``, Sec. 2). Points outside the source hull are
-    extrapolated and flagged (``outside_hull``)."""
+                 source: Segmentation | None = None, phi: Phi | None = None) -> TransferResult:
+    """Carry world points into ``target``'s image with ``phi`` (a model's :class:`Phi`; default the
+    paper's piecewise linear one): from the reference's world frame when ``source`` is None
+    (``R = (v_ref, v_ref + d)``), else from ``source``'s image through the reference
+    (``R = (v_t1, v_t1 - d_t1 + d_t2)``, Sec. 2). Points outside the source hull are extrapolated
+    and flagged (``outside_hull``)."""
     d_t2 = target.verts_world - reference_world
     if source is None:
         src, dst = reference_to_target(reference_world, d_t2)
     else:
         src, dst = pairwise_through_reference(reference_world, source.verts_world - reference_world, d_t2)
-    return PiecewiseLinearInterpolator(src, dst)(points)
+    return (phi or Phi())(src, dst)(points)

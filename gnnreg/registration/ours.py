@@ -12,13 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.spatial import Delaunay
 
 from data_modules.reference import reference_from_mask
 from gnnreg.evaluation.metrics import dice
 from gnnreg.mesh import frames
 from gnnreg.model.reference import ReferenceState
-from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, triangulate
 from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod, mesh_mask_on_crop
 
 
@@ -37,9 +35,10 @@ class GNNRegMethod(RegistrationMethod):
         self.spacing = float(spacing)
         self.name = name
         self._cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
-        # Delaunay of each deformed mesh (the source of all its pairs) and of the reference: N of
-        # them for the N^2 pairs, not one per pair
-        self._triangulations: dict[object, Delaunay] = {}
+        self.phi = module.phi  # the model's Phi (interpolator)
+        # Phi's basis (Delaunay, or the factorised thin-plate system) of each deformed mesh (the
+        # source of all its pairs) and of the reference: N of them for the N^2 pairs, not one per pair
+        self._bases: dict[object, object] = {}
         self._landmarks: np.ndarray | None = None
 
     @torch.inference_mode()
@@ -59,10 +58,10 @@ class GNNRegMethod(RegistrationMethod):
             self._cache[key] = self.deform(item)
         return self._cache[key]
 
-    def _triangulation(self, key, src: np.ndarray) -> Delaunay:
-        if key not in self._triangulations:
-            self._triangulations[key] = triangulate(src)
-        return self._triangulations[key]
+    def _basis(self, key, src: np.ndarray):
+        if key not in self._bases:
+            self._bases[key] = self.phi.basis(src)
+        return self._bases[key]
 
     def landmark_frame(self) -> np.ndarray:
         """The world vertices that carry the reference's points (the model's
@@ -75,15 +74,15 @@ class GNNRegMethod(RegistrationMethod):
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         pred_world, logits = self._predict(target)
         src = self.landmark_frame()
-        phi = PiecewiseLinearInterpolator(src, pred_world, triangulation=self._triangulation("landmarks", src))
+        phi = self.phi(src, pred_world, self._basis("landmarks", src))
         mask = mesh_mask_on_crop(target, pred_world, self.reference.faces.cpu().numpy(), self.crop_size, self.spacing)
         gt = target["mask"][0].numpy() > 0.5
         return ReferenceToTarget(mask, pred_world, phi, {"dice_cnn": dice(logits > 0, gt)})
 
     def pairwise(self, source: dict, target: dict) -> PointTransfer:
         src = self._predict(source)[0]
-        tri = self._triangulation((source["case"], source["vertebra"]), src)
-        return PiecewiseLinearInterpolator(src, self._predict(target)[0], triangulation=tri)
+        basis = self._basis((source["case"], source["vertebra"]), src)
+        return self.phi(src, self._predict(target)[0], basis)
 
 
 class DirectPairwiseMethod(GNNRegMethod):
@@ -106,7 +105,7 @@ class DirectPairwiseMethod(GNNRegMethod):
         src_model = frames.apply_affine(np.linalg.inv(source["model_to_world"].double().numpy()), src_world)
         moved, _ = self.deform(target, torch.as_tensor(src_model, dtype=torch.float32),
                                torch.as_tensor(np.asarray(mesh.faces), dtype=torch.long))
-        return PiecewiseLinearInterpolator(src_world, moved)
+        return self.phi(src_world, moved)
 
 
 class PredictedSurfacePairwiseMethod(GNNRegMethod):
@@ -123,4 +122,4 @@ class PredictedSurfacePairwiseMethod(GNNRegMethod):
         src_world = self._predict(source)[0]
         src_model = frames.apply_affine(np.linalg.inv(source["model_to_world"].double().numpy()), src_world)
         moved, _ = self.deform(target, torch.as_tensor(src_model, dtype=torch.float32), self.reference.faces.cpu())
-        return PiecewiseLinearInterpolator(src_world, moved)
+        return self.phi(src_world, moved)

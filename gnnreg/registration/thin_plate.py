@@ -1,0 +1,121 @@
+"""A smoothing thin-plate spline ``Phi`` over the vertex pairs (our alternative to Sec. 2's
+piecewise linear interpolator; not in the paper).
+
+The paper's ``Phi`` (:class:`gnnreg.registration.interpolator.PiecewiseLinearInterpolator`) is exact
+at every vertex pair, so each pair's error (a vertex that slid along the surface) enters the
+carried points unfiltered: an interior point such as a sub-region centroid is interpolated from the
+four corners of its Delaunay tetrahedron, often vertices of distant parts. This one fits the
+displacement ``d_i = dst_i - src_i`` with a polyharmonic spline that trades exactness for
+smoothness,
+
+    f = argmin  1/N sum_i |f(src_i) - d_i|^2  +  s * ||f||_K^2,
+    f(p) = sum_i w_i phi(|p - src_i|) + c_0 + C p,       phi(r) = r^2 log r,
+
+with the affine part ``(c_0, C)`` free (not penalised), so any affine map of the source points is
+reproduced exactly, at every smoothing. Its solution is the linear system
+
+    [K + N s I   P] [w]   [d]
+    [P^T         0] [c] = [0],        K_ij = phi(|src_i - src_j|),  P_i = (1, src_i),
+
+(``scipy.interpolate.RBFInterpolator`` with ``kernel="thin_plate_spline"``, ``degree=1`` and
+``smoothing = N s`` solves the same one; ``tests/test_thin_plate.py`` checks the two agree). ``s``
+(``smoothing``, mm^2 per unit of the kernel's norm) is per vertex pair, so the same value smooths a
+1.5k-vertex mesh and a 6k-vertex mesh of the same vertebra alike; ``s = 0`` interpolates.
+
+The matrix depends on the source points only, so :class:`ThinPlateBasis` factorises it once and every
+map out of the same source (all N pairs of one deformed mesh, or all targets of the reference) is
+one triangular solve. Points outside the source's convex hull are extrapolated by the spline (it
+tends to its affine part) and flagged in :attr:`TransferResult.outside_hull`, as Sec. 2's ``Phi``
+flags its fallback.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import lu_factor, lu_solve
+from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial.distance import cdist
+
+from gnnreg.registration.correspondence import as_points
+from gnnreg.registration.interpolator import DegenerateCorrespondenceError, TransferResult
+
+__all__ = ["ThinPlateBasis", "ThinPlateInterpolator"]
+
+
+def _kernel(r: np.ndarray) -> np.ndarray:
+    """``phi(r) = r^2 log r`` with ``phi(0) = 0``."""
+    out = np.zeros_like(r)
+    pos = r > 0
+    out[pos] = r[pos] ** 2 * np.log(r[pos])
+    return out
+
+
+class ThinPlateBasis:
+    """The factorised system of one source point set (N, 3) at one ``smoothing`` (see the module
+    docstring); :meth:`fit` gives the interpolator for a set of destination points."""
+
+    def __init__(self, src, smoothing: float):
+        self.src = as_points(src, "src")
+        if not np.isfinite(smoothing) or smoothing < 0:
+            raise ValueError(f"smoothing: must be finite and >= 0, got {smoothing}")
+        n = len(self.src)
+        if n < 4:
+            raise DegenerateCorrespondenceError(f"src: need at least 4 points, got {n}")
+        self.smoothing = float(smoothing)
+        # the affine part in centred, scaled coordinates: the same span, a better-conditioned system
+        self.shift = self.src.mean(axis=0)
+        self.scale = float(np.abs(self.src - self.shift).max()) or 1.0
+        poly = self._poly(self.src)
+        if np.linalg.matrix_rank(poly) < 4:
+            raise DegenerateCorrespondenceError("src: the points are coplanar or collinear (they span no volume)")
+        system = np.zeros((n + 4, n + 4))
+        system[:n, :n] = _kernel(cdist(self.src, self.src))
+        system[np.arange(n), np.arange(n)] += n * self.smoothing
+        system[:n, n:] = poly
+        system[n:, :n] = poly.T
+        self._lu = lu_factor(system, check_finite=False)
+        try:
+            self._hull = ConvexHull(self.src).equations
+        except QhullError as err:  # pragma: no cover - rank-4 points always have a hull
+            raise DegenerateCorrespondenceError(f"src: no convex hull ({err})") from err
+
+    def _poly(self, points: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.ones((len(points), 1)), (points - self.shift) / self.scale], axis=1)
+
+    def fit(self, dst) -> ThinPlateInterpolator:
+        """``Phi`` from this basis's source points to ``dst`` (N, 3)."""
+        dst = as_points(dst, "dst", n=len(self.src))
+        rhs = np.zeros((len(self.src) + 4, 3))
+        rhs[: len(self.src)] = dst - self.src
+        coef = lu_solve(self._lu, rhs, check_finite=False)
+        return ThinPlateInterpolator(self, dst, coef[: len(self.src)], coef[len(self.src):])
+
+    def outside(self, points: np.ndarray) -> np.ndarray:
+        """Whether each point (M, 3) lies outside the source's convex hull."""
+        return (points @ self._hull[:, :3].T + self._hull[:, 3]).max(axis=1) > 1e-9
+
+
+class ThinPlateInterpolator:
+    """The smoothing thin-plate ``Phi`` of one vertex-pair set: call it on points (M, 3) (or one
+    point (3,)) for a :class:`TransferResult`. Build it with :meth:`ThinPlateBasis.fit`, or
+    directly from ``src``, ``dst`` and ``smoothing``."""
+
+    def __init__(self, basis: ThinPlateBasis, dst: np.ndarray, weights: np.ndarray, affine: np.ndarray):
+        self.basis = basis
+        self.src = basis.src
+        self.dst = dst
+        self.weights = weights      # (N, 3) kernel weights w
+        self.affine = affine        # (4, 3) the affine part's coefficients in the basis's coordinates
+
+    @classmethod
+    def from_pairs(cls, src, dst, smoothing: float) -> ThinPlateInterpolator:
+        return ThinPlateBasis(src, smoothing).fit(dst)
+
+    def displacement(self, points: np.ndarray) -> np.ndarray:
+        """``f(p)`` (M, 3) at points (M, 3)."""
+        return _kernel(cdist(points, self.src)) @ self.weights + self.basis._poly(points) @ self.affine
+
+    def __call__(self, points) -> TransferResult:
+        pts = np.asarray(points, dtype=np.float64)
+        pts = as_points(pts.reshape(1, 3) if pts.shape == (3,) else pts, "points")
+        return TransferResult(pts + self.displacement(pts), self.basis.outside(pts))

@@ -1,0 +1,134 @@
+"""The smoothing thin-plate Phi (gnnreg.registration.thin_plate) and the interpolator choice (phi)."""
+
+import numpy as np
+import pytest
+from scipy.interpolate import RBFInterpolator
+
+from gnnreg.registration.interpolator import DegenerateCorrespondenceError, PiecewiseLinearInterpolator
+from gnnreg.registration.phi import Phi
+from gnnreg.registration.thin_plate import ThinPlateBasis, ThinPlateInterpolator
+
+
+def _sphere(n: int, radius: float = 20.0, seed: int = 0) -> np.ndarray:
+    """Points on an ellipsoid's surface (mm), like a mesh's vertices: no interior points."""
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))
+    return radius * u / np.linalg.norm(u, axis=1, keepdims=True) * np.array([1.0, 0.8, 0.6])
+
+
+def _affine(points: np.ndarray) -> np.ndarray:
+    a = np.array([[1.1, 0.1, -0.05], [-0.08, 0.95, 0.12], [0.03, -0.1, 1.05]])
+    return points @ a.T + np.array([3.0, -2.0, 5.0])
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 0.5, 20.0])
+def test_agrees_with_scipy_rbf(smoothing):
+    """The same system as scipy's RBFInterpolator (thin_plate_spline, degree 1, smoothing N s)."""
+    rng = np.random.default_rng(1)
+    src = _sphere(300)
+    dst = src + rng.normal(scale=1.5, size=src.shape) + np.sin(src[:, [1, 2, 0]] / 7.0)
+    query = rng.uniform(-25, 25, size=(50, 3))
+    ours = ThinPlateInterpolator.from_pairs(src, dst, smoothing)(query).points
+    scipy = query + RBFInterpolator(src, dst - src, kernel="thin_plate_spline", degree=1,
+                                    smoothing=len(src) * smoothing)(query)
+    np.testing.assert_allclose(ours, scipy, atol=1e-7)
+
+
+def test_interpolates_without_smoothing_and_smooths_with_it():
+    rng = np.random.default_rng(2)
+    src = _sphere(200)
+    dst = src + rng.normal(scale=1.0, size=src.shape)
+    exact = ThinPlateInterpolator.from_pairs(src, dst, 0.0)(src).points
+    np.testing.assert_allclose(exact, dst, atol=1e-6)
+    smooth = ThinPlateInterpolator.from_pairs(src, dst, 20.0)(src).points
+    assert np.abs(smooth - dst).max() > 0.3  # no longer exact at the noisy pairs
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 20.0, 1e6])
+def test_reproduces_an_affine_map_everywhere(smoothing):
+    src = _sphere(150, seed=3)
+    phi = ThinPlateInterpolator.from_pairs(src, _affine(src), smoothing)
+    query = np.array([[0.0, 0.0, 0.0], [5.0, -3.0, 2.0], [60.0, 0.0, 0.0]])  # the last far outside the hull
+    out = phi(query)
+    np.testing.assert_allclose(out.points, _affine(query), atol=1e-6)
+    assert out.outside_hull.tolist() == [False, False, True]
+
+
+def test_smoothing_filters_vertex_noise_that_the_piecewise_linear_phi_carries():
+    """An affine correspondence whose vertices slid by noise: the interior points carried by the
+    smoothed spline are closer to the true map than Sec. 2's exact interpolator's."""
+    rng = np.random.default_rng(40)  # not the sphere's seed: noise independent of the positions
+    src = _sphere(1000, seed=4)
+    noisy = _affine(src) + rng.normal(scale=1.5, size=src.shape)
+    interior = rng.uniform(-8, 8, size=(40, 3)) * np.array([1.0, 0.8, 0.6])
+    truth = _affine(interior)
+    err_pl = np.linalg.norm(PiecewiseLinearInterpolator(src, noisy)(interior).points - truth, axis=1).mean()
+    err_tps = np.linalg.norm(ThinPlateInterpolator.from_pairs(src, noisy, 20.0)(interior).points - truth,
+                             axis=1).mean()
+    assert err_tps < 0.5 * err_pl
+
+
+def test_one_basis_serves_every_destination():
+    src = _sphere(120, seed=5)
+    basis = ThinPlateBasis(src, 5.0)
+    query = np.random.default_rng(5).uniform(-10, 10, size=(7, 3))
+    for k in range(3):
+        dst = src + np.random.default_rng(10 + k).normal(size=src.shape)
+        np.testing.assert_array_equal(basis.fit(dst)(query).points,
+                                      ThinPlateInterpolator.from_pairs(src, dst, 5.0)(query).points)
+
+
+def test_degenerate_and_bad_input():
+    flat = np.c_[np.random.default_rng(6).normal(size=(20, 2)), np.zeros(20)]
+    with pytest.raises(DegenerateCorrespondenceError, match="coplanar"):
+        ThinPlateBasis(flat, 1.0)
+    with pytest.raises(DegenerateCorrespondenceError, match="at least 4"):
+        ThinPlateBasis(np.eye(3), 1.0)
+    with pytest.raises(ValueError, match="smoothing"):
+        ThinPlateBasis(_sphere(10), -1.0)
+
+
+def test_phi_choice():
+    src = _sphere(100, seed=7)
+    dst = _affine(src) + np.random.default_rng(7).normal(scale=0.5, size=src.shape)
+    p = np.array([[1.0, 2.0, -1.0]])
+    paper = Phi()
+    assert paper.kind == "piecewise_linear"
+    np.testing.assert_array_equal(paper(src, dst, paper.basis(src))(p).points,
+                                  PiecewiseLinearInterpolator(src, dst)(p).points)
+    tps = Phi("thin_plate", 3.0)
+    np.testing.assert_array_equal(tps(src, dst, tps.basis(src))(p).points,
+                                  ThinPlateInterpolator.from_pairs(src, dst, 3.0)(p).points)
+    with pytest.raises(ValueError, match="not the thin-plate system"):
+        tps(src, dst, Phi("thin_plate", 4.0).basis(src))
+    with pytest.raises(ValueError, match="interpolator"):
+        Phi("nearest")
+    with pytest.raises(ValueError, match="needs interpolator 'thin_plate'"):
+        Phi("piecewise_linear", 1.0)
+    assert Phi.of({}) == Phi()  # checkpoints from before the option
+    assert Phi.of({"interpolator": "thin_plate", "interpolator_smoothing": 20}) == Phi("thin_plate", 20.0)
+
+
+def test_a_model_carries_its_interpolator():
+    """The choice is a model hyperparameter (stored in checkpoints); ``transfer``'s carry_points uses it."""
+    from types import SimpleNamespace
+
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.registration.inference import carry_points
+
+    small = dict(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1)
+    assert GNNRegModule(**small).phi == Phi()
+    module = GNNRegModule(**small, interpolator="thin_plate", interpolator_smoothing=5.0)
+    assert module.phi == Phi("thin_plate", 5.0) and module.hparams.interpolator == "thin_plate"
+    with pytest.raises(ValueError, match="interpolator"):
+        GNNRegModule(**small, interpolator="nearest")
+    ref = _sphere(80, seed=8)
+    rng = np.random.default_rng(8)
+    t1, t2 = (SimpleNamespace(verts_world=_affine(ref) + rng.normal(size=ref.shape)) for _ in range(2))
+    p = np.array([[0.5, -1.0, 2.0]])
+    np.testing.assert_allclose(carry_points(p, ref, t2, t1, module.phi).points,
+                               ThinPlateInterpolator.from_pairs(t1.verts_world, t2.verts_world, 5.0)(p).points)
+    np.testing.assert_allclose(carry_points(p, ref, t2, None, module.phi).points,
+                               ThinPlateInterpolator.from_pairs(ref, t2.verts_world, 5.0)(p).points)
+    np.testing.assert_allclose(carry_points(p, ref, t2).points,  # no phi: the paper's
+                               PiecewiseLinearInterpolator(ref, t2.verts_world)(p).points)
