@@ -87,8 +87,8 @@ class RealVertebra:
     points: np.ndarray        # (10, 3) sub-region centroids, SUBREGIONS order
     centroid: np.ndarray      # of the given mask, world mm
     seg: object               # gnnreg.registration.inference.Segmentation
-    item: dict                # the network's crop (data_modules.dataset.crop_item), for the image baselines
     unet_surface: tuple[np.ndarray, np.ndarray] | None  # the U-Net mask's (verts, normals), world mm
+    item: dict | None = None  # the network's crop (data_modules.dataset.crop_item), for the image baselines
 
 
 def evaluate_case(model, case: RealCase, vertebrae: dict | None = None) -> list[dict]:
@@ -142,8 +142,8 @@ def real_vertebra(model, labels, sample, seg) -> RealVertebra:
         normals = found[1] @ m2w[:3, :3].T  # a similarity: normals rotate
         unet = frames.apply_affine(m2w, found[0]), normals / np.linalg.norm(normals, axis=1, keepdims=True)
     return RealVertebra(np.asarray(sample.verts, np.float64), np.asarray(sample.normals, np.float64),
-                        np.stack([targets[n] for n in SUBREGIONS]), centroid, seg,
-                        crop_item(sample, cfg.crop_size, cfg.spacing), unet)
+                        np.stack([targets[n] for n in SUBREGIONS]), centroid, seg, unet,
+                        crop_item(sample, cfg.crop_size, cfg.spacing))
 
 
 def pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> list[dict]:

@@ -55,6 +55,7 @@ data:
     crop_size: [56, 56, 32]
     margin: 2
     crop_centre: bbox   # the vertebra's bounding-box centre (or: centroid)
+    reference_choice: medoid   # the training vertebra the others differ least from after an affine fit (or: random)
     reference_vertices: 1500
     reference_smoothing: 30
     split: {train: 0.7, val: 0.1, test: 0.2}

@@ -57,6 +57,7 @@ data:
     crop_size: [192, 192, 128]   # (R, A, S) voxels: the paper's 128 x 192 x 192, 128 along S
     margin: 8
     crop_centre: bbox   # the vertebra's bounding-box centre (or: centroid)
+    reference_choice: medoid   # the paper: "one training vertebra", which one unsaid (or: random)
     reference_vertices: 6000
     reference_smoothing: 30
     split: {train: 24, val: 0, test: 11}   # subjects (normalised): the paper's 24 / 11, no val set

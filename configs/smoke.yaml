@@ -53,6 +53,7 @@ data:
     crop_size: [32, 32, 22]
     margin: 1
     crop_centre: bbox   # the vertebra's bounding-box centre (or: centroid)
+    reference_choice: random   # 3 training vertebrae: the cpu profile's medoid search has little to choose from
     reference_vertices: 0   # no decimation: 3 mm surfaces are small already
     reference_smoothing: 30
     split: {train: 3, val: 1, test: 2}   # subject counts, normalised: 6 phantoms -> 3/1/2

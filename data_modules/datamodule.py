@@ -21,8 +21,12 @@ from data_modules.preprocess import SKIP_WARNING, PreprocessConfig, cut_warning,
 from data_modules.records import CaseRecord
 from data_modules.reference import ReferenceMesh, build_reference
 from data_modules.splits import split_subjects
+from gnnreg.atomic import atomic_write
 
 log = logging.getLogger(__name__)
+
+#: how the reference vertebra is chosen when no ``reference_case`` is given
+REFERENCE_CHOICES = ("random", "medoid")
 
 
 class VertebraDataModule(L.LightningDataModule):
@@ -43,7 +47,12 @@ class VertebraDataModule(L.LightningDataModule):
             instead of skipping it with a warning.
         vertebrae: names to use (e.g. ``[L1, L2, L3, L4, L5]``); ``None`` = every complete one.
         reference_case / reference_vertebra: the training vertebra whose surface becomes the
-            reference mesh; ``None`` = drawn from the training split with ``seed``.
+            reference mesh; ``None`` = chosen by ``reference_choice``.
+        reference_choice: ``random`` (drawn from the training split with ``seed``) or ``medoid``
+            (the training vertebra the others differ least from after an affine fit,
+            :func:`data_modules.reference.medoid`; among at most
+            :data:`~data_modules.reference.MEDOID_MAX_VERTEBRAE` drawn with ``seed``; the choice is
+            cached).
         reference_vertices: vertex count of the decimated reference mesh.
         reference_smoothing: Laplacian smoothing iterations of the reference surface.
         split: subject fractions per split; ``seed`` draws it.
@@ -70,6 +79,7 @@ class VertebraDataModule(L.LightningDataModule):
         vertebrae: list[str] | None = None,
         reference_case: str | None = None,
         reference_vertebra: str | None = None,
+        reference_choice: str = "random",
         reference_vertices: int = 1500,
         reference_smoothing: int = 30,
         split: dict[str, float] | None = None,
@@ -93,6 +103,9 @@ class VertebraDataModule(L.LightningDataModule):
         self.vertebrae = list(vertebrae) if vertebrae else None
         self.reference_case = reference_case
         self.reference_vertebra = reference_vertebra
+        if reference_choice not in REFERENCE_CHOICES:
+            raise ValueError(f"reference_choice: expected one of {REFERENCE_CHOICES}, got {reference_choice!r}")
+        self.reference_choice = reference_choice
         self.reference_vertices = int(reference_vertices)
         self.reference_smoothing = int(reference_smoothing)
         self.split = dict(split or {"train": 0.7, "val": 0.1, "test": 0.2})
@@ -169,6 +182,8 @@ class VertebraDataModule(L.LightningDataModule):
     def _reference_source(self) -> Path:
         train = self.samples["train"]
         if self.reference_case is None:
+            if self.reference_choice == "medoid":
+                return self._medoid_source(train)
             return train[int(np.random.default_rng(self.seed).integers(len(train)))]
         for path in train:
             s = path.name.split(".")[0]
@@ -177,6 +192,31 @@ class VertebraDataModule(L.LightningDataModule):
                 return path
         raise DataError(self.root, f"reference case {self.reference_case!r} "
                                    f"(vertebra {self.reference_vertebra}) is not in the training split")
+
+    def _medoid_source(self, train: list[Path]) -> Path:
+        """The medoid training vertebra (:func:`data_modules.reference.medoid`), cached by the
+        prepared samples' names (which carry their preprocessing keys)."""
+        import json
+
+        from data_modules.reference import MEDOID_MAX_VERTEBRAE, medoid
+
+        pool = sorted(train, key=lambda p: p.name)
+        if len(pool) > MEDOID_MAX_VERTEBRAE:
+            pick = np.random.default_rng(self.seed).choice(len(pool), MEDOID_MAX_VERTEBRAE, replace=False)
+            pool = [pool[i] for i in sorted(pick)]
+        names = [p.name for p in pool]
+        path = self.cache.root / "references" / f"medoid.{digest([names, 'affine icp residual v1'])}.json"
+        if path.is_file():
+            chosen = json.loads(path.read_text()).get("medoid")
+            for p in pool:
+                if p.name == chosen:
+                    return p
+        samples = [load_sample(p) for p in pool]
+        best, scores = medoid([s.verts for s in samples], [s.normals for s in samples])
+        with atomic_write(path) as tmp:
+            tmp.write_text(json.dumps({"medoid": names[best], "mean_residual_mm": dict(zip(names, scores.tolist(),
+                                                                                           strict=True))}, indent=1))
+        return pool[best]
 
     def _reference(self, source: Path | None = None) -> ReferenceMesh:
         source = source or self._reference_source()

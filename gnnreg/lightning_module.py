@@ -143,7 +143,8 @@ class GNNRegModule(L.LightningModule):
         # (case, vertebra, reference) -> (world-frame pose, PoseFit): see _gt_poses
         self._pose_cache: dict[tuple, tuple[np.ndarray, object]] = {}
         self._target_weights: dict[int, tuple] = {}  # per reference: Phi's corners and weights of its targets
-        self._triangulations: dict[int, object] = {}  # per reference: the Delaunay every Phi out of it shares
+        # per reference: the Delaunay every Phi out of it shares (and, keyed (reference, Phi), a thin-plate basis)
+        self._triangulations: dict[object, object] = {}
         self._epoch_landmarks: tuple | None = None  # this evaluation epoch's landmark frame (reference_landmarks)
 
     # ----------------------------------------------------------------- reference mesh
@@ -383,8 +384,14 @@ class GNNRegModule(L.LightningModule):
         """(the landmark frame, its ``Phi`` basis) that carry the reference's target points in
         :meth:`evaluate_batch`, as the evaluation does (``reference_landmarks``, ``interpolator``);
         with ``"image"`` computed once per validation / test epoch, since it depends on the weights."""
-        if self.hparams.reference_landmarks == "mesh" and self.phi.kind == "piecewise_linear":
-            return self.reference.verts_world, self._reference_triangulation(self.reference)
+        if self.hparams.reference_landmarks == "mesh":
+            ref = self.reference
+            if self.phi.kind == "piecewise_linear":
+                return ref.verts_world, self._reference_triangulation(ref)
+            key = (id(ref), self.phi)
+            if key not in self._triangulations:
+                self._triangulations[key] = self.phi.basis(ref.verts_world)
+            return ref.verts_world, self._triangulations[key]
         if self._epoch_landmarks is None:
             src = self.landmark_frame()
             self._epoch_landmarks = (src, self.phi.basis(src))

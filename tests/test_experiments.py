@@ -41,7 +41,8 @@ EXPECTED_CHANGES = {
                     "data.init_args.augment_scale": 0.05},
     "ours_pose": {"model.init_args.pose_init": "affine"},
     "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 3.0,
-                       "model.init_args.reference_landmarks": "image"},
+                       "model.init_args.reference_landmarks": "image", "model.init_args.interpolator": "thin_plate",
+                       "model.init_args.interpolator_smoothing": 20.0},
 }
 
 
@@ -94,9 +95,11 @@ def test_each_ablation_changes_exactly_its_keys(profile):
     # whatever the default)
     assert base["model.init_args.pose_init"] == "none" and base["model.init_args.lambda_part"] == 0.0
     assert base["model.init_args.reference_landmarks"] == "mesh"
+    assert base["model.init_args.interpolator"] == "piecewise_linear"
     changed = {k for k in set(base) | set(profile_cfg) if base.get(k) != profile_cfg.get(k)}
     assert changed <= {"model.init_args.pose_init", "model.init_args.lambda_part",
-                       "model.init_args.reference_landmarks"}
+                       "model.init_args.reference_landmarks", "model.init_args.interpolator",
+                       "model.init_args.interpolator_smoothing"}
     for exp in registry.ABLATIONS:
         cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
         assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}

@@ -16,6 +16,7 @@ data:
     spacing: 0.5
     crop_size: [192, 192, 128]
     margin: 8
+    reference_choice: medoid
     reference_vertices: 6000
     reference_smoothing: 30
     split: {train: 24, test: 11}

@@ -13,6 +13,7 @@ data:
     spacing: 0.5
     crop_size: [192, 192, 128]
     margin: 8
+    reference_choice: medoid
     reference_vertices: 6000
     split: {train: 0.7, val: 0.1, test: 0.2}
     seed: 0

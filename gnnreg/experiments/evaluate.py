@@ -113,7 +113,8 @@ def _check_same_reference(module, dm, ckpt) -> None:
         raise ValueError(f"{ckpt}: the checkpoint's reference mesh ({len(mine)} vertices) is not this data's "
                          f"reference ({len(data)} vertices, {dm.root}): TRE-reference would compare different "
                          "references. Add the training reference case to the data and set "
-                         "--data.reference_case (and a split that keeps it in train)")
+                         "--data.reference_case (and a split that keeps it in train); a model trained with "
+                         "the other reference_choice than the config's needs --data.reference_choice random|medoid")
 
 
 def print_report(rep: dict, out: str | Path) -> None:
