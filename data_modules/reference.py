@@ -113,8 +113,9 @@ def medoid(surfaces, normals, *, trim: float = 0.1) -> tuple[int, np.ndarray]:
     fitting it onto them by affine ICP (:func:`gnnreg.mesh.icp.fit_pose`, point-to-plane, the pose
     stage's fit): the non-affine shape difference the GNN would have to deform away. The paper
     takes the reference from "one training vertebra" without saying which; the medoid keeps it
-    away from an atypical one (on the demo's phantoms the seed's draw was the least typical of 17,
-    mean residual 1.67 mm against the medoid's 1.43)."""
+    away from an atypical one (on the demo's phantoms the seed's draw was the least typical of 17:
+    mean residual 2.23 mm against the medoid's 2.02 and the others' 2.03-2.16, on the 800 points
+    per surface the fits are scored on)."""
     from gnnreg.mesh import icp
 
     pts = [np.asarray(s, dtype=np.float64) - np.asarray(s, dtype=np.float64).mean(axis=0) for s in surfaces]
