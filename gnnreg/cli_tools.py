@@ -230,7 +230,8 @@ def cmd_transfer(argv: list[str]) -> int:
     flags = {"outside_hull": moved.outside_hull,
              "outside_image": ~inside_image(moved.points, tgt_volume, args.image_margin_mm)}
     summary = {"source": str(args.source), "target": str(args.target), "checkpoint": str(args.checkpoint),
-               "method": "reference -> target" if from_reference else "source -> reference -> target (Sec. 2)"}
+               "method": "reference -> target" if from_reference else "source -> reference -> target (Sec. 2)",
+               "interpolator": {"kind": model.phi.kind, "smoothing": model.phi.smoothing}}
     poses = {"target": target.pose} | ({} if from_reference else {"source": source.pose})
     if any(poses.values()):
         summary["pose_stage"] = poses

@@ -86,6 +86,10 @@ def test_degenerate_and_bad_input():
         ThinPlateBasis(np.eye(3), 1.0)
     with pytest.raises(ValueError, match="smoothing"):
         ThinPlateBasis(_sphere(10), -1.0)
+    twice = np.concatenate([_sphere(30), _sphere(30)[:5]])
+    with pytest.raises(DegenerateCorrespondenceError, match="repeated points"):
+        ThinPlateBasis(twice, 0.0)
+    assert np.isfinite(ThinPlateBasis(twice, 1.0).fit(twice + 1.0)(np.zeros(3)).points).all()  # smoothing copes
 
 
 def test_phi_choice():

@@ -271,8 +271,10 @@ def test_transfer_between_two_phantoms_csv_and_markups(ckpt, phantom_root, tmp_p
     assert cmd_transfer([*common, "--points", str(tmp_path / "p.mrk.json"), "--out", str(tmp_path / "o.mrk.json")]) == 0
     moved = csv_points(tmp_path / "o.csv")
     np.testing.assert_allclose(read_points(tmp_path / "o.mrk.json").points, moved, atol=1e-9)
-    poses = json.loads((tmp_path / "o.mrk.json").read_text())["gnnreg"]["pose_stage"]
+    summary = json.loads((tmp_path / "o.mrk.json").read_text())["gnnreg"]
+    poses = summary["pose_stage"]
     assert set(poses) == {"source", "target"} and all(p.startswith("pose ") for p in poses.values())
+    assert summary["interpolator"] == {"kind": "thin_plate", "smoothing": 20.0}  # the smoke profile's Phi
     ours = np.linalg.norm(moved - b["truth"], axis=1).mean()
     centres = np.linalg.norm(a["truth"] + (b["centre"] - a["centre"]) - b["truth"], axis=1).mean()
     unmoved = np.linalg.norm(a["truth"] - b["truth"], axis=1).mean()

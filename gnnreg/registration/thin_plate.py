@@ -62,6 +62,9 @@ class ThinPlateBasis:
         if n < 4:
             raise DegenerateCorrespondenceError(f"src: need at least 4 points, got {n}")
         self.smoothing = float(smoothing)
+        if self.smoothing == 0 and len(np.unique(self.src, axis=0)) < n:
+            raise DegenerateCorrespondenceError("src: repeated points cannot be interpolated exactly (smoothing 0); "
+                                                "give a positive smoothing")
         # the affine part in centred, scaled coordinates: the same span, a better-conditioned system
         self.shift = self.src.mean(axis=0)
         self.scale = float(np.abs(self.src - self.shift).max()) or 1.0
