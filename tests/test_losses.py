@@ -572,3 +572,22 @@ def test_composite_part_term_is_off_by_default_and_adds_lambda_part_times_its_st
     assert total.item() == pytest.approx(expected, rel=1e-10) and w["part"] == 2.0
     with pytest.raises(ValueError, match="sub-region labels"):
         CompositeLoss(lambda_part=1.0)(step, **case)
+
+
+@pytest.mark.parametrize("method", ["kdtree", "cdist"])
+def test_same_label_nearest_is_the_nearest_of_each_label(method):
+    """Both search paths of the part-aware Chamfer give, for every point, its nearest point of the
+    same label in the other set (checked against a search per label)."""
+    from scipy.spatial import cKDTree
+
+    from gnnreg.losses.chamfer import same_label_nearest
+
+    rng = np.random.default_rng(12)
+    a, b = rng.normal(scale=20.0, size=(300, 3)), rng.normal(scale=20.0, size=(200, 3))
+    la, lb = rng.integers(1, 6, 300), rng.integers(1, 6, 200)
+    b_to_a, a_to_b = same_label_nearest(torch.as_tensor(a), torch.as_tensor(la), torch.as_tensor(b),
+                                        torch.as_tensor(lb), method)
+    for k in range(1, 6):
+        ia, ib = np.flatnonzero(la == k), np.flatnonzero(lb == k)
+        np.testing.assert_array_equal(b_to_a.numpy()[ib], ia[cKDTree(a[ia]).query(b[ib])[1]])
+        np.testing.assert_array_equal(a_to_b.numpy()[ia], ib[cKDTree(b[ib]).query(a[ia])[1]])

@@ -160,8 +160,46 @@ def part_chamfer(
     shared = sorted(set(pred_labels[pred_labels > 0].tolist()) & set(gt_labels[gt_labels > 0].tolist()))
     if not shared:
         raise ValueError("part_chamfer: the two meshes share no sub-region label")
-    terms = []
-    for k in shared:
-        p, g = pred_labels == k, gt_labels == k
-        terms.append(curvature_weighted_chamfer(pred_verts[p], gt_verts[g], gt_weights[g]))
-    return torch.stack(terms).mean()
+    # all parts at once: each point's nearest neighbour among the other mesh's points of its own part
+    # (one search per direction instead of one per part), then the per-part means by scatter
+    parts = torch.as_tensor(shared, dtype=pred_labels.dtype, device=pred_labels.device)
+    p_keep, g_keep = torch.isin(pred_labels, parts), torch.isin(gt_labels, parts.to(gt_labels.device))
+    pv, pl = pred_verts[p_keep], pred_labels[p_keep]
+    gv, gl, gw = gt_verts[g_keep], gt_labels[g_keep].to(pl.device), gt_weights[g_keep].to(pred_verts.dtype)
+    gt_to_pred, pred_to_gt = same_label_nearest(pv, pl, gv, gl)
+    gt_sq = gw * ((gv - pv[gt_to_pred]) ** 2).sum(-1)
+    pred_sq = gw[pred_to_gt] * ((pv - gv[pred_to_gt]) ** 2).sum(-1)
+    k = len(shared)
+    gi, pi = torch.searchsorted(parts, gl), torch.searchsorted(parts, pl)
+    gt_mean = gt_sq.new_zeros(k).index_add(0, gi, gt_sq) / torch.bincount(gi, minlength=k).to(gt_sq.dtype)
+    pred_mean = pred_sq.new_zeros(k).index_add(0, pi, pred_sq) / torch.bincount(pi, minlength=k).to(pred_sq.dtype)
+    return (gt_mean + pred_mean).mean()
+
+
+@torch.no_grad()
+def same_label_nearest(a: torch.Tensor, a_labels: torch.Tensor, b: torch.Tensor, b_labels: torch.Tensor,
+                       method: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """``(b_to_a, a_to_b)``: for every point of ``b`` (U, 3) the index of the nearest point of ``a``
+    (V, 3) with the same label, and the reverse; every label must occur in both sets.
+
+    On the CPU one k-d tree per direction over the points lifted to 4-D, (x, y, z, L * label) with L
+    larger than the sets' whole extent, so a point of another label is always farther than any of
+    its own (exact: the same neighbours as a search per label); elsewhere brute force with the other
+    labels' distances masked to infinity. ``method`` as :func:`nearest_index`'s."""
+    if method not in NEAREST_METHODS:
+        raise ValueError(f"method: expected one of {NEAREST_METHODS}, got {method!r}")
+    on_cpu = a.device.type == "cpu" and b.device.type == "cpu"
+    if method == "kdtree" or (method == "auto" and on_cpu and bool(torch.isfinite(a).all())
+                              and bool(torch.isfinite(b).all())):
+        pa, pb = a.detach().double().numpy(), b.detach().double().numpy()
+        both = np.concatenate([pa, pb])
+        lift = 4.0 * (float((both.max(axis=0) - both.min(axis=0)).max()) + 1.0)
+        qa = np.concatenate([pa, lift * a_labels.cpu().double().numpy()[:, None]], axis=1)
+        qb = np.concatenate([pb, lift * b_labels.cpu().double().numpy()[:, None]], axis=1)
+        b_to_a = cKDTree(qa).query(qb, k=1)[1]
+        a_to_b = cKDTree(qb).query(qa, k=1)[1]
+        return (torch.as_tensor(b_to_a, dtype=torch.long, device=a.device),
+                torch.as_tensor(a_to_b, dtype=torch.long, device=a.device))
+    d = torch.cdist(a.detach(), b.detach())
+    d = d.masked_fill(a_labels[:, None] != b_labels[None, :], float("inf"))
+    return d.argmin(dim=0), d.argmin(dim=1)
