@@ -109,8 +109,6 @@ def test_phi_choice():
         Phi("nearest")
     with pytest.raises(ValueError, match="needs interpolator 'thin_plate'"):
         Phi("piecewise_linear", 1.0)
-    assert Phi.of({}) == Phi()  # checkpoints from before the option
-    assert Phi.of({"interpolator": "thin_plate", "interpolator_smoothing": 20}) == Phi("thin_plate", 20.0)
 
 
 def test_a_model_carries_its_interpolator():

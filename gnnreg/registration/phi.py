@@ -39,12 +39,6 @@ class Phi:
             raise ValueError("interpolator_smoothing: the piecewise linear interpolator interpolates exactly; "
                              f"a smoothing of {self.smoothing} needs interpolator 'thin_plate'")
 
-    @classmethod
-    def of(cls, hparams) -> Phi:
-        """The ``Phi`` of a model's hyperparameters (checkpoints from before the option: the paper's)."""
-        return cls(str(hparams.get("interpolator", "piecewise_linear")),
-                   float(hparams.get("interpolator_smoothing", 0.0)))
-
     def basis(self, src):
         """What every map out of the source points ``src`` (N, 3) shares."""
         if self.kind == "piecewise_linear":

@@ -19,8 +19,9 @@ reproduced exactly, at every smoothing. Its solution is the linear system
 
 (``scipy.interpolate.RBFInterpolator`` with ``kernel="thin_plate_spline"``, ``degree=1`` and
 ``smoothing = N s`` solves the same one; ``tests/test_thin_plate.py`` checks the two agree). ``s``
-(``smoothing``, mm^2 per unit of the kernel's norm) is per vertex pair, so the same value smooths a
-1.5k-vertex mesh and a 6k-vertex mesh of the same vertebra alike; ``s = 0`` interpolates.
+(``smoothing``: the weight of the spline's norm against the *mean* squared misfit in mm^2) is per vertex
+pair, so the same value smooths a 1.5k-vertex mesh and a 6k-vertex mesh of the same vertebra alike;
+``s = 0`` interpolates.
 
 The matrix depends on the source points only, so :class:`ThinPlateBasis` factorises it once and every
 map out of the same source (all N pairs of one deformed mesh, or all targets of the reference) is
