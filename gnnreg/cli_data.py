@@ -44,6 +44,7 @@ def cmd_prepare(argv: list[str]) -> int:
     print(f"prepared {n} vertebrae from {len(prepared)} cases into {dm.cache.root}")
     for split, paths in dm.samples.items():
         print(f"  {split}: {len(paths)} vertebrae ({len(dm.splits[split])} subjects)")
-    print(f"  reference mesh: {ref.case} {ref.vertebra}, {len(ref.verts)} vertices, "
+    how = "given" if dm.reference_case is not None else dm.reference_choice
+    print(f"  reference mesh: {ref.case} {ref.vertebra} ({how}), {len(ref.verts)} vertices, "
           f"{len(ref.faces)} faces -> {dm.reference_path}")
     return 0
