@@ -552,6 +552,12 @@ def test_niftyreg_method_carries_reference_targets_on_a_shifted_pair(niftyreg_bi
     assert np.linalg.norm(back.points - points, axis=1).max() < 1.5
     assert not back.outside_hull.any()
     assert not any(tmp_path.iterdir())  # the temporary folders are gone
+    # without a reference (benchmarks/real_ct.py's pairs): pairwise only, the same map
+    alone = NiftyRegMethod(None, workdir=tmp_path, extra_args=("-ln", "2", "-maxit", "100"))
+    again = alone.pairwise(item(tgt_img, tgt_c2w), ref_item)(points + t)
+    np.testing.assert_allclose(again.points, back.points, atol=1e-6)
+    with pytest.raises(ValueError, match="pairwise only"):
+        alone.reference_to_target(item(tgt_img, tgt_c2w, tgt_mask))
 
 
 # --------------------------------------------------------------------------- affine pre-alignment
