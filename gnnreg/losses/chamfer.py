@@ -182,24 +182,11 @@ def same_label_nearest(a: torch.Tensor, a_labels: torch.Tensor, b: torch.Tensor,
     """``(b_to_a, a_to_b)``: for every point of ``b`` (U, 3) the index of the nearest point of ``a``
     (V, 3) with the same label, and the reverse; every label must occur in both sets.
 
-    On the CPU one k-d tree per direction over the points lifted to 4-D, (x, y, z, L * label) with L
-    larger than the sets' whole extent, so a point of another label is always farther than any of
-    its own (exact: the same neighbours as a search per label); elsewhere brute force with the other
-    labels' distances masked to infinity. ``method`` as :func:`nearest_index`'s."""
-    if method not in NEAREST_METHODS:
-        raise ValueError(f"method: expected one of {NEAREST_METHODS}, got {method!r}")
-    on_cpu = a.device.type == "cpu" and b.device.type == "cpu"
-    if method == "kdtree" or (method == "auto" and on_cpu and bool(torch.isfinite(a).all())
-                              and bool(torch.isfinite(b).all())):
-        pa, pb = a.detach().double().numpy(), b.detach().double().numpy()
-        both = np.concatenate([pa, pb])
-        lift = 4.0 * (float((both.max(axis=0) - both.min(axis=0)).max()) + 1.0)
-        qa = np.concatenate([pa, lift * a_labels.cpu().double().numpy()[:, None]], axis=1)
-        qb = np.concatenate([pb, lift * b_labels.cpu().double().numpy()[:, None]], axis=1)
-        b_to_a = cKDTree(qa).query(qb, k=1)[1]
-        a_to_b = cKDTree(qb).query(qa, k=1)[1]
-        return (torch.as_tensor(b_to_a, dtype=torch.long, device=a.device),
-                torch.as_tensor(a_to_b, dtype=torch.long, device=a.device))
-    d = torch.cdist(a.detach(), b.detach())
-    d = d.masked_fill(a_labels[:, None] != b_labels[None, :], float("inf"))
-    return d.argmin(dim=0), d.argmin(dim=1)
+    :func:`nearest_index` (``method`` as there) on the points lifted to 4-D, (x, y, z, L * label) in
+    float64, with L larger than the sets' whole extent: a point of another label is always farther
+    than any of its own, so these are exactly the neighbours of a search per label."""
+    both = torch.cat([a.detach(), b.detach()]).double()
+    lift = 4.0 * (float((both.amax(dim=0) - both.amin(dim=0)).max()) + 1.0)
+    qa = torch.cat([a.detach().double(), lift * a_labels.to(a.device).double()[:, None]], dim=1)
+    qb = torch.cat([b.detach().double(), lift * b_labels.to(b.device).double()[:, None]], dim=1)
+    return nearest_index(qb, qa, method), nearest_index(qa, qb, method)
