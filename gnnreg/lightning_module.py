@@ -19,7 +19,7 @@ from gnnreg.losses import CompositeLoss
 from gnnreg.model import CNNGNN
 from gnnreg.model.pose_stage import PoseResult, PoseStage
 from gnnreg.model.reference import ReferenceState
-from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, triangulate
+from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
 from gnnreg.registration.phi import Phi
 
 #: what carries the reference's own points to a target (see ``reference_landmarks``)
@@ -143,8 +143,8 @@ class GNNRegModule(L.LightningModule):
         # (case, vertebra, reference) -> (world-frame pose, PoseFit): see _gt_poses
         self._pose_cache: dict[tuple, tuple[np.ndarray, object]] = {}
         self._target_weights: dict[int, tuple] = {}  # per reference: Phi's corners and weights of its targets
-        # per reference: the Delaunay every Phi out of it shares (and, keyed (reference, Phi), a thin-plate basis)
-        self._triangulations: dict[object, object] = {}
+        # per (reference, Phi): the basis every Phi out of the reference mesh shares (Phi.basis)
+        self._reference_bases: dict[tuple, object] = {}
         self._epoch_landmarks: tuple | None = None  # this evaluation epoch's landmark frame (reference_landmarks)
 
     # ----------------------------------------------------------------- reference mesh
@@ -278,11 +278,11 @@ class GNNRegModule(L.LightningModule):
         affine = torch.as_tensor(np.stack(poses), dtype=verts.dtype, device=verts.device)
         return PoseResult(affine, fits)
 
-    def _reference_triangulation(self, ref: ReferenceState):
-        key = id(ref)
-        if key not in self._triangulations:
-            self._triangulations[key] = triangulate(ref.verts_world)
-        return self._triangulations[key]
+    def _reference_basis(self, ref: ReferenceState, phi: Phi):
+        key = (id(ref), phi)
+        if key not in self._reference_bases:
+            self._reference_bases[key] = phi.basis(ref.verts_world)
+        return self._reference_bases[key]
 
     def _input_reference(self) -> ReferenceState:
         if self.hparams.variable_reference and self.training and self.reference_pool:
@@ -322,7 +322,7 @@ class GNNRegModule(L.LightningModule):
         key = id(ref)
         if key not in self._target_weights:
             phi = PiecewiseLinearInterpolator(ref.verts_world, ref.verts_world,
-                                              triangulation=self._reference_triangulation(ref))
+                                              triangulation=self._reference_basis(ref, Phi()))
             corners, lam, inside = phi.barycentric_weights(ref.targets_world)
             self._target_weights[key] = (torch.as_tensor(corners), torch.as_tensor(lam, dtype=verts.dtype), inside)
         corners, lam, inside = self._target_weights[key]
@@ -385,13 +385,7 @@ class GNNRegModule(L.LightningModule):
         :meth:`evaluate_batch`, as the evaluation does (``reference_landmarks``, ``interpolator``);
         with ``"image"`` computed once per validation / test epoch, since it depends on the weights."""
         if self.hparams.reference_landmarks == "mesh":
-            ref = self.reference
-            if self.phi.kind == "piecewise_linear":
-                return ref.verts_world, self._reference_triangulation(ref)
-            key = (id(ref), self.phi)
-            if key not in self._triangulations:
-                self._triangulations[key] = self.phi.basis(ref.verts_world)
-            return ref.verts_world, self._triangulations[key]
+            return self.reference.verts_world, self._reference_basis(self.reference, self.phi)
         if self._epoch_landmarks is None:
             src = self.landmark_frame()
             self._epoch_landmarks = (src, self.phi.basis(src))

@@ -52,7 +52,6 @@ class Phi:
             return PiecewiseLinearInterpolator(src, dst, triangulation=basis)
         if basis is None:
             basis = ThinPlateBasis(src, self.smoothing)
-        elif basis.src.shape != np.shape(src) or not np.array_equal(basis.src, src) or \
-                basis.smoothing != self.smoothing:
+        elif not np.array_equal(basis.src, src) or basis.smoothing != self.smoothing:
             raise ValueError("basis: it is not the thin-plate system of these src points at this smoothing")
         return basis.fit(dst)
