@@ -1,9 +1,11 @@
 """Lumbar vertebra CT phantoms: the project's embedded default data.
 
 No public spine CT can be downloaded here, so the demo, training and tests use synthetic cases
-that look like the paper's data (Li et al., MIDL 2023, Sec. 3): a complete central vertebra L3
-(VerSe label 22) with its ten sub-regions (SP, RL, LL, RTP, LTP, RAP, LAP, RP, LP, VB) and the
-partial neighbours L2 (21) above and L4 (23) below, cut off by the image border.
+that look like the paper's data (Li et al., MIDL 2023, Sec. 3): a complete central lumbar vertebra
+(``level``, L1-L5; L3 by default, VerSe label 22) with its ten sub-regions (SP, RL, LL, RTP, LTP, RAP,
+LAP, RP, LP, VB) and its partial neighbours above and below (VerSe labels one less and one more, L2 and
+L4 for L3), cut off by the image border. Above L1 the neighbour is shaped like an L1 (a stand-in for
+T12, label 19), below L5 like an L5 (a stand-in for the sacrum, label 26): only a part of each shows.
 
 Geometry. Each vertebra is an implicit solid built in a vertebra-local anatomical frame (mm,
 +x patient right, +y anterior, +z superior, origin at the centre of the vertebral body's
@@ -43,7 +45,7 @@ scanners differ: calibration scale and offset, in-plane reconstruction kernel an
 (anisotropic blur), an acquisition grid of 0.5-1.5 mm in plane and 0.5-3 mm between slices with
 spatially correlated noise of random level and grain added there, linear resampling to the output
 spacing, and (half the cases) a circular reconstruction field of view with padding outside it,
-always clear of L3 by :data:`MARGIN_MM`.
+always clear of the central vertebra by :data:`MARGIN_MM`.
 
 Orientation. The scene is defined in world (RAS mm) coordinates; the voxel grid is a box of
 :data:`FOV_MM` around the central vertebra, optionally tilted (``oblique_deg``) and stored in any
@@ -75,9 +77,28 @@ from gnnreg.atomic import atomic_dir
 
 GENERATOR_VERSION = "2"
 log = logging.getLogger(__name__)
-#: VerSe labels of the three vertebrae in a phantom: the central L3 and its partial neighbours.
-VERTEBRA_LABELS: dict[int, str] = {21: "L2", 22: "L3", 23: "L4"}
-CENTRAL_LABEL = 22
+#: the levels the central vertebra can take (:data:`LUMBAR_MORPHOMETRY`'s)
+LEVELS = ("L1", "L2", "L3", "L4", "L5")
+#: VerSe labels of the central vertebra's level and of its neighbours' (T12 and S1: stand-ins, see above)
+VERSE_LABELS: dict[str, int] = {"T12": 19, "L1": 20, "L2": 21, "L3": 22, "L4": 23, "L5": 24, "S1": 26}
+#: the three vertebrae of a scene, top to bottom
+ROLES = ("above", "central", "below")
+
+
+def scene_levels(level: str) -> dict[str, str]:
+    """The level of each of a scene's :data:`ROLES` around a central ``level``."""
+    if level not in LEVELS:
+        raise ValueError(f"phantom level: expected one of {list(LEVELS)}, got {level!r}")
+    i = LEVELS.index(level)
+    return {"above": LEVELS[i - 1] if i > 0 else "T12", "central": level,
+            "below": LEVELS[i + 1] if i + 1 < len(LEVELS) else "S1"}
+
+
+def _shape_level(level: str) -> str:
+    """The morphometry a (possibly stand-in) level is shaped by."""
+    return {"T12": "L1", "S1": "L5"}.get(level, level)
+
+
 #: physical field of view (x, y, z) in mm, the same at every spacing
 FOV_MM = (140.0, 140.0, 84.0)
 #: minimal distance (mm) between the central vertebra and the image border
@@ -97,7 +118,7 @@ class PhantomCase:
 
     name: str
     image: np.ndarray  # int16 HU
-    labels: np.ndarray  # uint8, VERTEBRA_LABELS
+    labels: np.ndarray  # uint8, VERSE_LABELS of the scene's levels
     subregions: np.ndarray  # uint8, 1..10 = SUBREGIONS of the central vertebra, 0 elsewhere
     affine: np.ndarray  # 4x4
     params: dict = field(default_factory=dict)
@@ -395,16 +416,19 @@ def _warp_bound(modes: list[dict]) -> float:
 # the scene: three vertebrae, two discs, soft tissue
 
 
-def _sample_scene(rng: np.random.Generator) -> dict:
-    """Sample shapes, poses (in the L3 frame), discs, soft tissue and the scanner's appearance."""
+def _sample_scene(rng: np.random.Generator, level: str = "L3") -> dict:
+    """Sample shapes, poses (in the central vertebra's frame), discs, soft tissue and the scanner's
+    appearance; the same draws at every ``level`` (only the morphometry they scale differs)."""
+    levels = scene_levels(level)
     subject = rng.uniform(*SUBJECT_SCALE)
-    l3 = _sample_vertebra(rng, "L3", subject, 0.05)
-    scene = {"subject_scale": subject,
-             "L3": {"shape": l3, "warp": _sample_warp(rng, 1.0), "rotation_deg": [0.0, 0.0, 0.0],
-                    "offset": [0.0, 0.0, 0.0]}}
+    l3 = _sample_vertebra(rng, level, subject, 0.05)
+    scene = {"subject_scale": subject, "levels": levels,
+             "labels": {role: VERSE_LABELS[lv] for role, lv in levels.items()},
+             "central": {"shape": l3, "warp": _sample_warp(rng, 1.0), "rotation_deg": [0.0, 0.0, 0.0],
+                         "offset": [0.0, 0.0, 0.0]}}
     discs = {}
-    for name, sign in (("L2", 1.0), ("L4", -1.0)):
-        shape = _sample_vertebra(rng, name, subject, 0.04)
+    for name, sign in (("above", 1.0), ("below", -1.0)):
+        shape = _sample_vertebra(rng, _shape_level(levels[name]), subject, 0.04)
         gap = rng.uniform(2.5, 12.0)  # from degenerate discs (endplates nearly in contact) to healthy ones
         dz = l3["body"]["height"] / 2 + gap + shape["body"]["height"] / 2
         lordosis = sign * rng.uniform(2.0, 7.0)  # lumbar lordosis: neighbours tilt towards the back
@@ -431,7 +455,7 @@ def _sample_scene(rng: np.random.Generator) -> dict:
 
 
 def _sample_tissue(rng: np.random.Generator, l3: dict) -> dict:
-    """Soft tissue around the vertebra (L3 frame, z-invariant elliptic cylinders): the skin
+    """Soft tissue around the vertebra (the central vertebra's frame, z-invariant elliptic cylinders): the skin
     envelope behind the spinous process, psoas beside the body, erector spinae behind the laminae,
     quadratus lumborum beyond the transverse processes, aorta and vena cava in front of the body,
     viscera further forward; fat between them."""
@@ -470,8 +494,8 @@ def _sample_scanner(rng: np.random.Generator) -> dict:
 def _frames(scene: dict, pose: np.ndarray, origin: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """World -> local maps ``q = (p - c) @ R`` (R local -> world rotation, c local origin in world)
     of each vertebra and disc."""
-    frames = {"L3": (pose, origin)}
-    for name in ("L2", "L4"):
+    frames = {"central": (pose, origin)}
+    for name in ("above", "below"):
         rel = _rotation(scene[name]["rotation_deg"])
         frames[name] = (pose @ rel, origin + pose @ np.asarray(scene[name]["offset"]))
         disc = scene["discs"][name]
@@ -524,7 +548,7 @@ def _render(points: np.ndarray, scene: dict, frames: dict, sigma: float):
     trabecular texture goes), vertebra labels and central sub-regions at world ``points``."""
     hu = scene["hu"]
     tissue = scene["tissue"]
-    q3 = _local(points, frames["L3"])
+    q3 = _local(points, frames["central"])
     skin = tissue["skin"]
     d_skin = _superellipse(q3[:, 0] - skin["center"][0], q3[:, 1] - skin["center"][1],
                            skin["half_width"], skin["half_depth"], 2.0)
@@ -535,14 +559,14 @@ def _render(points: np.ndarray, scene: dict, frames: dict, sigma: float):
         image += (hu["muscle"] - image) * _ellipse_weight(q3, muscle, sigma)
     for vessel in tissue["vessels"]:
         image += (hu["vessel"] - image) * _ellipse_weight(q3, vessel, sigma)
-    d_canal = _canal(q3, scene["L3"]["shape"]["canal"])
+    d_canal = _canal(q3, scene["central"]["shape"]["canal"])
     image += (hu["csf"] - image) * ndtr(-d_canal / sigma)
-    for name in ("L2", "L4"):
+    for name in ("above", "below"):
         d_disc = _disc(_local(points, frames[f"disc_{name}"]), scene["discs"][name])
         image += (hu["disc"] - image) * ndtr(-d_disc / sigma)
     dists, ys, regions = [], [], None
-    for name in ("L2", "L3", "L4"):
-        d, reg, y = _vertebra_world(points, scene[name], frames[name], regions=name == "L3")
+    for name in ROLES:
+        d, reg, y = _vertebra_world(points, scene[name], frames[name], regions=name == "central")
         dists.append(d)
         ys.append(y)
         regions = reg if reg is not None else regions
@@ -556,21 +580,22 @@ def _render(points: np.ndarray, scene: dict, frames: dict, sigma: float):
     cortex = hu["cortical_mm"] + (hu["posterior_cortical_mm"] - hu["cortical_mm"]) * behind
     cancellous = ndtr((-d_bone - cortex) / sigma)
     image += (hu["cancellous"] - hu["cortical"]) * cancellous
-    labels = np.where(d_bone < 0, owner + 21, 0).astype(np.uint8)
-    subregions = np.where(labels == CENTRAL_LABEL, regions, 0).astype(np.uint8)
+    values = np.array([scene["labels"][role] for role in ROLES], np.uint8)
+    labels = np.where(d_bone < 0, values[owner], 0).astype(np.uint8)
+    subregions = np.where(labels == scene["labels"]["central"], regions, 0).astype(np.uint8)
     return image.astype(np.float32), cancellous.astype(np.float32), labels, subregions
 
 
 def _central_bounds(scene: dict, frames: dict, step: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
     """World bounding box of the central vertebra, from its distance on a ``step`` mm grid
     (padded by ``step``)."""
-    rot, c = frames["L3"]
-    lo, hi = _local_bounds(scene["L3"]["shape"], _warp_bound(scene["L3"]["warp"]))
+    rot, c = frames["central"]
+    lo, hi = _local_bounds(scene["central"]["shape"], _warp_bound(scene["central"]["warp"]))
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     corners = corners @ rot.T + c
     axes = [np.arange(a, b + step, step) for a, b in zip(corners.min(0), corners.max(0), strict=True)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    d, _, _ = _vertebra_world(grid, scene["L3"], frames["L3"], regions=False)
+    d, _, _ = _vertebra_world(grid, scene["central"], frames["central"], regions=False)
     inside = grid[d < 0]
     return inside.min(0) - step, inside.max(0) + step
 
@@ -588,8 +613,8 @@ def _tilt(deg: float) -> np.ndarray:
 
 
 def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", oblique_deg: float = 0.0,
-                 name: str | None = None) -> PhantomCase:
-    """Generate one lumbar CT phantom (see the module docstring).
+                 name: str | None = None, level: str = "L3") -> PhantomCase:
+    """Generate one lumbar CT phantom (see the module docstring) whose central vertebra is ``level``.
 
     The anatomy depends on ``seed`` only; ``spacing`` (isotropic, mm), ``orientation`` (three axis
     codes, e.g. ``"RAS"``, ``"PIR"``, ``"LPS"``) and ``oblique_deg`` (tilt of the grid about the
@@ -609,10 +634,10 @@ def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", o
         raise ValueError(f"make_phantom: oblique_deg must lie in [-45, 45], got {oblique_deg!r}")
 
     rng = np.random.default_rng(seed)
-    scene = _sample_scene(rng)
+    scene = _sample_scene(rng, level)
     origin = rng.uniform([-60.0, -60.0, -400.0], [60.0, 60.0, 100.0])  # arbitrary scanner coordinates
     fov = np.asarray(FOV_MM)
-    # pose: resample until L3 fits inside the field of view with the margin
+    # pose: resample until the central vertebra fits inside the field of view with the margin
     for attempts in range(1, 101):  # noqa: B007 -- the count is reported in params
         rotation_deg = [rng.uniform(-8, 8), rng.uniform(-6, 6), rng.uniform(-10, 10)]
         frames = _frames(scene, _rotation(rotation_deg), origin)
@@ -621,7 +646,7 @@ def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", o
         if np.all(slack >= 0):
             break
     else:
-        raise RuntimeError(f"make_phantom(seed={seed}): could not fit L3 in the field of view")
+        raise RuntimeError(f"make_phantom(seed={seed}): could not fit {level} in the field of view")
     centre = (lo + hi) / 2 + rng.uniform(-1, 1, 3) * np.minimum(slack, 4.0)
     noise_seed = int(rng.integers(2**31))
 
@@ -654,9 +679,10 @@ def make_phantom(seed: int, spacing: float = 2.0, *, orientation: str = "RAS", o
 
     params = _plain({"seed": seed, "spacing": spacing, "orientation": "".join(codes), "oblique_deg": oblique_deg,
                      "version": GENERATOR_VERSION, "pose": {"rotation_deg": rotation_deg, "attempts": attempts,
-                     "l3_rotation": _rotation(rotation_deg), "l3_origin": origin, "fov_centre": centre},
+                     "central_rotation": _rotation(rotation_deg), "central_origin": origin, "fov_centre": centre},
                      **scene})
-    params["sizes"] = vertebra_sizes(arrays[1] == CENTRAL_LABEL, affine, scene["L3"]["shape"]["morphometry"])
+    params["sizes"] = vertebra_sizes(arrays[1] == scene["labels"]["central"], affine,
+                                     scene["central"]["shape"]["morphometry"])
     return PhantomCase(name=name or f"phantom_{seed:03d}", image=arrays[0], labels=arrays[1],
                        subregions=arrays[2], affine=affine, params=params)
 
@@ -693,7 +719,7 @@ def _scan(image: np.ndarray, cancellous: np.ndarray, labels: np.ndarray, scene: 
         image = image[tuple(slice(0, s) for s in labels.shape)]
     image = np.clip(np.rint(image), -1024, 3071).astype(np.int16)
     if sc["fov_circle"]:  # circular reconstruction FOV (in the slice plane) clear of the central vertebra
-        ij = np.argwhere((labels == CENTRAL_LABEL).any(axis=2))
+        ij = np.argwhere((labels == scene["labels"]["central"]).any(axis=2))
         centre = (np.asarray(image.shape[:2]) - 1) / 2.0
         near = np.sqrt(((ij - centre) ** 2).sum(1)).max() + MARGIN_MM / spacing
         far = np.linalg.norm(centre)
@@ -726,14 +752,32 @@ def vertebra_sizes(mask: np.ndarray, affine: np.ndarray, morphometry: dict | Non
     return _plain({k: round(float(v), 2) for k, v in out.items()})
 
 
-def dataset_metadata(seed: int, spacing: float, orientation: str, cases: list[str]) -> dict:
-    """The ``dataset.json`` of a phantom dataset."""
-    return {"name": "gnnreg-phantoms", "labels": {str(k): v for k, v in VERTEBRA_LABELS.items()},
+def dataset_levels(levels) -> tuple[str, ...]:
+    """``levels`` (a level name or a sequence of them) checked, as a tuple."""
+    levels = (levels,) if isinstance(levels, str) else tuple(levels)
+    if not levels:
+        raise ValueError(f"phantom levels: need at least one of {list(LEVELS)}")
+    for level in levels:
+        scene_levels(level)
+    return levels
+
+
+def case_level(levels: tuple[str, ...], index: int) -> str:
+    """The central level of case ``index`` of a dataset of ``levels``: they take turns."""
+    return levels[index % len(levels)]
+
+
+def dataset_metadata(seed: int, spacing: float, orientation: str, cases: list[str],
+                     levels: tuple[str, ...] = ("L3",)) -> dict:
+    """The ``dataset.json`` of a phantom dataset whose central vertebrae are ``levels``."""
+    names = {VERSE_LABELS[lv]: lv for level in levels for lv in scene_levels(level).values()}
+    return {"name": "gnnreg-phantoms", "labels": {str(k): names[k] for k in sorted(names)},
             "subregions": {str(i + 1): s for i, s in enumerate(SUBREGIONS)},
             "cases": cases,
             "generator": {"module": __name__, "version": GENERATOR_VERSION, "seed": seed, "spacing": spacing,
-                          "orientation": orientation,
-                          "case_seeds": {c: case_seed(seed, i) for i, c in enumerate(cases)}}}
+                          "orientation": orientation, "levels": list(levels),
+                          "case_seeds": {c: case_seed(seed, i) for i, c in enumerate(cases)},
+                          "case_levels": {c: case_level(levels, i) for i, c in enumerate(cases)}}}
 
 
 def case_seed(seed: int, index: int) -> int:
@@ -744,24 +788,27 @@ def case_seed(seed: int, index: int) -> int:
 def _write_case(job: tuple) -> tuple[str, dict]:
     """One case of :func:`write_phantom_dataset` (a worker process's unit): build, save, return
     its name and parameters."""
-    i, seed, spacing, orientation, name, folder = job
-    case = make_phantom(case_seed(seed, i), spacing, orientation=orientation, name=name)
+    i, seed, spacing, orientation, name, folder, level = job
+    case = make_phantom(case_seed(seed, i), spacing, orientation=orientation, name=name, level=level)
     for sub, array in (("images", case.image), ("labels", case.labels), ("subregions", case.subregions)):
         save_nifti(array, case.affine, Path(folder) / sub / f"{case.name}.nii.gz")
     return case.name, case.params
 
 
 def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float = 2.0, *,
-                          orientation: str = "RAS", progress: bool = False, workers: int | None = None) -> list[str]:
+                          orientation: str = "RAS", progress: bool = False, workers: int | None = None,
+                          levels=("L3",)) -> list[str]:
     """Write ``cases`` phantoms as a folder dataset (``dataset.json``, ``images/``, ``labels/``,
     ``subregions/``; see :mod:`data_modules.datasets.folder`; plus ``params.json``, every case's
-    generator parameters, and ``sizes.csv``, the measured size of each L3 (:func:`vertebra_sizes`),
-    also logged per case) atomically: everything is built in
+    generator parameters, and ``sizes.csv``, the measured size of each central vertebra
+    (:func:`vertebra_sizes`), also logged per case) atomically: everything is built in
     a temporary sibling folder renamed to ``out`` at the end. Case i uses seed
     :func:`case_seed` (seed, i), so the files do not depend on ``workers``: the number of processes
-    building cases (``None``: one per CPU, at most ``cases``; 1: in this process). Returns the case
-    names. Refuses an existing non-empty ``out``."""
+    building cases (``None``: one per CPU, at most ``cases``; 1: in this process). The central
+    vertebrae's ``levels`` take turns (:func:`case_level`; the default: every case an L3). Returns the
+    case names. Refuses an existing non-empty ``out``."""
     out = Path(out)
+    levels = dataset_levels(levels)
     if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
         raise ValueError(f"write_phantom_dataset: cases must be a positive integer, got {cases!r}")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -771,7 +818,7 @@ def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float
     with atomic_dir(out) as tmp, contextlib.ExitStack() as stack:
         for sub in ("images", "labels", "subregions"):
             (tmp / sub).mkdir()
-        jobs = [(i, seed, spacing, orientation, names[i], str(tmp)) for i in range(cases)]
+        jobs = [(i, seed, spacing, orientation, names[i], str(tmp), case_level(levels, i)) for i in range(cases)]
         if workers > 1:  # spawned, not forked: the parent may hold OpenMP / BLAS thread pools
             pool = stack.enter_context(ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")))
             results = pool.map(_write_case, jobs)
@@ -786,12 +833,14 @@ def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float
             all_params[name] = params
             size = params["sizes"]
             sizes.append({"case": name, **size})
-            log.info("%s: L3 %.0f x %.0f x %.0f mm (LR x AP x SI), spinous tip %.0f mm behind the centroid, "
-                     "transverse tip %.0f mm beside it", name, size["width_lr"], size["depth_ap"],
+            level = params["levels"]["central"]
+            log.info("%s: %s %.0f x %.0f x %.0f mm (LR x AP x SI), spinous tip %.0f mm behind the centroid, "
+                     "transverse tip %.0f mm beside it", name, level, size["width_lr"], size["depth_ap"],
                      size["height_si"], size["sp_tip_posterior"], size["tp_tip_lateral"])
             if progress:
-                results.set_postfix_str(f"L3 {size['width_lr']:.0f}x{size['depth_ap']:.0f}x{size['height_si']:.0f} mm")
-        meta = dataset_metadata(seed, spacing, orientation, names)
+                results.set_postfix_str(
+                    f"{level} {size['width_lr']:.0f}x{size['depth_ap']:.0f}x{size['height_si']:.0f} mm")
+        meta = dataset_metadata(seed, spacing, orientation, names, levels)
         (tmp / "dataset.json").write_text(json.dumps(meta, indent=1) + "\n")
         (tmp / "params.json").write_text(json.dumps(all_params) + "\n")
         with open(tmp / "sizes.csv", "w", newline="") as f:

@@ -14,7 +14,7 @@ TOOLS = {
 
 
 def cmd_phantom(argv: list[str]) -> int:
-    from data_modules.phantoms import write_phantom_dataset
+    from data_modules.phantoms import LEVELS, write_phantom_dataset
 
     p = argparse.ArgumentParser(prog="gnnreg phantom", description=TOOLS["phantom"])
     p.add_argument("--out", required=True, type=Path, help="output folder (must not exist or be empty)")
@@ -22,11 +22,13 @@ def cmd_phantom(argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files")
     p.add_argument("--spacing", type=float, default=1.0, help="voxel size in mm")
     p.add_argument("--orientation", default="RAS", help="axis codes of the stored arrays, e.g. RAS, PIR, LPS")
+    p.add_argument("--levels", nargs="+", default=["L3"], choices=list(LEVELS),
+                   help="central vertebra of the cases, taking turns (default: L3)")
     args = p.parse_args(argv)
     if args.cases < 1:
         p.error("--cases must be at least 1")
     names = write_phantom_dataset(args.out, args.cases, args.seed, args.spacing,
-                                  orientation=args.orientation, progress=True)
+                                  orientation=args.orientation, progress=True, levels=args.levels)
     print(f"wrote {len(names)} phantom cases to {args.out}")
     return 0
 

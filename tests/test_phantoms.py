@@ -47,8 +47,8 @@ def _centroids(case):
 
 def _local(case, mask):
     """Voxels of ``mask`` in the vertebra's anatomical frame (inverse of the recorded pose)."""
-    rot = np.asarray(case.params["pose"]["l3_rotation"])
-    return (_world(case, mask) - np.asarray(case.params["pose"]["l3_origin"])) @ rot
+    rot = np.asarray(case.params["pose"]["central_rotation"])
+    return (_world(case, mask) - np.asarray(case.params["pose"]["central_origin"])) @ rot
 
 
 def test_same_seed_same_arrays_different_seed_differs():
@@ -78,10 +78,10 @@ def test_canal_is_a_hole(case):
     mesh = trimesh.Trimesh(verts, faces)
     assert mesh.is_watertight and mesh.euler_number <= 0  # closed surface of genus >= 1
     # the canal axis (local x = 0, y = canal centre) is background through the vertebra's height
-    canal = case.params["L3"]["shape"]["canal"]
-    rot = np.asarray(case.params["pose"]["l3_rotation"])
+    canal = case.params["central"]["shape"]["canal"]
+    rot = np.asarray(case.params["pose"]["central_rotation"])
     axis = np.array([[0.0, canal["y"], z] for z in np.linspace(-8, 8, 9)])
-    world = axis @ rot.T + np.asarray(case.params["pose"]["l3_origin"])
+    world = axis @ rot.T + np.asarray(case.params["pose"]["central_origin"])
     ijk = np.rint((world - case.affine[:3, 3]) @ np.linalg.inv(case.affine[:3, :3]).T).astype(int)
     assert not case.labels[tuple(ijk.T)].any()
 
@@ -99,7 +99,7 @@ def test_sides_and_anteroposterior_order_in_world(case):
 def test_sizes_follow_the_morphometry(case):
     """The body, transverse-process span and spinous process measured on the voxels match the
     sampled morphometry (published level means times the subject's scale)."""
-    m = case.params["L3"]["shape"]["morphometry"]
+    m = case.params["central"]["shape"]["morphometry"]
     extra = {"tp_span": TP_SCALE, "sp_length": SP_SCALE}
     for key, mean in LUMBAR_MORPHOMETRY["L3"].items():
         low, high = extra.get(key, (1.0, 1.0))
@@ -189,9 +189,9 @@ def test_thin_bright_cortex_over_textured_cancellous_bone(fine):
     interior = np.median(img[depth > 6])
     assert int(np.argmax(layers)) == 0 and layers[0] > interior + 200
     assert abs(layers[3] - interior) < 0.15 * (layers[0] - interior)  # the shell is thin
-    canal = fine.params["L3"]["shape"]["canal"]
+    canal = fine.params["central"]["shape"]["canal"]
     q = _local(fine, np.ones(fine.image.shape, bool)).reshape(*fine.image.shape, 3)
-    height = fine.params["L3"]["shape"]["body"]["height"]
+    height = fine.params["central"]["shape"]["body"]["height"]
     csf = ((q[..., 0] / canal["half_width"]) ** 2 + ((q[..., 1] - canal["y"]) / canal["half_depth"]) ** 2 < 0.35) \
         & (np.abs(q[..., 2]) < height / 3) & (fine.labels == 0)
     assert csf.sum() > 1000
@@ -215,7 +215,7 @@ def test_scanner_appearance_varies_between_cases():
     assert max(noise) > 2 * min(noise)  # noise levels differ
     # disc spaces from narrow (endplates almost in contact) to healthy: the sampled scenes of 40 seeds
     gaps = [_sample_scene(np.random.default_rng(seed))["discs"][n]["height"] - 2.0 for seed in range(40)
-            for n in ("L2", "L4")]
+            for n in ("above", "below")]
     assert 2.5 <= min(gaps) < 4.0 and 10.0 < max(gaps) <= 12.0
 
 
@@ -298,3 +298,38 @@ def test_write_phantom_dataset_refuses_non_empty_folder(tmp_path):
     with pytest.raises(ValueError, match="spacing"):  # raised in a worker, nothing half-written left
         write_phantom_dataset(tmp_path / "bad", 2, seed=0, spacing=0.0, workers=2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["busy"]
+
+
+@pytest.mark.parametrize("level, labels", [("L1", (19, 20, 21)), ("L3", (21, 22, 23)), ("L5", (23, 24, 26))])
+def test_central_level_sets_labels_shape_and_keeps_the_draws(level, labels):
+    case = make_phantom(3, 3.0, level=level)
+    assert case.params["levels"]["central"] == level
+    assert tuple(int(v) for v in np.unique(case.labels) if v) == labels
+    central = case.labels == labels[1]
+    assert np.array_equal(case.subregions > 0, central)  # the sub-regions partition the central vertebra only
+    scale = case.params["subject_scale"]
+    m = case.params["central"]["shape"]["morphometry"]
+    for key in ("body_width", "pedicle_width", "canal_width"):  # the level's morphometry, jittered by <= 15 %
+        assert abs(m[key] / (LUMBAR_MORPHOMETRY[level][key] * scale) - 1) <= 0.15
+    # the level changes the morphometry the draws scale, not the draws: subject, pose, scanner alike
+    l3 = make_phantom(3, 3.0)
+    assert case.params["subject_scale"] == l3.params["subject_scale"]
+    assert case.params["pose"]["rotation_deg"] == l3.params["pose"]["rotation_deg"]
+    assert case.params["scanner"] == l3.params["scanner"]
+
+
+def test_dataset_levels_take_turns_and_name_every_label(tmp_path):
+    out = tmp_path / "mixed"
+    names = write_phantom_dataset(out, 3, seed=2, spacing=4.0, levels=["L1", "L5"], workers=1)
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["generator"]["case_levels"] == dict(zip(names, ["L1", "L5", "L1"], strict=True))
+    assert meta["labels"] == {"19": "T12", "20": "L1", "21": "L2", "23": "L4", "24": "L5", "26": "S1"}
+    records = read_folder_dataset(out)
+    for record, level in zip(records, ["L1", "L5", "L1"], strict=True):
+        labels = np.asanyarray(nib.load(record.labels).dataobj)
+        assert record.label_names[int(labels[np.asanyarray(nib.load(record.subregions).dataobj) > 0][0])] == level
+    with pytest.raises(ValueError, match="L6"):
+        write_phantom_dataset(tmp_path / "bad", 1, seed=0, levels=["L6"])
+    with pytest.raises(ValueError, match="at least one"):
+        write_phantom_dataset(tmp_path / "bad", 1, seed=0, levels=[])
+    assert not (tmp_path / "bad").exists()
