@@ -333,3 +333,15 @@ def test_dataset_levels_take_turns_and_name_every_label(tmp_path):
     with pytest.raises(ValueError, match="at least one"):
         write_phantom_dataset(tmp_path / "bad", 1, seed=0, levels=[])
     assert not (tmp_path / "bad").exists()
+
+
+def test_phantom_command_levels(tmp_path, capsys):
+    from gnnreg.cli import main
+
+    out = str(tmp_path / "ds")
+    assert main(["phantom", "--out", out, "--cases", "2", "--spacing", "4", "--levels", "L2", "L4"]) == 0
+    meta = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert meta["generator"]["case_levels"] == {"phantom_000": "L2", "phantom_001": "L4"}
+    with pytest.raises(SystemExit):
+        main(["phantom", "--out", str(tmp_path / "bad"), "--levels", "S1"])
+    assert "invalid choice: 'S1'" in capsys.readouterr().err and not (tmp_path / "bad").exists()
