@@ -37,12 +37,12 @@ def case_agreement(mask: np.ndarray, subregions: np.ndarray, affine: np.ndarray,
 
 
 def phantom_agreements(n: int = 8, spacing: float = 1.5, seed: int = 100) -> list[dict]:
-    from data_modules.phantoms import CENTRAL_LABEL, make_phantom
+    from data_modules.phantoms import make_phantom
 
     out = []
     for i in range(n):
         case = make_phantom(seed + i, spacing)
-        out.append(case_agreement(case.labels == CENTRAL_LABEL, case.subregions, case.affine, case.name))
+        out.append(case_agreement(case.labels == case.central_label, case.subregions, case.affine, case.name))
     return out
 
 

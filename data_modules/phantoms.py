@@ -123,6 +123,11 @@ class PhantomCase:
     affine: np.ndarray  # 4x4
     params: dict = field(default_factory=dict)
 
+    @property
+    def central_label(self) -> int:
+        """The label of the complete, central vertebra (22 for the default L3)."""
+        return int(self.params["labels"]["central"])
+
 
 # ----------------------------------------------------------------------------------------------
 # signed-distance primitives (points are (N, 3) float32 arrays in the vertebra-local frame)

@@ -12,7 +12,7 @@ import pytest
 
 from data_modules.errors import DataError
 from data_modules.io import save_nifti
-from data_modules.phantoms import CENTRAL_LABEL, make_phantom
+from data_modules.phantoms import make_phantom
 from data_modules.subregions import agreement, propose_labels, propose_planes, vertebra_frame
 from gnnreg import SUBREGIONS
 from gnnreg.cli_subregions import cmd_subregions
@@ -45,7 +45,7 @@ def phantoms():
 
 
 def _mesh(case):
-    mask = case.labels == CENTRAL_LABEL
+    mask = case.labels == case.central_label
     return mask, np.asarray(mask_to_mesh(mask, case.affine, smoothing_iterations=10).vertices)
 
 
@@ -79,8 +79,8 @@ def test_planes_do_not_depend_on_the_stored_orientation(phantoms):
     case = phantoms[0]
     stored = make_phantom(0, 2.0, orientation="PIR")
     assert stored.labels.shape != case.labels.shape
-    a = propose_planes(case.labels == CENTRAL_LABEL, case.affine)
-    b = propose_planes(stored.labels == CENTRAL_LABEL, stored.affine)
+    a = propose_planes(case.labels == case.central_label, case.affine)
+    b = propose_planes(stored.labels == case.central_label, stored.affine)
     for name in PLANE_NAMES:
         np.testing.assert_allclose(b[name]["point"], a[name]["point"], atol=1e-6)
         np.testing.assert_allclose(b[name]["normal"], a[name]["normal"], atol=1e-6)
@@ -132,7 +132,7 @@ def test_cli_propose_then_export(nifti_case, capsys):
     assert cmd_subregions(["propose", "--image", str(folder / "p2.nii.gz"), *args, "--out", str(out)]) == 0
     assert "p2_L3.ply" in capsys.readouterr().out
     planes = read_planes(out / "p2_L3.planes.json")
-    expected = propose_planes(case.labels == CENTRAL_LABEL, case.affine)
+    expected = propose_planes(case.labels == case.central_label, case.affine)
     for name in PLANE_NAMES:
         # NIfTI stores the affine in float32
         np.testing.assert_allclose(planes[name]["point"], expected[name]["point"], atol=1e-4)
