@@ -609,3 +609,24 @@ def test_the_unets_pointwise_convolution_on_channels_last_input(stride, bias):
     fast.load_state_dict(ref.state_dict())
     assert fast(x).is_contiguous(memory_format=torch.channels_last_3d)
     _assert_same_convolution(ref, fast, x)
+
+
+def test_graph_conv_sparse_sum_equals_the_scatter_with_gradients():
+    """The CPU's sparse-product neighbour sum against PyG's scatter: values and gradients, with a
+    repeated and a one-way edge, unbatched and batched."""
+    torch.manual_seed(0)
+    ei = torch.tensor([[0, 1, 1, 2, 3, 3, 0], [1, 0, 2, 1, 0, 0, 3]])  # 3 -> 0 twice, 0 -> 3 once
+    conv = GraphConvEq1(4, 5, activation=True).double()
+    results = []
+    for sparse in (True, False):
+        conv.sparse = sparse
+        conv.zero_grad()
+        x = torch.randn(2, 4, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1), requires_grad=True)
+        out = conv(x, ei)
+        single = conv(x[1], ei)
+        (out * torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape)).sum().backward()
+        results.append((out.detach(), single.detach(), x.grad, conv.lin1.weight.grad.clone()))
+    for a, b in zip(*results, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    torch.testing.assert_close(results[0][1], results[0][0][1], rtol=0, atol=1e-12)
+    assert results[0][2].abs().sum() > 0
