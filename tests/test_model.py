@@ -630,3 +630,17 @@ def test_graph_conv_sparse_sum_equals_the_scatter_with_gradients():
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
     torch.testing.assert_close(results[0][1], results[0][0][1], rtol=0, atol=1e-12)
     assert results[0][2].abs().sum() > 0
+
+
+def test_graph_conv_sparse_sum_across_inference_mode():
+    """An edge_index made under inference mode (evaluation) and the same conv trained afterwards:
+    the cached operator is rebuilt outside inference mode, so the backward works."""
+    conv = GraphConvEq1(2, 3)
+    with torch.inference_mode():
+        ei = torch.tensor([[0, 1, 1, 2], [1, 0, 2, 1]])
+        inferred = conv(torch.ones(3, 2), ei)
+    x = torch.ones(3, 2, requires_grad=True)
+    out = conv(x, ei)
+    out.sum().backward()
+    torch.testing.assert_close(out.detach(), inferred)
+    assert x.grad is not None and conv.lin1.weight.grad.abs().sum() > 0

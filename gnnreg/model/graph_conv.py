@@ -45,9 +45,12 @@ class NeighbourSum:
 
     @classmethod
     def of(cls, edge_index: torch.Tensor, num_nodes: int, dtype: torch.dtype) -> NeighbourSum:
-        key = (edge_index, edge_index._version, num_nodes, dtype)
+        # an inference tensor has no version counter; an operator built under inference mode is
+        # made of inference tensors, which autograd outside it must not see
+        version = None if edge_index.is_inference() else edge_index._version
+        key = (edge_index, version, num_nodes, dtype, torch.is_inference_mode_enabled())
         last = cls._last
-        if last is None or last[0] is not edge_index or last[1:4] != key[1:]:
+        if last is None or last[0] is not edge_index or last[1:5] != key[1:]:
             cls._last = last = (*key, cls(edge_index, num_nodes, dtype))
         return last[-1]
 
