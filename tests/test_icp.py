@@ -127,6 +127,43 @@ def test_an_implausible_stage_falls_back_and_says_why():
     np.testing.assert_allclose(none.affine[:3, 3], tgt.mean(axis=0) - src.mean(axis=0))
 
 
+class _RefuseFirst(icp.PoseChecks):
+    """Refuses the first ``n`` fits it is asked about (the best start's chain is checked first,
+    its highest stage first), passes the rest."""
+
+    def __init__(self, n: int):
+        super().__init__(max_residual_mm=1e9, min_overlap=0.0)
+        self.n, self.calls = n, 0
+
+    def failures(self, affine, residual, overlap):
+        self.calls += 1
+        return ["refused by the test"] if self.calls <= self.n else []
+
+
+def test_a_refused_best_start_is_retried_from_the_other_starts():
+    rng = np.random.default_rng(2)
+    mesh = _bumpy_mesh()
+    src = np.asarray(mesh.vertices)
+    truth = _transform("affine", rng)
+    tgt, normals = _moved(mesh, truth, rng.permutation(len(src)))
+    kw = dict(target_normals=normals, trim=0.05, iterations=(60, 60, 60), max_points=10**6)
+    plain = icp.fit_pose(src, tgt, "affine", **kw)
+    assert plain.start_rank == 0 and "rotation start" not in plain.describe()
+    # the best start's affine fit refused: the next start's chain reaches the affine map, not the
+    # best chain's similarity fit (which passed, and is only the fall-back)
+    fit = icp.fit_pose(src, tgt, "affine", checks=_RefuseFirst(1), **kw)
+    assert fit.stage == "affine" and fit.start_rank == 1 and not fit.fell_back
+    assert fit.rejected == {"affine": "refused by the test"}
+    assert "from rotation start 2 by score" in fit.describe()
+    extent = np.ptp(tgt, axis=0).max()
+    assert np.abs(icp.apply(fit.affine, src) - icp.apply(truth, src)).max() < 1e-3 * extent
+    # every start's affine fit refused (each chain: affine refused, similarity passes): the best
+    # similarity fit over the seven chains, the best start's reason reported
+    checks = icp.PoseChecks(max_residual_mm=1e9, min_overlap=0.0, max_anisotropy=1.0 + 1e-9)
+    lower = icp.fit_pose(src, tgt, "affine", checks=checks, **kw)
+    assert lower.stage == "similarity" and lower.fell_back and "anisotropy" in lower.rejected["affine"]
+
+
 def test_mode_none_is_the_centroid_translation_and_bad_arguments_are_refused():
     src = _bumpy_surface()
     fit = icp.fit_pose(src, src + 3.0, "none")

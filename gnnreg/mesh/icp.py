@@ -223,6 +223,8 @@ class PoseFit:
     overlap: float
     requested: str
     rejected: dict[str, str] = field(default_factory=dict)
+    #: rank of the rotation start the fit came from (0: the best-scored start, see :func:`fit_pose`)
+    start_rank: int = 0
 
     @property
     def fell_back(self) -> bool:
@@ -230,6 +232,8 @@ class PoseFit:
 
     def describe(self) -> str:
         text = f"pose {self.stage} (residual {self.residual:.2f} mm, overlap {self.overlap:.2f})"
+        if self.start_rank:
+            text += f" from rotation start {self.start_rank + 1} by score"
         if self.rejected:
             text += "; rejected " + "; ".join(f"{s}: {why}" for s, why in self.rejected.items())
         return text
@@ -342,6 +346,15 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     vertex sampling. Each stage starts from the previous one's fit; the highest stage
     whose fit passes ``checks`` (``None``: :class:`PoseChecks`' defaults) is returned, else
     centroid alignment.
+
+    The stages run from the best-scored rotation start. Only when its ``mode`` fit fails the
+    checks do they run from the other starts too, best-scored first, and the first ``mode`` fit
+    that passes is taken. Failing that, the highest stage that passed from any start is taken,
+    with the lowest residual among ties. The report names the start used, and what was rejected
+    from the best one. A poor mask's surface (a real CT unlike the training data) can hold a
+    wrong minimum that scores best after the short rigid fits. The chain from another start may
+    then reach the right one, which a lower stage of the wrong chain does not: seen on a real
+    L1, 12.7 mm off the given surface's pose, against 3.5 mm from another start.
     """
     if mode not in MODES:
         raise ValueError(f"pose mode: expected one of {MODES}, got {mode!r}")
@@ -387,20 +400,34 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
         start = homogeneous(rot, c_tgt - rot @ c_src)
         fitted = _icp(coarse_src, coarse_tgt, coarse_n, coarse_tree, start, "rigid", start_iterations, trim, tol)
         candidates.append((_score(coarse_src, coarse_tgt, coarse_tree, fitted, trim, checks.overlap_mm)[0], fitted))
-    affine = min(candidates, key=lambda c: c[0])[1]
-    fits = []
-    for stage, n_iter in zip(STAGES[1:], iterations, strict=True):
-        affine = _icp(fine_src, fine_tgt, fine_n, fine_tree, affine, stage, n_iter, trim, tol)
-        if stage == mode and polish_iterations and fine_src is not src:
-            affine = _icp(src, tgt, tgt_n, tgt_tree, affine, stage, polish_iterations, trim, tol)
-        fits.append((stage, affine))
-        if stage == mode:
-            break
-    rejected = {}
-    for stage, affine in reversed(fits):  # the highest stage that passes (lower ones scored only then)
-        residual, overlap = _score(src, tgt, tgt_tree, affine, trim, checks.overlap_mm)
-        why = checks.failures(affine, residual, overlap)
-        if not why:
-            return PoseFit(affine, stage, residual, overlap, mode, rejected)
-        rejected[stage] = ", ".join(why)
-    return centroid_fit(rejected)
+    order = sorted(range(len(candidates)), key=lambda i: candidates[i][0])  # stable: ties keep start order
+
+    def chain(affine: np.ndarray) -> list[tuple[str, np.ndarray]]:
+        fits = []
+        for stage, n_iter in zip(STAGES[1:], iterations, strict=True):
+            affine = _icp(fine_src, fine_tgt, fine_n, fine_tree, affine, stage, n_iter, trim, tol)
+            if stage == mode and polish_iterations and fine_src is not src:
+                affine = _icp(src, tgt, tgt_n, tgt_tree, affine, stage, polish_iterations, trim, tol)
+            fits.append((stage, affine))
+            if stage == mode:
+                break
+        return fits
+
+    best_rejected, fallback = {}, None
+    for rank, i in enumerate(order):
+        rejected = {}
+        for stage, affine in reversed(chain(candidates[i][1])):  # the highest stage that passes
+            residual, overlap = _score(src, tgt, tgt_tree, affine, trim, checks.overlap_mm)
+            why = checks.failures(affine, residual, overlap)
+            if not why:
+                fit = PoseFit(affine, stage, residual, overlap, mode, best_rejected if rank else rejected, rank)
+                if stage == mode:
+                    return fit
+                key = (STAGES.index(stage), -residual)
+                if fallback is None or key > fallback[0]:
+                    fallback = (key, fit)
+                break
+            rejected[stage] = ", ".join(why)
+        if rank == 0:
+            best_rejected = rejected
+    return fallback[1] if fallback is not None else centroid_fit(best_rejected)
