@@ -45,6 +45,17 @@ def _transform(kind, rng):
     return icp.homogeneous(linear, np.array([4.0, -6.0, 3.0]))
 
 
+def _known_map(kind, seed, shuffle=True):
+    """The bumpy mesh's vertices, the target under a known ``kind`` map (vertices shuffled or in
+    order, and their normals), the map, and the generator that drew it."""
+    rng = np.random.default_rng(seed)
+    mesh = _bumpy_mesh()
+    src = np.asarray(mesh.vertices)
+    truth = _transform(kind, rng)
+    tgt, normals = _moved(mesh, truth, rng.permutation(len(src)) if shuffle else np.arange(len(src)))
+    return src, tgt, normals, truth, rng
+
+
 @pytest.mark.parametrize("kind", ["rigid", "similarity", "affine"])
 def test_fit_pose_recovers_a_known_map_whatever_the_vertex_order(kind):
     rng = np.random.default_rng(1)
@@ -87,11 +98,7 @@ def test_fit_pose_iterates_on_a_subsample_and_polishes_on_every_point():
     assert coarse > 10 * polished, (coarse, polished)
 
 def test_fit_pose_trims_outlier_blobs():
-    rng = np.random.default_rng(2)
-    mesh = _bumpy_mesh()
-    src = np.asarray(mesh.vertices)
-    truth = _transform("similarity", rng)
-    tgt, normals = _moved(mesh, truth, np.arange(len(src)))
+    src, tgt, normals, truth, rng = _known_map("similarity", 2, shuffle=False)
     blob = rng.normal(size=(int(0.06 * len(tgt)), 3)) * 3.0 + tgt.mean(axis=0) + np.array([70.0, 0.0, 0.0])
     blob_normals = rng.normal(size=blob.shape)
     blob_normals /= np.linalg.norm(blob_normals, axis=1, keepdims=True)
@@ -141,11 +148,7 @@ class _RefuseFirst(icp.PoseChecks):
 
 
 def test_a_refused_best_start_is_retried_from_the_other_starts():
-    rng = np.random.default_rng(2)
-    mesh = _bumpy_mesh()
-    src = np.asarray(mesh.vertices)
-    truth = _transform("affine", rng)
-    tgt, normals = _moved(mesh, truth, rng.permutation(len(src)))
+    src, tgt, normals, truth, _ = _known_map("affine", 2)
     kw = dict(target_normals=normals, trim=0.05, iterations=(60, 60, 60), max_points=10**6)
     plain = icp.fit_pose(src, tgt, "affine", **kw)
     assert plain.start_rank == 0 and "rotation start" not in plain.describe()
