@@ -15,7 +15,8 @@ target. The closest points come from pykdtree's k-d tree (exact, as scipy's ``cK
 gave the same neighbours and distances on the pose stage's surfaces in 3-4x the time: the queries
 were two thirds of a fit). The worst ``trim`` fraction of each direction is
 dropped (outlier blobs, a missing process). Several rotation starts about the centroid are tried
-with a short rigid fit, and the one with the lowest trimmed Chamfer distance is refined.
+with a short rigid fit, and the one with the lowest trimmed Chamfer distance is refined (the others
+too, best first, when its fit fails the checks below).
 
 Every result is checked (:class:`PoseChecks`: residual, overlap, rotation, scale, anisotropy); a
 stage that fails falls back to the previous one, down to centroid alignment, and says why.
