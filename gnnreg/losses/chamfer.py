@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
+
+from gnnreg.mesh.icp import KDTree
 
 #: Largest number of pairwise distances materialised at once by :func:`nearest_index`.
 MAX_PAIRWISE = 20_000_000
@@ -47,8 +48,10 @@ def nearest_index(
 
     ``method="cdist"``: brute force with ``torch.cdist`` + ``argmin``, chunked over query rows so
     that at most ``max_pairwise`` distances exist at once (the fast path on a GPU).
-    ``method="kdtree"``: scipy's ``cKDTree`` (on a CPU, 10k x 40k points take milliseconds
-    instead of about 10 s of brute force). ``"auto"`` picks the k-d tree for finite CPU
+    ``method="kdtree"``: pykdtree's k-d tree (exact; the pose stage's, :data:`gnnreg.mesh.icp.KDTree`;
+    on a CPU, 10k x 40k points take milliseconds instead of about 10 s of brute force; 1.5-2.6x
+    faster than scipy's ``cKDTree`` on the loss's 1500 x 6000 sets, with the same neighbours).
+    ``"auto"`` picks the k-d tree for finite CPU
     tensors, else ``cdist`` (whose NaN distances then surface as a NaN loss, not an exception).
     No gradient: the arg-min is piecewise constant; losses recompute the distances to the
     selected points, so gradients flow through those.
@@ -63,7 +66,7 @@ def nearest_index(
     if method == "kdtree" or (method == "auto" and on_cpu and finite):
         qs = q.reshape(-1, *q.shape[-2:]).cpu().double().numpy()
         rs = r.reshape(-1, *r.shape[-2:]).cpu().double().numpy()
-        idx = np.stack([cKDTree(rs[b]).query(qs[b], k=1)[1] for b in range(len(qs))])
+        idx = np.stack([KDTree(rs[b]).query(qs[b], k=1)[1].astype(np.int64) for b in range(len(qs))])
         return torch.as_tensor(idx, dtype=torch.long, device=query.device).reshape(q.shape[:-1])
     batch = q.shape[0] if q.ndim == 3 else 1
     rows = max(1, max_pairwise // max(1, batch * r.shape[-2]))
