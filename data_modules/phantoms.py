@@ -72,6 +72,7 @@ from scipy import ndimage
 from scipy.special import ndtr
 
 from data_modules.io import save_nifti
+from data_modules.records import VERSE_LABELS
 from gnnreg import SUBREGIONS
 from gnnreg.atomic import atomic_dir
 
@@ -79,8 +80,10 @@ GENERATOR_VERSION = "2"
 log = logging.getLogger(__name__)
 #: the levels the central vertebra can take (:data:`LUMBAR_MORPHOMETRY`'s)
 LEVELS = ("L1", "L2", "L3", "L4", "L5")
-#: VerSe labels of the central vertebra's level and of its neighbours' (T12 and S1: stand-ins, see above)
-VERSE_LABELS: dict[str, int] = {"T12": 19, "L1": 20, "L2": 21, "L3": 22, "L4": 23, "L5": 24, "S1": 26}
+#: the label of every level a scene can hold: VerSe's (:data:`data_modules.records.VERSE_LABELS`), and
+#: VerSe's sacrum, 26, for the stand-in below L5 (T12 and S1: stand-ins, see above)
+LEVEL_LABELS: dict[str, int] = {**{name: label for label, name in VERSE_LABELS.items() if name in ("T12", *LEVELS)},
+                                "S1": 26}
 #: the three vertebrae of a scene, top to bottom
 ROLES = ("above", "central", "below")
 
@@ -118,7 +121,7 @@ class PhantomCase:
 
     name: str
     image: np.ndarray  # int16 HU
-    labels: np.ndarray  # uint8, VERSE_LABELS of the scene's levels
+    labels: np.ndarray  # uint8, LEVEL_LABELS of the scene's levels
     subregions: np.ndarray  # uint8, 1..10 = SUBREGIONS of the central vertebra, 0 elsewhere
     affine: np.ndarray  # 4x4
     params: dict = field(default_factory=dict)
@@ -426,28 +429,28 @@ def _sample_scene(rng: np.random.Generator, level: str = "L3") -> dict:
     appearance; the same draws at every ``level`` (only the morphometry they scale differs)."""
     levels = scene_levels(level)
     subject = rng.uniform(*SUBJECT_SCALE)
-    l3 = _sample_vertebra(rng, level, subject, 0.05)
+    central = _sample_vertebra(rng, level, subject, 0.05)
     scene = {"subject_scale": subject, "levels": levels,
-             "labels": {role: VERSE_LABELS[lv] for role, lv in levels.items()},
-             "central": {"shape": l3, "warp": _sample_warp(rng, 1.0), "rotation_deg": [0.0, 0.0, 0.0],
+             "labels": {role: LEVEL_LABELS[lv] for role, lv in levels.items()},
+             "central": {"shape": central, "warp": _sample_warp(rng, 1.0), "rotation_deg": [0.0, 0.0, 0.0],
                          "offset": [0.0, 0.0, 0.0]}}
     discs = {}
     for name, sign in (("above", 1.0), ("below", -1.0)):
         shape = _sample_vertebra(rng, _shape_level(levels[name]), subject, 0.04)
         gap = rng.uniform(2.5, 12.0)  # from degenerate discs (endplates nearly in contact) to healthy ones
-        dz = l3["body"]["height"] / 2 + gap + shape["body"]["height"] / 2
+        dz = central["body"]["height"] / 2 + gap + shape["body"]["height"] / 2
         lordosis = sign * rng.uniform(2.0, 7.0)  # lumbar lordosis: neighbours tilt towards the back
         rel_rot = [float(lordosis + rng.normal(0, 2)), float(rng.normal(0, 2)), float(rng.normal(0, 2))]
         offset = [float(rng.normal(0, 1.0)), float(rng.normal(0, 1.5)), float(sign * dz)]
         scene[name] = {"shape": shape, "warp": _sample_warp(rng, 0.6), "rotation_deg": rel_rot, "offset": offset}
-        width = (l3["body"]["width"] + shape["body"]["width"]) / 2 + 2.0
-        depth = (l3["body"]["depth"] + shape["body"]["depth"]) / 2 + 2.0
+        width = (central["body"]["width"] + shape["body"]["width"]) / 2 + 2.0
+        depth = (central["body"]["depth"] + shape["body"]["depth"]) / 2 + 2.0
         neighbour_centre = np.asarray(offset) + _rotation(rel_rot) @ np.array([0.0, shape["body"]["y"], 0.0])
-        mid = (np.array([0.0, l3["body"]["y"], 0.0]) + neighbour_centre) / 2
+        mid = (np.array([0.0, central["body"]["y"], 0.0]) + neighbour_centre) / 2
         discs[name] = {"center": mid, "rotation_deg": [r / 2 for r in rel_rot], "width": width, "depth": depth,
                        "height": gap + 2.0, "exponent": 2.4}
     scene["discs"] = discs
-    scene["tissue"] = _sample_tissue(rng, l3)
+    scene["tissue"] = _sample_tissue(rng, central)
     scene["hu"] = {"cortical": rng.uniform(700, 1400), "cancellous": rng.uniform(40, 260),
                    "texture": rng.uniform(40, 130), "texture_mm": rng.uniform(0.6, 1.2),
                    "disc": rng.uniform(60, 110), "muscle": rng.uniform(30, 65), "fat": rng.uniform(-120, -70),
@@ -459,13 +462,13 @@ def _sample_scene(rng: np.random.Generator, level: str = "L3") -> dict:
     return _plain(scene)
 
 
-def _sample_tissue(rng: np.random.Generator, l3: dict) -> dict:
+def _sample_tissue(rng: np.random.Generator, central: dict) -> dict:
     """Soft tissue around the vertebra (the central vertebra's frame, z-invariant elliptic cylinders): the skin
     envelope behind the spinous process, psoas beside the body, erector spinae behind the laminae,
     quadratus lumborum beyond the transverse processes, aorta and vena cava in front of the body,
     viscera further forward; fat between them."""
-    body, m = l3["body"], l3["morphometry"]
-    sp_tip = min(l3["SP"]["b"][1], l3["SP"]["a"][1])
+    body, m = central["body"], central["morphometry"]
+    sp_tip = min(central["SP"]["b"][1], central["SP"]["a"][1])
     skin_y = sp_tip - rng.uniform(15.0, 60.0)
     half_depth = rng.uniform(90.0, 140.0)
     muscles = []
@@ -775,7 +778,7 @@ def case_level(levels: tuple[str, ...], index: int) -> str:
 def dataset_metadata(seed: int, spacing: float, orientation: str, cases: list[str],
                      levels: tuple[str, ...] = ("L3",)) -> dict:
     """The ``dataset.json`` of a phantom dataset whose central vertebrae are ``levels``."""
-    names = {VERSE_LABELS[lv]: lv for level in levels for lv in scene_levels(level).values()}
+    names = {LEVEL_LABELS[lv]: lv for level in levels for lv in scene_levels(level).values()}
     return {"name": "gnnreg-phantoms", "labels": {str(k): names[k] for k in sorted(names)},
             "subregions": {str(i + 1): s for i, s in enumerate(SUBREGIONS)},
             "cases": cases,
