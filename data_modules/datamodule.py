@@ -178,6 +178,12 @@ class VertebraDataModule(L.LightningDataModule):
         if self.reference_pool_enabled:
             self.reference_pool = [self._reference(path) for path in self.samples["train"]]
 
+    def landmarks(self, case: str, vertebra: str) -> dict[str, np.ndarray]:
+        """Landmark name -> world point (mm) of one prepared vertebra, from its case's landmarks
+        file (:meth:`data_modules.records.CaseRecord.read_landmarks`); empty when there is none."""
+        self.prepare_data(progress=False)
+        return self._records[case].read_landmarks().get(vertebra, {})
+
     # ------------------------------------------------------------------ reference mesh
     def _reference_source(self) -> Path:
         train = self.samples["train"]

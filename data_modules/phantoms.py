@@ -72,6 +72,7 @@ from scipy import ndimage
 from scipy.special import ndtr
 
 from data_modules.io import save_nifti
+from data_modules.phantom_landmarks import central_landmarks, write_landmarks
 from data_modules.records import VERSE_LABELS
 from gnnreg import SUBREGIONS
 from gnnreg.atomic import atomic_dir
@@ -800,6 +801,7 @@ def _write_case(job: tuple) -> tuple[str, dict]:
     case = make_phantom(case_seed(seed, i), spacing, orientation=orientation, name=name, level=level)
     for sub, array in (("images", case.image), ("labels", case.labels), ("subregions", case.subregions)):
         save_nifti(array, case.affine, Path(folder) / sub / f"{case.name}.nii.gz")
+    write_landmarks(Path(folder) / "landmarks" / f"{case.name}.mrk.json", level, central_landmarks(case.params))
     return case.name, case.params
 
 
@@ -807,7 +809,8 @@ def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float
                           orientation: str = "RAS", progress: bool = False, workers: int | None = None,
                           levels=("L3",)) -> list[str]:
     """Write ``cases`` phantoms as a folder dataset (``dataset.json``, ``images/``, ``labels/``,
-    ``subregions/``; see :mod:`data_modules.datasets.folder`; plus ``params.json``, every case's
+    ``subregions/``, ``landmarks/`` (:mod:`data_modules.phantom_landmarks`); see
+    :mod:`data_modules.datasets.folder`; plus ``params.json``, every case's
     generator parameters, and ``sizes.csv``, the measured size of each central vertebra
     (:func:`vertebra_sizes`), also logged per case) atomically: everything is built in
     a temporary sibling folder renamed to ``out`` at the end. Case i uses seed
@@ -824,7 +827,7 @@ def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float
     names = [f"phantom_{i:03d}" for i in range(cases)]
     workers = min(cases, os.cpu_count() or 1) if workers is None else max(1, int(workers))
     with atomic_dir(out) as tmp, contextlib.ExitStack() as stack:
-        for sub in ("images", "labels", "subregions"):
+        for sub in ("images", "labels", "subregions", "landmarks"):
             (tmp / sub).mkdir()
         jobs = [(i, seed, spacing, orientation, names[i], str(tmp), case_level(levels, i)) for i in range(cases)]
         if workers > 1:  # spawned, not forked: the parent may hold OpenMP / BLAS thread pools

@@ -7,6 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from gnnreg import SUBREGIONS
 
 #: VerSe / TPTBox vertebra numbering, the project's default (20..24 = L1..L5).
@@ -32,6 +34,8 @@ class CaseRecord:
     subregions: Path | None = None
     subregion_names: dict[int, str] = field(default_factory=lambda: dict(PAPER_SUBREGIONS))
     planes: Path | None = None
+    #: named anatomical points, labelled ``<vertebra>/<landmark>`` (:func:`read_landmarks`)
+    landmarks: Path | None = None
     #: added to stored intensities to obtain HU; ``None`` = detect from the image
     hu_offset: float | None = 0.0
     dataset: str = "folder"
@@ -41,3 +45,22 @@ class CaseRecord:
             if name == vertebra:
                 return value
         raise KeyError(vertebra)
+
+    def read_landmarks(self) -> dict[str, dict[str, np.ndarray]]:
+        """Vertebra -> landmark name -> world point (mm, RAS) of :attr:`landmarks` (empty without a
+        file); :class:`~gnnreg.registration.points_io.PointsFileError` naming the file for a point
+        not labelled ``<vertebra>/<landmark>`` or a landmark given twice."""
+        from gnnreg.registration.points_io import PointsFileError, read_points
+
+        if self.landmarks is None:
+            return {}
+        points = read_points(self.landmarks)
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for name, point in zip(points.names, points.points, strict=True):
+            vertebra, sep, landmark = name.partition("/")
+            if not sep or not vertebra or not landmark:
+                raise PointsFileError(self.landmarks, f"point {name!r} is not labelled <vertebra>/<landmark>")
+            if landmark in out.setdefault(vertebra, {}):
+                raise PointsFileError(self.landmarks, f"landmark {name!r} is given twice")
+            out[vertebra][landmark] = np.asarray(point, np.float64)
+        return out

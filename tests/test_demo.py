@@ -28,6 +28,11 @@ def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, 
     assert len(tests) == 2 * 2 * 5  # 2 tasks x 2 Ours rows x 5 other rows
     assert set(tests["ours"]) == {"Ours", "Ours + pose + part"} and "NiftyReg-NMI" in set(tests["other"])
     assert "## tre_tests" in printed and "Ours + pose + part" in printed
+    # the phantoms' anatomical landmarks, on the same pairs, with their own tests
+    landmarks = pd.read_csv(out / "evaluation" / "metrics" / "landmark_pair.csv")
+    assert {m: set(landmarks[landmarks["method"] == m]["case"]) for m in rows} == {m: keys["Ours"] for m in rows}
+    assert summary["landmarks_pair"].notna().all() and summary["landmarks_reference"].notna().all()
+    assert "## landmarks_tre_pair" in printed and "## landmark_tests" in printed
     # the pose model's checkpoint records its pose stage; the paper row's does not use one
     import torch
 

@@ -7,6 +7,10 @@
     ROOT/labels/<case>.nii.gz       integer vertebra label map (default VerSe numbering)
     ROOT/subregions/<case>.nii.gz   optional voxel sub-region map, values as in dataset.json
     ROOT/planes/<case>.json         optional: 9 cutting planes per vertebra (gnnreg.mesh.labels)
+    ROOT/landmarks/<case>.mrk.json  optional: named anatomical points (3D Slicer markups, or a .csv as
+                                    gnnreg.registration.points_io reads it), each labelled
+                                    <vertebra>/<landmark> (e.g. L3/RTP tip): evaluation reports the TRE
+                                    at them (the phantoms write theirs: data_modules.phantom_landmarks)
 
 Any of the volume formats :func:`data_modules.io.load_volume` reads may replace ``.nii.gz``.
 """
@@ -21,6 +25,7 @@ from data_modules.io import ITK_SUFFIXES, NIFTI_SUFFIXES
 from data_modules.records import PAPER_SUBREGIONS, VERSE_LABELS, CaseRecord
 
 VOLUME_SUFFIXES = NIFTI_SUFFIXES + ITK_SUFFIXES
+LANDMARK_SUFFIXES = (".mrk.json", ".json", ".csv")
 
 
 def _case_name(path: Path) -> str | None:
@@ -81,10 +86,12 @@ def read_folder_dataset(root: str | Path, cases: list[str] | None = None) -> lis
         if label is None:
             raise DataError(label_dir / f"{case}.nii.gz", "missing case file (label map)")
         planes = root / "planes" / f"{case}.json"
+        landmarks = next((p for p in (root / "landmarks" / f"{case}{s}" for s in LANDMARK_SUFFIXES) if p.is_file()),
+                         None)
         records.append(CaseRecord(
             case=case, subject=str(subjects.get(case, case)), image=image, labels=label,
             label_names=labels, subregions=_find(root / "subregions", case),
-            subregion_names=subregions, planes=planes if planes.is_file() else None,
+            subregion_names=subregions, planes=planes if planes.is_file() else None, landmarks=landmarks,
             hu_offset=float(meta.get("hu_offset", 0.0)), dataset=str(meta.get("name", root.name)),
         ))
     return records

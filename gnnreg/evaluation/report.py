@@ -15,7 +15,13 @@ from gnnreg.atomic import atomic_write
 from gnnreg.evaluation import figures
 from gnnreg.evaluation.runner import EvaluationResults, Reference, item_world
 from gnnreg.evaluation.stats import paired_tests
-from gnnreg.evaluation.tables import table_subregion_hd, table_tre, table_vertebra_segmentation, write_table
+from gnnreg.evaluation.tables import (
+    table_landmarks,
+    table_subregion_hd,
+    table_tre,
+    table_vertebra_segmentation,
+    write_table,
+)
 from gnnreg.mesh.io import labels_to_colors, write_ply
 
 
@@ -40,6 +46,12 @@ def build_tables(results: EvaluationResults, methods: list[str]) -> dict:
     if not results.tre_pair.empty:
         tables["appendix_tre_pair"] = table_tre(results.tre_pair, methods=methods, pair_key="case",
                                                 caption="TRE results in Pairwise image registration.")
+    for stem, df, task in (("landmarks_tre_reference", results.landmark_reference, "Reference to target"),
+                           ("landmarks_tre_pair", results.landmark_pair, "Pairwise image")):
+        if not df.empty:
+            tables[stem] = table_landmarks(df, methods=[m for m in methods if m in set(df["method"])],
+                                           caption=f"TRE (mm) at the anatomical landmarks in {task} registration "
+                                                   "(not the sub-region centroids; per part and all).")
     return tables
 
 
@@ -48,9 +60,12 @@ def summary(results: EvaluationResults) -> pd.DataFrame:
     rows = []
     for method in pd.unique(results.vertebra["method"]):
         row = {"method": method}
-        for name, df in (("tre_reference", results.tre_reference), ("tre_pair", results.tre_pair)):
+        for name, df in (("tre_reference", results.tre_reference), ("tre_pair", results.tre_pair),
+                         ("landmarks_reference", results.landmark_reference),
+                         ("landmarks_pair", results.landmark_pair)):
             v = df[df["method"] == method]["value"]
-            row[name], row[f"{name}_std"] = (v.mean(), v.std()) if len(v) else (np.nan, np.nan)
+            if len(v) or not name.startswith("landmarks"):
+                row[name], row[f"{name}_std"] = (v.mean(), v.std()) if len(v) else (np.nan, np.nan)
         v = results.vertebra[results.vertebra["method"] == method]
         for metric in ("Dice", "HD", "HD95", "ASSD", "dice_cnn"):
             vals = v[v["metric"] == metric]["value"]
@@ -68,10 +83,21 @@ def tre_comparisons(results: EvaluationResults, alpha: float = 0.001) -> pd.Data
     One row per (task, Ours row, other row): ``n``, both means, ``mean_diff`` (other - Ours; > 0:
     Ours is better), ``t``, ``p``, ``p_bonferroni``, ``significant`` and ``ours_better`` (the
     fraction of vertebrae or pairs where Ours' TRE is lower)."""
+    return _comparisons((("TRE-reference", results.tre_reference), ("TRE-pair", results.tre_pair)), alpha)
+
+
+def landmark_comparisons(results: EvaluationResults, alpha: float = 0.001) -> pd.DataFrame:
+    """:func:`tre_comparisons` on the mean TRE over the landmarks of each vertebra / pair: a family of
+    its own, so the landmarks do not change the sub-region tests' Bonferroni factor."""
+    return _comparisons((("landmarks-reference", results.landmark_reference),
+                         ("landmarks-pair", results.landmark_pair)), alpha)
+
+
+def _comparisons(tasks, alpha: float) -> pd.DataFrame:
     cols = ["task", "ours", "other", "n", "ours_mean", "other_mean", "mean_diff", "t", "p", "p_bonferroni",
             "significant", "ours_better"]
     rows = []
-    for task, df in (("TRE-reference", results.tre_reference), ("TRE-pair", results.tre_pair)):
+    for task, df in tasks:
         if df.empty:
             continue
         per_case = df.groupby(["method", "case"], sort=False)["value"].mean().reset_index()
@@ -102,16 +128,20 @@ def write_report(results: EvaluationResults, out_dir: str | Path, items: list[di
     out = Path(out_dir)
     for name in ("vertebra", "subregion_hd", "tre_reference", "tre_pair", "timings"):
         _csv(getattr(results, name), out / "metrics" / f"{name}.csv")
+    for name in ("landmark_reference", "landmark_pair"):
+        if not getattr(results, name).empty:
+            _csv(getattr(results, name), out / "metrics" / f"{name}.csv")
     summ = summary(results)
     _csv(summ, out / "metrics" / "summary.csv")
     tables = build_tables(results, methods)
     for stem, table in tables.items():
         write_table(table, out / "tables", stem)
-    comparisons = tre_comparisons(results)
-    if not comparisons.empty:
-        _csv(comparisons, out / "tables" / "tre_tests.csv")
-        with atomic_write(out / "tables" / "tre_tests.md") as tmp:
-            tmp.write_text(comparisons.to_markdown(index=False, floatfmt=".3g") + "\n")
+    comparisons, landmark_tests = tre_comparisons(results), landmark_comparisons(results)
+    for stem, tests in (("tre_tests", comparisons), ("landmark_tests", landmark_tests)):
+        if not tests.empty:
+            _csv(tests, out / "tables" / f"{stem}.csv")
+            with atomic_write(out / "tables" / f"{stem}.md") as tmp:
+                tmp.write_text(tests.to_markdown(index=False, floatfmt=".3g") + "\n")
     figs = []
     if not results.tre_reference.empty:
         figs.append(figures.tre_boxplot(results.tre_reference, out / "figures" / "tre_reference_boxplot.png",
@@ -146,4 +176,5 @@ def write_report(results: EvaluationResults, out_dir: str | Path, items: list[di
         wandb_run.log({f"eval/{stem}": wandb.Table(dataframe=t.cells().reset_index()) for stem, t in tables.items()}
                       | {"eval/summary": wandb.Table(dataframe=summ)}
                       | {f"eval/{p.stem}": wandb.Image(str(p)) for p in figs})
-    return {"tables": tables, "summary": summ, "figures": figs, "tre_tests": comparisons}
+    return {"tables": tables, "summary": summ, "figures": figs, "tre_tests": comparisons,
+            "landmark_tests": landmark_tests}

@@ -44,6 +44,12 @@ class EvaluationResults:
     tre_pair: pd.DataFrame                   # SP..VB per (method, pair)
     timings: pd.DataFrame                    # seconds per (method, task)
     meshes: dict = field(default_factory=dict)  # (method, case) -> predicted reference vertices (world)
+    # TRE (mm) at each named landmark per (method, case) / (method, pair), where the data has landmarks
+    landmark_reference: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=COLUMNS))
+    landmark_pair: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=COLUMNS))
+
+
+COLUMNS = ["method", "case", "metric", "value"]
 
 
 def item_world(item: dict, key: str = "verts") -> np.ndarray:
@@ -76,12 +82,27 @@ def _tre_rows(method, key, moved, names, truth) -> list[dict]:
             for i, n in enumerate(names) if n in truth]
 
 
+def _landmark_rows(method: str, key: str, transfer, source: dict, truth: dict) -> list[dict]:
+    """TRE at the landmarks both ``source`` and ``truth`` (name -> world point) name, carried by
+    ``transfer`` (points (M, 3) -> a result with ``.points``)."""
+    names = [n for n in source if n in truth]
+    if not names:
+        return []
+    return _tre_rows(method, key, transfer(np.stack([source[n] for n in names])).points, names, truth)
+
+
 def evaluate(methods: list[RegistrationMethod], items: list[dict], reference: Reference, *,
              n_pairs: int = 100, seed: int = 0, pair_methods: dict[str, RegistrationMethod] | None = None,
-             progress: bool = True) -> EvaluationResults:
+             progress: bool = True, landmarks: dict[str, dict[str, np.ndarray]] | None = None,
+             reference_landmarks: dict[str, np.ndarray] | None = None) -> EvaluationResults:
     """Run the protocol. ``pair_methods`` optionally replaces a method's pairwise registration
-    (e.g. the direct pairwise of the "Variable ref." ablation) under the same row name."""
+    (e.g. the direct pairwise of the "Variable ref." ablation) under the same row name.
+    ``landmarks`` (``"case:vertebra"`` -> name -> world point) and ``reference_landmarks`` (the
+    reference vertebra's) add the TRE at named anatomical points (e.g. the phantoms',
+    :mod:`data_modules.phantom_landmarks`), carried by the same maps as the sub-region centroids."""
     vert, sub, tre_ref, tre_pair, times = [], [], [], [], []
+    lm_ref, lm_pair = [], []
+    landmarks = landmarks or {}
     meshes = {}
     ref_names = [n for n in SUBREGIONS if n in reference.targets]
     ref_points = np.stack([reference.targets[n] for n in ref_names]) if ref_names else np.zeros((0, 3))
@@ -110,21 +131,27 @@ def evaluate(methods: list[RegistrationMethod], items: list[dict], reference: Re
             if ref_names and "targets" in item:
                 moved = r.transfer(ref_points).points
                 tre_ref += _tre_rows(method.name, key, moved, ref_names, item_targets(item))
+            if reference_landmarks:
+                lm_ref += _landmark_rows(method.name, key, r.transfer, reference_landmarks, landmarks.get(key, {}))
         pair_method = (pair_methods or {}).get(method.name, method)
         bar = tqdm(pairs, desc=f"{method.name}: pairwise", disable=not progress or not pairs, unit="pair")
         for i, j in bar:
             src, dst = items[i], items[j]
             truth_src, truth_dst = item_targets(src), item_targets(dst)
             names = [n for n in SUBREGIONS if n in truth_src and n in truth_dst]
-            if not names:
+            src_key, dst_key = f"{src['case']}:{src['vertebra']}", f"{dst['case']}:{dst['vertebra']}"
+            lm_src, lm_dst = landmarks.get(src_key, {}), landmarks.get(dst_key, {})
+            if not names and not any(n in lm_dst for n in lm_src):
                 continue
+            key = f"{src_key}->{dst_key}"
             t0 = time.perf_counter()
             transfer = pair_method.pairwise(src, dst)
-            moved = transfer(np.stack([truth_src[n] for n in names])).points
-            times.append({"method": method.name, "task": "pairwise", "seconds": time.perf_counter() - t0})
-            key = f"{src['case']}:{src['vertebra']}->{dst['case']}:{dst['vertebra']}"
-            tre_pair += _tre_rows(method.name, key, moved, names, truth_dst)
-    cols = ["method", "case", "metric", "value"]
-    return EvaluationResults(pd.DataFrame(vert, columns=cols), pd.DataFrame(sub, columns=cols),
-                             pd.DataFrame(tre_ref, columns=cols), pd.DataFrame(tre_pair, columns=cols),
-                             pd.DataFrame(times, columns=["method", "task", "seconds"]), meshes)
+            if names:
+                moved = transfer(np.stack([truth_src[n] for n in names])).points
+                times.append({"method": method.name, "task": "pairwise", "seconds": time.perf_counter() - t0})
+                tre_pair += _tre_rows(method.name, key, moved, names, truth_dst)
+            lm_pair += _landmark_rows(method.name, key, transfer, lm_src, lm_dst)
+    frame = lambda rows: pd.DataFrame(rows, columns=COLUMNS)  # noqa: E731
+    return EvaluationResults(frame(vert), frame(sub), frame(tre_ref), frame(tre_pair),
+                             pd.DataFrame(times, columns=["method", "task", "seconds"]), meshes,
+                             frame(lm_ref), frame(lm_pair))

@@ -39,6 +39,7 @@ __all__ = [
     "Table",
     "build_table",
     "table_ablation",
+    "table_landmarks",
     "table_subregion_hd",
     "table_tre",
     "table_vertebra_segmentation",
@@ -262,6 +263,18 @@ def table_tre(results: pd.DataFrame, **kwargs) -> Table:
     kwargs.setdefault("split", 5)
     kwargs.setdefault("caption", "TRE results (mm).")
     return build_table(results, _SUBREGION_COLUMNS, **kwargs)
+
+
+def table_landmarks(results: pd.DataFrame, **kwargs) -> Table:
+    """TRE (mm) at named landmarks (:mod:`data_modules.phantom_landmarks`; metric = the landmark's
+    name): one column per part (a name's first word, ``RTP`` of ``RTP tip``, in order of
+    appearance) and ``all`` pooling every landmark; best bold."""
+    parts = results.assign(metric=results["metric"].str.split(" ").str[0])
+    columns = {part: part for part in pd.unique(parts["metric"])} | {"all": "all"}
+    kwargs.setdefault("bold", "best")
+    kwargs.setdefault("split", 6)
+    kwargs.setdefault("caption", "TRE (mm) at the anatomical landmarks.")
+    return build_table(pd.concat([parts, results.assign(metric="all")], ignore_index=True), columns, **kwargs)
 
 
 def table_ablation(results: pd.DataFrame, methods: Sequence[str] | None = None, **kwargs) -> Table:

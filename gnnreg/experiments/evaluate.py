@@ -82,7 +82,9 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
         methods.append(CentreAlignment(ref.verts, ref.faces, ref.crop_to_world, dm.preprocess.crop_size,
                                        dm.preprocess.spacing))
     reference = Reference(np.asarray(ref.verts, np.float64), ref.subregion, ref.targets)
-    results = evaluate(methods, items, reference, n_pairs=n_pairs, seed=seed)
+    landmarks = {f"{it['case']}:{it['vertebra']}": dm.landmarks(it["case"], it["vertebra"]) for it in items}
+    results = evaluate(methods, items, reference, n_pairs=n_pairs, seed=seed, landmarks=landmarks,
+                       reference_landmarks=dm.landmarks(ref.case, ref.vertebra))
     run = None
     if wandb:
         import wandb as wandb_lib
@@ -127,6 +129,11 @@ def print_report(rep: dict, out: str | Path) -> None:
     if tests is not None and not tests.empty:
         print("\n## tre_tests\n\nPaired t-tests (Bonferroni, alpha = 0.001) of each Ours row against each other row, "
               "on the mean TRE per vertebra / pair; mean_diff = other - Ours (> 0: Ours better).\n")
+        print(tests.to_markdown(index=False, floatfmt=".3g"))
+    tests = rep.get("landmark_tests")
+    if tests is not None and not tests.empty:
+        print("\n## landmark_tests\n\nThe same tests on the mean TRE at the anatomical landmarks per vertebra / pair "
+              "(their own Bonferroni family).\n")
         print(tests.to_markdown(index=False, floatfmt=".3g"))
     print(f"\nwrote {out}/(metrics, tables, figures, meshes)")
     summ = rep["summary"].set_index("method")
