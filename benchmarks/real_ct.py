@@ -227,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--real", type=Path, default=REAL, help=f"real data folder (default {REAL})")
     p.add_argument("--no-niftyreg", action="store_true", help="leave out the NiftyReg columns")
     p.add_argument("--threads", type=int, default=2, help="NiftyReg's OpenMP threads (default 2)")
+    p.add_argument("--smoothing", type=float, nargs="+", default=(),
+                   help="also Ours with the thin-plate Phi at each of these smoothings (a column each)")
     args = p.parse_args(argv)
     cases = real_cases(args.real)
     if not cases:
@@ -243,7 +245,13 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(rows))
     print("\nTRE-pair (mm, mean of the 10 sub-region centroids; proposed sub-region labels):")
     print(f"Ours' Phi: {model.phi.kind}" + (f", smoothing {model.phi.smoothing:g}" if model.phi.smoothing else ""))
-    print(format_pairs(pair_tre(vertebrae, () if args.no_niftyreg else niftyreg_methods(args.threads), model.phi)))
+    rows = pair_tre(vertebrae, () if args.no_niftyreg else niftyreg_methods(args.threads), model.phi)
+    for smoothing in args.smoothing:
+        from gnnreg.registration.phi import Phi
+
+        for row, other in zip(rows, pair_tre(vertebrae, (), Phi("thin_plate", smoothing)), strict=True):
+            row[f"Ours, thin-plate s={smoothing:g}"] = other["Ours"]
+    print(format_pairs(rows))
     return 0
 
 
