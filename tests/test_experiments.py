@@ -42,7 +42,7 @@ EXPECTED_CHANGES = {
     "ours_pose": {"model.init_args.pose_init": "affine"},
     "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 3.0,
                        "model.init_args.reference_landmarks": "image", "model.init_args.interpolator": "thin_plate",
-                       "model.init_args.interpolator_smoothing": 20.0},
+                       "model.init_args.interpolator_smoothing": 6.7},
 }
 
 
