@@ -166,7 +166,7 @@ def pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> list[dict]
         zero = np.zeros_like(s.seg.verts_world)  # R = (v_t1, v_t2): the reference's position cancels
         src, dst = pairwise_through_reference(zero, s.seg.verts_world, t.seg.verts_world)
         row = {"pair": f"{s_key[0]} {s_key[1]} -> {t_key[0]} {t_key[1]}",
-               "Ours": tre((phi or Phi())(src, dst)(s.points).points, t.points)}
+               "Ours": tre((phi or Phi())(src, dst, faces=s.seg.faces)(s.points).points, t.points)}
         if s.unet_surface is not None and t.unet_surface is not None:
             fit = icp.fit_pose(s.unet_surface[0], *t.unet_surface[:1], "affine", target_normals=t.unet_surface[1])
             row["Affine ICP"] = tre(icp.apply(fit.affine, s.points), t.points)
@@ -229,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="NiftyReg's OpenMP threads (default 2)")
     p.add_argument("--smoothing", type=float, nargs="+", default=(),
                    help="also Ours with the thin-plate Phi at each of these smoothings (a column each)")
+    p.add_argument("--tangential-weight", type=float, default=1.0,
+                   help="those columns' tangential weight (gnnreg.registration.thin_plate; default 1)")
+    p.add_argument("--centres", type=int, default=0, help="those columns' kernel centres (default 0: all)")
     args = p.parse_args(argv)
     cases = real_cases(args.real)
     if not cases:
@@ -244,13 +247,14 @@ def main(argv: list[str] | None = None) -> int:
     rows = [row for case in cases for row in evaluate_case(model, case, vertebrae)]
     print(format_table(rows))
     print("\nTRE-pair (mm, mean of the 10 sub-region centroids; proposed sub-region labels):")
-    print(f"Ours' Phi: {model.phi.kind}" + (f", smoothing {model.phi.smoothing:g}" if model.phi.smoothing else ""))
+    print(f"Ours' Phi: {model.phi}")
     rows = pair_tre(vertebrae, () if args.no_niftyreg else niftyreg_methods(args.threads), model.phi)
     for smoothing in args.smoothing:
         from gnnreg.registration.phi import Phi
 
-        for row, other in zip(rows, pair_tre(vertebrae, (), Phi("thin_plate", smoothing)), strict=True):
-            row[f"Ours, thin-plate s={smoothing:g}"] = other["Ours"]
+        phi = Phi("thin_plate", smoothing, args.tangential_weight, args.centres)
+        for row, other in zip(rows, pair_tre(vertebrae, (), phi), strict=True):
+            row[f"Ours, thin-plate s={smoothing:g} w_t={phi.tangential_weight:g} centres={phi.centres}"] = other["Ours"]
     print(format_pairs(rows))
     return 0
 

@@ -28,7 +28,9 @@ model:
     lambda_part: 3.0    # part-aware Chamfer (issue 11; needs sub-region maps; 0 = the paper's loss)
     reference_landmarks: image   # the reference's points ride on the network's deformation of its own image (mesh = the paper)
     interpolator: thin_plate     # Phi: a smoothing thin-plate spline over the vertex pairs (piecewise_linear = the paper's)
-    interpolator_smoothing: 6.7  # per vertex pair (gnnreg.registration.thin_plate); chosen on the validation landmarks
+    interpolator_smoothing: 3.0  # per vertex pair (gnnreg.registration.thin_plate); chosen on the validation split
+    interpolator_tangential_weight: 0.03  # the pairs trusted across the surface, not along it (sliding)
+    interpolator_centres: 200    # the spline's kernel on 200 farthest-point vertices
     unet_precision: auto   # bfloat16 U-Net where the CPU/GPU does it natively (issue 13; 32 = float32 everywhere)
     unet_memory_format: channels_last   # faster for this profile's U-Net on the CPU (issue 13; paper: contiguous)
     lambda_seg: 1.0

@@ -31,6 +31,8 @@ model:
     reference_landmarks: mesh    # the paper's (v_ref, v_ref + d); the cpu default uses image
     interpolator: piecewise_linear   # the paper's Phi (Sec. 2); the cpu default: thin_plate
     interpolator_smoothing: 0.0
+    interpolator_tangential_weight: 1.0
+    interpolator_centres: 0
     unet_precision: auto   # bfloat16 U-Net where the hardware does it natively (issue 13; 32 = float32)
     unet_memory_format: contiguous   # channels_last slowed this size's CPU forward (issue 13)
     lambda_seg: 1.0

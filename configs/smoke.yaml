@@ -26,7 +26,9 @@ model:
     lambda_part: 3.0    # as the cpu profile
     reference_landmarks: image
     interpolator: thin_plate     # as the cpu profile
-    interpolator_smoothing: 6.7
+    interpolator_smoothing: 3.0
+    interpolator_tangential_weight: 0.03
+    interpolator_centres: 200
     unet_precision: auto
     unet_memory_format: channels_last
     lambda_seg: 1.0

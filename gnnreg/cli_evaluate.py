@@ -50,6 +50,10 @@ def parser() -> argparse.ArgumentParser:
                    help="carry Ours' points with this Phi, not the checkpoint's own (the paper's: piecewise_linear)")
     p.add_argument("--interpolator-smoothing", type=float, default=None,
                    help="the thin-plate Phi's smoothing per vertex pair (with --interpolator thin_plate)")
+    p.add_argument("--interpolator-tangential-weight", type=float, default=None,
+                   help="the thin-plate Phi's weight of the vertex pairs' tangential misfit (1: isotropic)")
+    p.add_argument("--interpolator-centres", type=int, default=None,
+                   help="the thin-plate Phi's kernel centres (0: every vertex)")
     return p
 
 
@@ -62,13 +66,18 @@ def cmd_evaluate(argv: list[str]) -> int:
         parser().error("give at least one --checkpoint, --niftyreg, --affine-icp or --centre-alignment")
     if args.name and len(args.name) != len(args.checkpoint):
         parser().error("--name must be given once per --checkpoint")
-    if args.interpolator_smoothing is not None and args.interpolator != "thin_plate":
-        parser().error("--interpolator-smoothing needs --interpolator thin_plate")
+    thin_plate = (args.interpolator_smoothing, args.interpolator_tangential_weight, args.interpolator_centres)
+    if any(v is not None for v in thin_plate) and args.interpolator != "thin_plate":
+        parser().error("--interpolator-smoothing / -tangential-weight / -centres need --interpolator thin_plate")
     phi = None
     if args.interpolator is not None:
         from gnnreg.registration.phi import Phi
 
-        phi = Phi(args.interpolator, args.interpolator_smoothing or 0.0)
+        smoothing, weight, centres = thin_plate
+        try:
+            phi = Phi(args.interpolator, smoothing or 0.0, 1.0 if weight is None else weight, centres or 0)
+        except ValueError as err:
+            parser().error(str(err))
     rep = run_evaluation(args.config, args.out, checkpoints=args.checkpoint, names=args.name,
                          niftyreg=args.niftyreg, niftyreg_threads=args.niftyreg_threads,
                          niftyreg_affine_init=args.niftyreg_affine_init, centre_alignment=args.centre_alignment,

@@ -26,6 +26,7 @@ Outputs are written atomically (temporary file, then rename).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -231,7 +232,7 @@ def cmd_transfer(argv: list[str]) -> int:
              "outside_image": ~inside_image(moved.points, tgt_volume, args.image_margin_mm)}
     summary = {"source": str(args.source), "target": str(args.target), "checkpoint": str(args.checkpoint),
                "method": "reference -> target" if from_reference else "source -> reference -> target (Sec. 2)",
-               "interpolator": {"kind": model.phi.kind, "smoothing": model.phi.smoothing}}
+               "interpolator": dataclasses.asdict(model.phi)}
     poses = {"target": target.pose} | ({} if from_reference else {"source": source.pose})
     if any(poses.values()):
         summary["pose_stage"] = poses

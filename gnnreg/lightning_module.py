@@ -125,10 +125,13 @@ class GNNRegModule(L.LightningModule):
         unet_memory_format: str = "contiguous",
         interpolator: str = "piecewise_linear",
         interpolator_smoothing: float = 0.0,
+        interpolator_tangential_weight: float = 1.0,
+        interpolator_centres: int = 0,
     ):
         super().__init__()
         self.save_hyperparameters()
-        self.phi = Phi(interpolator, interpolator_smoothing)  # how points ride on the correspondence
+        # how points ride on the correspondence
+        self.phi = Phi(interpolator, interpolator_smoothing, interpolator_tangential_weight, interpolator_centres)
         if reference_landmarks not in REFERENCE_LANDMARKS:
             raise ValueError(f"reference_landmarks: expected one of {REFERENCE_LANDMARKS}, got {reference_landmarks!r}")
         if pose_target not in ("gt", "predicted"):
@@ -281,7 +284,7 @@ class GNNRegModule(L.LightningModule):
     def _reference_basis(self, ref: ReferenceState, phi: Phi):
         key = (id(ref), phi)
         if key not in self._reference_bases:
-            self._reference_bases[key] = phi.basis(ref.verts_world)
+            self._reference_bases[key] = phi.basis(ref.verts_world, ref.faces.cpu().numpy())
         return self._reference_bases[key]
 
     def _input_reference(self) -> ReferenceState:
@@ -388,7 +391,7 @@ class GNNRegModule(L.LightningModule):
             return self.reference.verts_world, self._reference_basis(self.reference, self.phi)
         if self._epoch_landmarks is None:
             src = self.landmark_frame()
-            self._epoch_landmarks = (src, self.phi.basis(src))
+            self._epoch_landmarks = (src, self.phi.basis(src, self.reference.faces.cpu().numpy()))
         return self._epoch_landmarks
 
     def on_validation_epoch_start(self) -> None:

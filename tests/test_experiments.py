@@ -42,7 +42,9 @@ EXPECTED_CHANGES = {
     "ours_pose": {"model.init_args.pose_init": "affine"},
     "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 3.0,
                        "model.init_args.reference_landmarks": "image", "model.init_args.interpolator": "thin_plate",
-                       "model.init_args.interpolator_smoothing": 6.7},
+                       "model.init_args.interpolator_smoothing": 3.0,
+                       "model.init_args.interpolator_tangential_weight": 0.03,
+                       "model.init_args.interpolator_centres": 200},
 }
 
 
@@ -99,7 +101,8 @@ def test_each_ablation_changes_exactly_its_keys(profile):
     changed = {k for k in set(base) | set(profile_cfg) if base.get(k) != profile_cfg.get(k)}
     assert changed <= {"model.init_args.pose_init", "model.init_args.lambda_part",
                        "model.init_args.reference_landmarks", "model.init_args.interpolator",
-                       "model.init_args.interpolator_smoothing"}
+                       "model.init_args.interpolator_smoothing", "model.init_args.interpolator_tangential_weight",
+                       "model.init_args.interpolator_centres"}
     for exp in registry.ABLATIONS:
         cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
         assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}

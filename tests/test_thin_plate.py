@@ -126,7 +126,7 @@ def test_a_model_carries_its_interpolator():
         GNNRegModule(**small, interpolator="nearest")
     ref = _sphere(80, seed=8)
     rng = np.random.default_rng(8)
-    t1, t2 = (SimpleNamespace(verts_world=_affine(ref) + rng.normal(size=ref.shape)) for _ in range(2))
+    t1, t2 = (SimpleNamespace(verts_world=_affine(ref) + rng.normal(size=ref.shape), faces=None) for _ in range(2))
     p = np.array([[0.5, -1.0, 2.0]])
     np.testing.assert_allclose(carry_points(p, ref, t2, t1, module.phi).points,
                                ThinPlateInterpolator.from_pairs(t1.verts_world, t2.verts_world, 5.0)(p).points)
@@ -134,3 +134,91 @@ def test_a_model_carries_its_interpolator():
                                ThinPlateInterpolator.from_pairs(ref, t2.verts_world, 5.0)(p).points)
     np.testing.assert_allclose(carry_points(p, ref, t2).points,  # no phi: the paper's
                                PiecewiseLinearInterpolator(ref, t2.verts_world)(p).points)
+
+
+AXES = np.array([1.0, 0.8, 0.6])
+
+
+def _normals(points: np.ndarray) -> np.ndarray:
+    """Unit normals of :func:`_sphere`'s ellipsoid at its points."""
+    g = points / (20.0 * AXES) ** 2
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
+def test_least_squares_spline_on_every_point_isotropic_is_the_exact_one():
+    rng = np.random.default_rng(11)
+    src = _sphere(120, seed=11)
+    dst = src + rng.normal(scale=1.0, size=src.shape) + np.sin(src[:, [2, 0, 1]] / 6.0)
+    query = rng.uniform(-20, 20, size=(30, 3))
+    exact = ThinPlateBasis(src, 3.0)
+    assert not exact.least_squares
+    squares = ThinPlateBasis(src, 3.0, centres=len(src))  # every point a centre, isotropic: the same spline
+    assert squares.least_squares
+    np.testing.assert_allclose(squares.fit(dst)(query).points, exact.fit(dst)(query).points, atol=1e-6)
+
+
+@pytest.mark.parametrize("weight, centres", [(0.03, 40), (0.3, 0), (1.0, 25)])
+def test_normal_trusting_spline_reproduces_an_affine_map_everywhere(weight, centres):
+    src = _sphere(150, seed=3)
+    basis = ThinPlateBasis(src, 3.0, normals=_normals(src), tangential_weight=weight, centres=centres)
+    query = np.array([[0.0, 0.0, 0.0], [5.0, -3.0, 2.0], [60.0, 0.0, 0.0]])
+    np.testing.assert_allclose(basis.fit(_affine(src))(query).points, _affine(query), atol=1e-6)
+    assert len(basis.centres) == (centres or len(src))
+
+
+def test_normal_trusting_spline_is_not_carried_off_by_vertices_sliding_along_the_surface():
+    """An affine correspondence whose vertices slid along the surface by a smooth random field
+    (2 mm): the interior points carried by the normal-trusting spline are much closer to the true
+    map than the isotropic spline's, at the same smoothing."""
+    src = _sphere(400, seed=12)
+    n = _normals(src)
+    rng = np.random.default_rng(13)
+    field = np.sin(src @ rng.normal(scale=0.15, size=(3, 3)) + rng.uniform(0, 6, 3))  # smooth, not affine
+    slide = field - (field * n).sum(1, keepdims=True) * n
+    slide *= 2.0 / np.linalg.norm(slide, axis=1).mean()
+    dst = _affine(src + slide)
+    query = rng.uniform(-0.5, 0.5, size=(40, 3)) * 20.0 * AXES  # inside the ellipsoid
+    error = {w: np.linalg.norm(ThinPlateBasis(src, 3.0, normals=n, tangential_weight=w, centres=150).fit(dst)(query)
+                               .points - _affine(query), axis=1).mean() for w in (1.0, 0.03)}
+    assert error[1.0] > 0.4  # the slide does carry the isotropic spline's points (0.54 mm)
+    assert error[0.03] < 0.5 * error[1.0]  # 0.21 mm
+
+
+def test_normal_trusting_phi_options():
+    src = _sphere(60, seed=5)
+    with pytest.raises(ValueError, match="tangential_weight: must lie in"):
+        Phi("thin_plate", 3.0, 0.0)
+    with pytest.raises(ValueError, match="options of the 'thin_plate' interpolator"):
+        Phi("piecewise_linear", 0.0, 0.5)
+    with pytest.raises(ValueError, match="centres: must be >= 0"):
+        Phi("thin_plate", 3.0, 1.0, -1)
+    phi = Phi("thin_plate", 3.0, 0.03, 20)
+    assert phi.needs_normals and not Phi("thin_plate", 3.0).needs_normals
+    with pytest.raises(ValueError, match="needs the source mesh's faces"):
+        phi.basis(src)
+    with pytest.raises(ValueError, match="needs the source's vertex normals"):
+        ThinPlateBasis(src, 3.0, tangential_weight=0.5)
+
+
+def test_normal_trusting_phi_takes_the_normals_of_the_source_mesh():
+    """Phi computes the vertex normals from the source mesh's faces; the same as giving them."""
+    import torch
+    import trimesh
+
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.mesh.topology import vertex_normals
+
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=20.0)
+    src = np.asarray(mesh.vertices) * AXES
+    faces = np.asarray(mesh.faces)
+    dst = _affine(src) + np.random.default_rng(4).normal(scale=0.5, size=src.shape)
+    phi = Phi("thin_plate", 3.0, 0.03, 30)
+    normals = vertex_normals(torch.as_tensor(src), torch.as_tensor(faces)).numpy()  # the paper's n(v)
+    assert (normals * trimesh.Trimesh(src, faces, process=False).vertex_normals).sum(1).min() > 0.999
+    p = np.array([[1.0, 2.0, -1.0], [-4.0, 0.0, 3.0]])
+    expected = ThinPlateBasis(src, 3.0, normals=normals, tangential_weight=0.03, centres=30).fit(dst)(p).points
+    np.testing.assert_allclose(phi(src, dst, faces=faces)(p).points, expected, atol=1e-9)
+    small = dict(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1)
+    module = GNNRegModule(**small, interpolator="thin_plate", interpolator_smoothing=3.0,
+                          interpolator_tangential_weight=0.03, interpolator_centres=30)
+    assert module.phi == phi

@@ -274,7 +274,8 @@ def test_transfer_between_two_phantoms_csv_and_markups(ckpt, phantom_root, tmp_p
     summary = json.loads((tmp_path / "o.mrk.json").read_text())["gnnreg"]
     poses = summary["pose_stage"]
     assert set(poses) == {"source", "target"} and all(p.startswith("pose ") for p in poses.values())
-    assert summary["interpolator"] == {"kind": "thin_plate", "smoothing": 20.0}  # the smoke profile's Phi
+    assert summary["interpolator"] == {"kind": "thin_plate", "smoothing": 3.0, "tangential_weight": 0.03,
+                                       "centres": 200}  # the smoke profile's Phi
     ours = np.linalg.norm(moved - b["truth"], axis=1).mean()
     centres = np.linalg.norm(a["truth"] + (b["centre"] - a["centre"]) - b["truth"], axis=1).mean()
     unmoved = np.linalg.norm(a["truth"] - b["truth"], axis=1).mean()

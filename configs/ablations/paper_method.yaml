@@ -8,3 +8,5 @@ model:
     reference_landmarks: mesh
     interpolator: piecewise_linear
     interpolator_smoothing: 0.0
+    interpolator_tangential_weight: 1.0
+    interpolator_centres: 0

@@ -10,6 +10,7 @@ written by :func:`gnnreg.evaluation.report.write_report`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -93,7 +94,7 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
         run = wandb_lib.init(project="gnnreg", name=f"evaluate-{out.name}", dir=str(out), job_type="evaluate")
     info = run_info(seed) | {"checkpoints": [str(c) for c in checkpoints], "config": str(config), "split": split,
                              "n_items": len(items), "method_versions": versions,
-                             "interpolator": None if phi is None else {"kind": phi.kind, "smoothing": phi.smoothing}}
+                             "interpolator": None if phi is None else dataclasses.asdict(phi)}
     rep = write_report(results, out, items, reference, ref.faces, [m.name for m in methods], info, run)
     if run is not None:
         run.finish()

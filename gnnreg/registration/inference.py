@@ -282,4 +282,4 @@ def carry_points(points: np.ndarray, reference_world: np.ndarray, target: Segmen
         src, dst = reference_to_target(reference_world, d_t2)
     else:
         src, dst = pairwise_through_reference(reference_world, source.verts_world - reference_world, d_t2)
-    return (phi or Phi())(src, dst)(points)
+    return (phi or Phi())(src, dst, faces=target.faces)(points)

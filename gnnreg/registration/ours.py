@@ -40,6 +40,7 @@ class GNNRegMethod(RegistrationMethod):
         # source of all its pairs) and of the reference: N of them for the N^2 pairs, not one per pair
         self._bases: dict[object, object] = {}
         self._landmarks: np.ndarray | None = None
+        self._faces = module.reference.faces.cpu().numpy()  # every deformed mesh's (the reference's)
 
     @torch.inference_mode()
     def deform(self, item: dict, verts_model=None, faces=None) -> tuple[np.ndarray, np.ndarray]:
@@ -60,7 +61,7 @@ class GNNRegMethod(RegistrationMethod):
 
     def _basis(self, key, src: np.ndarray):
         if key not in self._bases:
-            self._bases[key] = self.phi.basis(src)
+            self._bases[key] = self.phi.basis(src, self._faces)
         return self._bases[key]
 
     def landmark_frame(self) -> np.ndarray:
@@ -105,7 +106,7 @@ class DirectPairwiseMethod(GNNRegMethod):
         src_model = frames.apply_affine(np.linalg.inv(source["model_to_world"].double().numpy()), src_world)
         moved, _ = self.deform(target, torch.as_tensor(src_model, dtype=torch.float32),
                                torch.as_tensor(np.asarray(mesh.faces), dtype=torch.long))
-        return self.phi(src_world, moved)
+        return self.phi(src_world, moved, faces=np.asarray(mesh.faces))
 
 
 class PredictedSurfacePairwiseMethod(GNNRegMethod):
@@ -122,4 +123,4 @@ class PredictedSurfacePairwiseMethod(GNNRegMethod):
         src_world = self._predict(source)[0]
         src_model = frames.apply_affine(np.linalg.inv(source["model_to_world"].double().numpy()), src_world)
         moved, _ = self.deform(target, torch.as_tensor(src_model, dtype=torch.float32), self.reference.faces.cpu())
-        return self.phi(src_world, moved)
+        return self.phi(src_world, moved, faces=self._faces)

@@ -12,7 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
+from gnnreg.mesh.topology import vertex_normals
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, triangulate
 from gnnreg.registration.thin_plate import ThinPlateBasis
 
@@ -29,6 +31,11 @@ class Phi:
 
     kind: str = "piecewise_linear"
     smoothing: float = 0.0
+    #: the thin-plate spline's weight of each vertex pair's tangential misfit (1: isotropic; < 1: the
+    #: pairs are trusted across the surface more than along it, :mod:`gnnreg.registration.thin_plate`)
+    tangential_weight: float = 1.0
+    #: how many source points carry the spline's kernel (0: all; farthest-point samples otherwise)
+    centres: int = 0
 
     def __post_init__(self):
         if self.kind not in INTERPOLATORS:
@@ -38,20 +45,42 @@ class Phi:
         if self.kind == "piecewise_linear" and self.smoothing != 0:
             raise ValueError("interpolator_smoothing: the piecewise linear interpolator interpolates exactly; "
                              f"a smoothing of {self.smoothing} needs interpolator 'thin_plate'")
+        if not 0.0 < self.tangential_weight <= 1.0:
+            raise ValueError(f"interpolator_tangential_weight: must lie in (0, 1], got {self.tangential_weight}")
+        if self.centres < 0:
+            raise ValueError(f"interpolator_centres: must be >= 0, got {self.centres}")
+        if self.kind == "piecewise_linear" and (self.tangential_weight != 1.0 or self.centres):
+            raise ValueError("interpolator_tangential_weight / interpolator_centres: options of the "
+                             "'thin_plate' interpolator, not of the piecewise linear one")
 
-    def basis(self, src):
-        """What every map out of the source points ``src`` (N, 3) shares."""
+    @property
+    def needs_normals(self) -> bool:
+        """Whether :meth:`basis` needs the source mesh's faces (for its vertex normals)."""
+        return self.tangential_weight < 1.0
+
+    def basis(self, src, faces=None):
+        """What every map out of the source points ``src`` (N, 3) shares; ``faces`` (F, 3) of the
+        mesh they are the vertices of, needed when :attr:`needs_normals`."""
         if self.kind == "piecewise_linear":
             return triangulate(src)
-        return ThinPlateBasis(src, self.smoothing)
+        normals = None
+        if self.needs_normals:
+            if faces is None:
+                raise ValueError("interpolator_tangential_weight < 1 needs the source mesh's faces (its normals)")
+            normals = vertex_normals(torch.as_tensor(np.asarray(src, np.float64)),
+                                     torch.as_tensor(np.asarray(faces, np.int64))).numpy()
+        return ThinPlateBasis(src, self.smoothing, normals=normals, tangential_weight=self.tangential_weight,
+                              centres=self.centres)
 
-    def __call__(self, src, dst, basis=None):
+    def __call__(self, src, dst, basis=None, faces=None):
         """``Phi`` from ``src`` to ``dst`` (both (N, 3), world mm), with ``basis`` from
-        :meth:`basis` of the same ``src`` (computed here when None)."""
+        :meth:`basis` of the same ``src`` (computed here when None, with ``faces``)."""
         if self.kind == "piecewise_linear":
             return PiecewiseLinearInterpolator(src, dst, triangulation=basis)
         if basis is None:
-            basis = ThinPlateBasis(src, self.smoothing)
-        elif not np.array_equal(basis.src, src) or basis.smoothing != self.smoothing:
+            basis = self.basis(src, faces)
+        elif (not np.array_equal(basis.src, src) or basis.smoothing != self.smoothing
+              or basis.tangential_weight != self.tangential_weight):
             raise ValueError("basis: it is not the thin-plate system of these src points at this smoothing")
         return basis.fit(dst)
+

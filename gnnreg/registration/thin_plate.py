@@ -23,6 +23,23 @@ reproduced exactly, at every smoothing. Its solution is the linear system
 pair, so the same value smooths a 1.5k-vertex mesh and a 6k-vertex mesh of the same vertebra alike;
 ``s = 0`` interpolates.
 
+**Trusting the normals** (``tangential_weight`` w_t < 1, with the source's vertex ``normals``; our
+variant). A vertex pair's displacement is reliable across the surface and not along it: the mesh
+losses fit the surface, but a vertex can slide along it unseen (on held-out phantoms, projecting the
+deformed meshes onto the true surfaces removes only 0.13 of their 1.55 mm landmark TRE-pair: the rest is
+sliding). So each pair's misfit is weighted ``r^T W_i r`` with ``W_i = n_i n_i^T + w_t (I - n_i n_i^T)``:
+the normal part in full, the tangential part by w_t, and where the vertices slide the spline's
+smoothness decides (the sign of ``n_i`` does not matter). The three coordinates then couple, so the
+spline's kernel sits on ``centres`` source points (farthest-point samples; 0: all of them) and is fitted
+by least squares,
+
+    min_x  1/N sum_i (A_i x - d_i)^T W_i (A_i x - d_i)  +  s sum_c w_c^T K_cc w_c,
+
+(``A_i``: the kernel at the centres and the affine part at ``src_i``; ``w_c``: coordinate c's kernel
+weights), whose normal equations depend on the source points and normals only: factorised once per
+source too. With w_t = 1 and every point a centre it is the system above (tests), and any affine map
+is still reproduced exactly.
+
 The matrix depends on the source points only, so :class:`ThinPlateBasis` factorises it once and every
 map out of the same source (all N pairs of one deformed mesh, or all targets of the reference) is
 one triangular solve. Points outside the source's convex hull are extrapolated by the spline (it
@@ -51,19 +68,36 @@ def _kernel(r: np.ndarray) -> np.ndarray:
     return out
 
 
+def farthest_points(points: np.ndarray, m: int) -> np.ndarray:
+    """Indices of ``m`` of ``points`` (N, 3) spread by farthest-point sampling from point 0
+    (deterministic)."""
+    idx = np.zeros(m, dtype=np.int64)
+    dist = np.linalg.norm(points - points[0], axis=1)
+    for k in range(1, m):
+        idx[k] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(points - points[idx[k]], axis=1))
+    return idx
+
+
 class ThinPlateBasis:
     """The factorised system of one source point set (N, 3) at one ``smoothing`` (see the module
-    docstring); :meth:`fit` gives the interpolator for a set of destination points."""
+    docstring); :meth:`fit` gives the interpolator for a set of destination points.
+    ``tangential_weight`` < 1 (with the source's unit ``normals``, (N, 3)) or ``centres`` > 0 gives
+    the least-squares spline of the module docstring's second part."""
 
-    def __init__(self, src, smoothing: float):
+    def __init__(self, src, smoothing: float, *, normals=None, tangential_weight: float = 1.0, centres: int = 0):
         self.src = as_points(src, "src")
         if not np.isfinite(smoothing) or smoothing < 0:
             raise ValueError(f"smoothing: must be finite and >= 0, got {smoothing}")
+        if not 0.0 < tangential_weight <= 1.0:
+            raise ValueError(f"tangential_weight: must lie in (0, 1], got {tangential_weight}")
         n = len(self.src)
         if n < 4:
             raise DegenerateCorrespondenceError(f"src: need at least 4 points, got {n}")
         self.smoothing = float(smoothing)
-        if self.smoothing == 0 and len(np.unique(self.src, axis=0)) < n:
+        self.tangential_weight = float(tangential_weight)
+        self.least_squares = tangential_weight < 1.0 or centres > 0
+        if not self.least_squares and self.smoothing == 0 and len(np.unique(self.src, axis=0)) < n:
             raise DegenerateCorrespondenceError("src: repeated points cannot be interpolated exactly (smoothing 0); "
                                                 "give a positive smoothing")
         # the affine part in centred, scaled coordinates: the same span, a better-conditioned system
@@ -72,16 +106,47 @@ class ThinPlateBasis:
         poly = self._poly(self.src)
         if np.linalg.matrix_rank(poly) < 4:
             raise DegenerateCorrespondenceError("src: the points are coplanar or collinear (they span no volume)")
-        system = np.zeros((n + 4, n + 4))
-        system[:n, :n] = _kernel(cdist(self.src, self.src))
-        system[np.arange(n), np.arange(n)] += n * self.smoothing
-        system[:n, n:] = poly
-        system[n:, :n] = poly.T
-        self._lu = lu_factor(system, check_finite=False)
+        if self.least_squares:
+            self._least_squares_system(normals, int(centres))
+        else:
+            self.centres = self.src
+            system = np.zeros((n + 4, n + 4))
+            system[:n, :n] = _kernel(cdist(self.src, self.src))
+            system[np.arange(n), np.arange(n)] += n * self.smoothing
+            system[:n, n:] = poly
+            system[n:, :n] = poly.T
+            self._lu = lu_factor(system, check_finite=False)
         try:
             self._hull = ConvexHull(self.src).equations
         except QhullError as err:  # pragma: no cover - rank-4 points always have a hull
             raise DegenerateCorrespondenceError(f"src: no convex hull ({err})") from err
+
+    def _least_squares_system(self, normals, centres: int) -> None:
+        n = len(self.src)
+        if self.tangential_weight < 1.0:
+            if normals is None:
+                raise ValueError("tangential_weight < 1 needs the source's vertex normals")
+            normals = as_points(normals, "normals", n=n)
+            normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        m = n if centres <= 0 or centres >= n else centres
+        self.centres = self.src if m == n else self.src[farthest_points(self.src, m)]
+        self._design = np.concatenate([_kernel(cdist(self.src, self.centres)), self._poly(self.src)], axis=1)
+        k = self._design.shape[1]
+        # W_i = w_t I + (1 - w_t) n_i n_i^T, per coordinate pair (a, c)
+        eye = np.eye(3)
+        self._weights = self.tangential_weight * np.broadcast_to(eye, (n, 3, 3)).copy()
+        if self.tangential_weight < 1.0:
+            self._weights += (1.0 - self.tangential_weight) * normals[:, :, None] * normals[:, None, :]
+        system = np.zeros((3 * k, 3 * k))
+        for a in range(3):
+            for c in range(a, 3):
+                block = (self._design * self._weights[:, a, c, None]).T @ self._design / n
+                system[a * k:(a + 1) * k, c * k:(c + 1) * k] = block
+                system[c * k:(c + 1) * k, a * k:(a + 1) * k] = block.T
+        bending = _kernel(cdist(self.centres, self.centres))
+        for a in range(3):
+            system[a * k:a * k + m, a * k:a * k + m] += self.smoothing * bending
+        self._lu = lu_factor(system, check_finite=False)
 
     def _poly(self, points: np.ndarray) -> np.ndarray:
         return np.concatenate([np.ones((len(points), 1)), (points - self.shift) / self.scale], axis=1)
@@ -89,8 +154,14 @@ class ThinPlateBasis:
     def fit(self, dst) -> ThinPlateInterpolator:
         """``Phi`` from this basis's source points to ``dst`` (N, 3)."""
         dst = as_points(dst, "dst", n=len(self.src))
+        d = dst - self.src
+        if self.least_squares:
+            rhs = (self._design.T @ np.einsum("iac,ic->ia", self._weights, d) / len(self.src)).T.reshape(-1)
+            coef = lu_solve(self._lu, rhs, check_finite=False).reshape(3, -1).T
+            m = len(self.centres)
+            return ThinPlateInterpolator(self, dst, coef[:m], coef[m:])
         rhs = np.zeros((len(self.src) + 4, 3))
-        rhs[: len(self.src)] = dst - self.src
+        rhs[: len(self.src)] = d
         coef = lu_solve(self._lu, rhs, check_finite=False)
         return ThinPlateInterpolator(self, dst, coef[: len(self.src)], coef[len(self.src):])
 
@@ -108,7 +179,7 @@ class ThinPlateInterpolator:
         self.basis = basis
         self.src = basis.src
         self.dst = dst
-        self.weights = weights      # (N, 3) kernel weights w
+        self.weights = weights      # (M, 3) kernel weights w at the basis's centres
         self.affine = affine        # (4, 3) the affine part's coefficients in the basis's coordinates
 
     @classmethod
@@ -117,7 +188,7 @@ class ThinPlateInterpolator:
 
     def displacement(self, points: np.ndarray) -> np.ndarray:
         """``f(p)`` (M, 3) at points (M, 3)."""
-        return _kernel(cdist(points, self.src)) @ self.weights + self.basis._poly(points) @ self.affine
+        return _kernel(cdist(points, self.basis.centres)) @ self.weights + self.basis._poly(points) @ self.affine
 
     def __call__(self, points) -> TransferResult:
         pts = np.asarray(points, dtype=np.float64)
