@@ -85,6 +85,10 @@ class GNNRegModule(L.LightningModule):
 
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
+
+    ``interpolator`` / ``interpolator_smoothing`` / ``interpolator_tangential_weight`` /
+    ``interpolator_centres``: the ``Phi`` that carries points over the correspondence
+    (:class:`gnnreg.registration.phi.Phi`; inference only, stored in the checkpoint).
     """
 
     def __init__(

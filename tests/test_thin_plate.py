@@ -198,6 +198,8 @@ def test_normal_trusting_phi_options():
         phi.basis(src)
     with pytest.raises(ValueError, match="needs the source's vertex normals"):
         ThinPlateBasis(src, 3.0, tangential_weight=0.5)
+    with pytest.raises(ValueError, match="not the thin-plate system"):  # another centre count
+        Phi("thin_plate", 3.0, 1.0, 30)(src, src, ThinPlateBasis(src, 3.0, centres=20))
 
 
 def test_normal_trusting_phi_takes_the_normals_of_the_source_mesh():

@@ -56,16 +56,18 @@ def build_tables(results: EvaluationResults, methods: list[str]) -> dict:
 
 
 def summary(results: EvaluationResults) -> pd.DataFrame:
-    """One row per method: mean±std of TRE-reference, TRE-pair (pooled over sub-regions), Dice, HD, ASSD."""
+    """One row per method: mean±std of TRE-reference, TRE-pair (pooled over sub-regions), the landmark
+    TREs (pooled over landmarks; columns only when the data has landmarks), Dice, HD, ASSD."""
     rows = []
     for method in pd.unique(results.vertebra["method"]):
         row = {"method": method}
         for name, df in (("tre_reference", results.tre_reference), ("tre_pair", results.tre_pair),
                          ("landmarks_reference", results.landmark_reference),
                          ("landmarks_pair", results.landmark_pair)):
+            if name.startswith("landmarks") and df.empty:
+                continue
             v = df[df["method"] == method]["value"]
-            if len(v) or not name.startswith("landmarks"):
-                row[name], row[f"{name}_std"] = (v.mean(), v.std()) if len(v) else (np.nan, np.nan)
+            row[name], row[f"{name}_std"] = (v.mean(), v.std()) if len(v) else (np.nan, np.nan)
         v = results.vertebra[results.vertebra["method"] == method]
         for metric in ("Dice", "HD", "HD95", "ASSD", "dice_cnn"):
             vals = v[v["metric"] == metric]["value"]

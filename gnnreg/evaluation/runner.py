@@ -151,7 +151,10 @@ def evaluate(methods: list[RegistrationMethod], items: list[dict], reference: Re
                 times.append({"method": method.name, "task": "pairwise", "seconds": time.perf_counter() - t0})
                 tre_pair += _tre_rows(method.name, key, moved, names, truth_dst)
             lm_pair += _landmark_rows(method.name, key, transfer, lm_src, lm_dst)
-    frame = lambda rows: pd.DataFrame(rows, columns=COLUMNS)  # noqa: E731
-    return EvaluationResults(frame(vert), frame(sub), frame(tre_ref), frame(tre_pair),
+    return EvaluationResults(_frame(vert), _frame(sub), _frame(tre_ref), _frame(tre_pair),
                              pd.DataFrame(times, columns=["method", "task", "seconds"]), meshes,
-                             frame(lm_ref), frame(lm_pair))
+                             _frame(lm_ref), _frame(lm_pair))
+
+
+def _frame(rows: list[dict]) -> pd.DataFrame:
+    return pd.DataFrame(rows, columns=COLUMNS)

@@ -269,7 +269,9 @@ def table_landmarks(results: pd.DataFrame, **kwargs) -> Table:
     """TRE (mm) at named landmarks (:mod:`data_modules.phantom_landmarks`; metric = the landmark's
     name): one column per part (a name's first word, ``RTP`` of ``RTP tip``, in order of
     appearance) and ``all`` pooling every landmark; best bold."""
-    parts = results.assign(metric=results["metric"].str.split(" ").str[0])
+    from data_modules.phantom_landmarks import landmark_part
+
+    parts = results.assign(metric=results["metric"].map(landmark_part))
     columns = {part: part for part in pd.unique(parts["metric"])} | {"all": "all"}
     kwargs.setdefault("bold", "best")
     kwargs.setdefault("split", 6)

@@ -1,8 +1,9 @@
 """Which ``Phi`` carries points over a correspondence: the paper's piecewise linear interpolator
 (Sec. 2) or the smoothing thin-plate spline (:mod:`gnnreg.registration.thin_plate`).
 
-A model's choice is its ``interpolator`` / ``interpolator_smoothing`` hyperparameters (stored in the
-checkpoint, so ``evaluate``, ``transfer`` and the training's validation TRE use the same ``Phi``);
+A model's choice is its ``interpolator`` / ``interpolator_smoothing`` / ``interpolator_tangential_weight`` /
+``interpolator_centres`` hyperparameters (stored in the checkpoint, so ``evaluate``, ``transfer`` and the
+training's validation TRE use the same ``Phi``);
 :meth:`Phi.basis` is the part that depends on the source points alone (the Delaunay
 tetrahedralisation, or the factorised spline system), to share between all maps out of one source.
 """
@@ -80,7 +81,8 @@ class Phi:
         if basis is None:
             basis = self.basis(src, faces)
         elif (not np.array_equal(basis.src, src) or basis.smoothing != self.smoothing
-              or basis.tangential_weight != self.tangential_weight):
-            raise ValueError("basis: it is not the thin-plate system of these src points at this smoothing")
+              or basis.tangential_weight != self.tangential_weight or basis.requested_centres != self.centres):
+            raise ValueError("basis: it is not the thin-plate system of these src points at this smoothing, "
+                             "tangential weight and centre count")
         return basis.fit(dst)
 

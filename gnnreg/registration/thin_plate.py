@@ -96,6 +96,7 @@ class ThinPlateBasis:
             raise DegenerateCorrespondenceError(f"src: need at least 4 points, got {n}")
         self.smoothing = float(smoothing)
         self.tangential_weight = float(tangential_weight)
+        self.requested_centres = int(centres)
         self.least_squares = tangential_weight < 1.0 or centres > 0
         if not self.least_squares and self.smoothing == 0 and len(np.unique(self.src, axis=0)) < n:
             raise DegenerateCorrespondenceError("src: repeated points cannot be interpolated exactly (smoothing 0); "
