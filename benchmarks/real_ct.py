@@ -232,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tangential-weight", type=float, default=1.0,
                    help="those columns' tangential weight (gnnreg.registration.thin_plate; default 1)")
     p.add_argument("--centres", type=int, default=0, help="those columns' kernel centres (default 0: all)")
+    p.add_argument("--inverse-consistent", action="store_true", help="those columns' Phi inverse-consistent")
     args = p.parse_args(argv)
     cases = real_cases(args.real)
     if not cases:
@@ -252,9 +253,10 @@ def main(argv: list[str] | None = None) -> int:
     for smoothing in args.smoothing:
         from gnnreg.registration.phi import Phi
 
-        phi = Phi("thin_plate", smoothing, args.tangential_weight, args.centres)
+        phi = Phi("thin_plate", smoothing, args.tangential_weight, args.centres, args.inverse_consistent)
         for row, other in zip(rows, pair_tre(vertebrae, (), phi), strict=True):
-            row[f"Ours, thin-plate s={smoothing:g} w_t={phi.tangential_weight:g} centres={phi.centres}"] = other["Ours"]
+            row[f"Ours, thin-plate s={smoothing:g} w_t={phi.tangential_weight:g} centres={phi.centres}"
+                + (" inverse-consistent" if phi.inverse_consistent else "")] = other["Ours"]
     print(format_pairs(rows))
     return 0
 

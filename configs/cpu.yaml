@@ -31,6 +31,7 @@ model:
     interpolator_smoothing: 3.0  # per vertex pair (gnnreg.registration.thin_plate); chosen on the validation split
     interpolator_tangential_weight: 0.03  # the pairs trusted across the surface, not along it (sliding)
     interpolator_centres: 200    # the spline's kernel on 200 farthest-point vertices
+    interpolator_inverse_consistent: true  # the mean of the spline there and the inverse of the one back
     unet_precision: auto   # bfloat16 U-Net where the CPU/GPU does it natively (issue 13; 32 = float32 everywhere)
     unet_memory_format: channels_last   # faster for this profile's U-Net on the CPU (issue 13; paper: contiguous)
     lambda_seg: 1.0

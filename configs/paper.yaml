@@ -33,6 +33,7 @@ model:
     interpolator_smoothing: 0.0
     interpolator_tangential_weight: 1.0
     interpolator_centres: 0
+    interpolator_inverse_consistent: false
     unet_precision: auto   # bfloat16 U-Net where the hardware does it natively (issue 13; 32 = float32)
     unet_memory_format: contiguous   # channels_last slowed this size's CPU forward (issue 13)
     lambda_seg: 1.0

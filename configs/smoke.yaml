@@ -29,6 +29,7 @@ model:
     interpolator_smoothing: 3.0
     interpolator_tangential_weight: 0.03
     interpolator_centres: 200
+    interpolator_inverse_consistent: true
     unet_precision: auto
     unet_memory_format: channels_last
     lambda_seg: 1.0

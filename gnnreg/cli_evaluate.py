@@ -54,6 +54,8 @@ def parser() -> argparse.ArgumentParser:
                    help="the thin-plate Phi's weight of the vertex pairs' tangential misfit (1: isotropic)")
     p.add_argument("--interpolator-centres", type=int, default=None,
                    help="the thin-plate Phi's kernel centres (0: every vertex)")
+    p.add_argument("--interpolator-inverse-consistent", choices=["true", "false"], default=None,
+                   help="the thin-plate Phi as the mean of the forward spline and the inverse of the backward one")
     return p
 
 
@@ -66,16 +68,19 @@ def cmd_evaluate(argv: list[str]) -> int:
         parser().error("give at least one --checkpoint, --niftyreg, --affine-icp or --centre-alignment")
     if args.name and len(args.name) != len(args.checkpoint):
         parser().error("--name must be given once per --checkpoint")
-    thin_plate = (args.interpolator_smoothing, args.interpolator_tangential_weight, args.interpolator_centres)
+    thin_plate = (args.interpolator_smoothing, args.interpolator_tangential_weight, args.interpolator_centres,
+                  args.interpolator_inverse_consistent)
     if any(v is not None for v in thin_plate) and args.interpolator != "thin_plate":
-        parser().error("--interpolator-smoothing / -tangential-weight / -centres need --interpolator thin_plate")
+        parser().error("--interpolator-smoothing / -tangential-weight / -centres / -inverse-consistent need "
+                       "--interpolator thin_plate")
     phi = None
     if args.interpolator is not None:
         from gnnreg.registration.phi import Phi
 
-        smoothing, weight, centres = thin_plate
+        smoothing, weight, centres, inverse = thin_plate
         try:
-            phi = Phi(args.interpolator, smoothing or 0.0, 1.0 if weight is None else weight, centres or 0)
+            phi = Phi(args.interpolator, smoothing or 0.0, 1.0 if weight is None else weight, centres or 0,
+                      inverse == "true")
         except ValueError as err:
             parser().error(str(err))
     rep = run_evaluation(args.config, args.out, checkpoints=args.checkpoint, names=args.name,

@@ -87,8 +87,8 @@ class GNNRegModule(L.LightningModule):
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
 
     ``interpolator`` / ``interpolator_smoothing`` / ``interpolator_tangential_weight`` /
-    ``interpolator_centres``: the ``Phi`` that carries points over the correspondence
-    (:class:`gnnreg.registration.phi.Phi`; inference only, stored in the checkpoint).
+    ``interpolator_centres`` / ``interpolator_inverse_consistent``: the ``Phi`` that carries points over the
+    correspondence (:class:`gnnreg.registration.phi.Phi`; inference only, stored in the checkpoint).
     """
 
     def __init__(
@@ -131,11 +131,13 @@ class GNNRegModule(L.LightningModule):
         interpolator_smoothing: float = 0.0,
         interpolator_tangential_weight: float = 1.0,
         interpolator_centres: int = 0,
+        interpolator_inverse_consistent: bool = False,
     ):
         super().__init__()
         self.save_hyperparameters()
         # how points ride on the correspondence
-        self.phi = Phi(interpolator, interpolator_smoothing, interpolator_tangential_weight, interpolator_centres)
+        self.phi = Phi(interpolator, interpolator_smoothing, interpolator_tangential_weight, interpolator_centres,
+                       interpolator_inverse_consistent)
         if reference_landmarks not in REFERENCE_LANDMARKS:
             raise ValueError(f"reference_landmarks: expected one of {REFERENCE_LANDMARKS}, got {reference_landmarks!r}")
         if pose_target not in ("gt", "predicted"):
@@ -378,7 +380,7 @@ class GNNRegModule(L.LightningModule):
             ref = self.reference
             if ref.targets_world is not None and "targets" in batch:
                 src, basis = self._landmarks()
-                moved = self.phi(src, pred_world, basis)(ref.targets_world).points
+                moved = self.phi(src, pred_world, basis, faces=ref.faces.cpu().numpy())(ref.targets_world).points
                 names = batch["target_names"][b]
                 truth = batch["targets"][b].numpy()
                 errors = [np.linalg.norm(moved[ref.target_names.index(n)] - truth[i])

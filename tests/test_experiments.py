@@ -44,7 +44,8 @@ EXPECTED_CHANGES = {
                        "model.init_args.reference_landmarks": "image", "model.init_args.interpolator": "thin_plate",
                        "model.init_args.interpolator_smoothing": 3.0,
                        "model.init_args.interpolator_tangential_weight": 0.03,
-                       "model.init_args.interpolator_centres": 200},
+                       "model.init_args.interpolator_centres": 200,
+                       "model.init_args.interpolator_inverse_consistent": True},
 }
 
 
@@ -102,7 +103,7 @@ def test_each_ablation_changes_exactly_its_keys(profile):
     assert changed <= {"model.init_args.pose_init", "model.init_args.lambda_part",
                        "model.init_args.reference_landmarks", "model.init_args.interpolator",
                        "model.init_args.interpolator_smoothing", "model.init_args.interpolator_tangential_weight",
-                       "model.init_args.interpolator_centres"}
+                       "model.init_args.interpolator_centres", "model.init_args.interpolator_inverse_consistent"}
     for exp in registry.ABLATIONS:
         cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
         assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}

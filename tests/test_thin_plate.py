@@ -224,3 +224,77 @@ def test_normal_trusting_phi_takes_the_normals_of_the_source_mesh():
     module = GNNRegModule(**small, interpolator="thin_plate", interpolator_smoothing=3.0,
                           interpolator_tangential_weight=0.03, interpolator_centres=30)
     assert module.phi == phi
+
+
+def test_inverse_of_a_spline():
+    rng = np.random.default_rng(14)
+    src = _sphere(200, seed=14)
+    phi = ThinPlateBasis(src, 3.0, normals=_normals(src), tangential_weight=0.03, centres=60).fit(
+        _affine(src) + np.sin(src[:, [1, 2, 0]] / 8.0))
+    p = rng.uniform(-10, 10, size=(25, 3))
+    q, converged = phi.inverse(p)
+    assert converged.all()
+    np.testing.assert_allclose(phi(q).points, p, atol=1e-4)
+    affine = ThinPlateBasis(src, 3.0).fit(_affine(src))
+    q, converged = affine.inverse(_affine(p), max_iter=2)  # the affine part's Newton step: exact at once
+    assert converged.all()
+    np.testing.assert_allclose(q, p, atol=1e-6)
+
+
+def _slid(points: np.ndarray, seed: int) -> np.ndarray:
+    """``points`` on the ellipsoid moved along it by a smooth random field of mean length 2 mm."""
+    rng = np.random.default_rng(seed)
+    n = _normals(points)
+    field = np.sin(points @ rng.normal(scale=0.15, size=(3, 3)) + rng.uniform(0, 6, 3))
+    slide = field - (field * n).sum(1, keepdims=True) * n
+    return points + 2.0 * slide / np.linalg.norm(slide, axis=1).mean()
+
+
+def test_inverse_consistent_phi_is_the_mean_of_forward_and_inverted_backward():
+    """Two meshes of one surface whose vertices slid independently (each 2 mm), related by a known
+    affine map: the mean of the two estimates carries interior points closer to the map than
+    the forward spline alone, and equals that mean."""
+    from gnnreg.registration.thin_plate import InverseConsistentTransfer
+
+    truth = _sphere(400, seed=21)
+    a, b = _slid(truth, 1), _affine(_slid(truth, 2))
+    q = np.random.default_rng(21).uniform(-0.5, 0.5, size=(40, 3)) * 20.0 * AXES
+    lin = np.array([[1.1, 0.1, -0.05], [-0.08, 0.95, 0.12], [0.03, -0.1, 1.05]])
+    n_b = _normals(truth) @ np.linalg.inv(lin)  # normals transform with A^-T
+    forward = ThinPlateBasis(a, 3.0, normals=_normals(truth), tangential_weight=0.03, centres=150).fit(b)
+    backward = ThinPlateBasis(b, 3.0, normals=n_b, tangential_weight=0.03, centres=150).fit(a)
+    both = InverseConsistentTransfer(forward, backward)
+    moved = both(q)
+    assert not both.inverse_failed.any()
+    back, _ = backward.inverse(q, start=forward(q).points)
+    np.testing.assert_allclose(moved.points, 0.5 * (forward(q).points + back), atol=1e-9)
+    err = {k: np.linalg.norm(v - _affine(q), axis=1).mean() for k, v in (("forward", forward(q).points),
+                                                                        ("both", moved.points))}
+    assert err["both"] < 0.95 * err["forward"]  # 0.70 against 0.76 mm
+    exact = InverseConsistentTransfer(ThinPlateBasis(truth, 3.0).fit(_affine(truth)),
+                                      ThinPlateBasis(_affine(truth), 3.0).fit(truth))
+    np.testing.assert_allclose(exact(q).points, _affine(q), atol=1e-6)  # an affine pair: exact both ways
+
+
+def test_inverse_consistent_phi_option():
+    import trimesh
+
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.registration.thin_plate import InverseConsistentTransfer
+
+    with pytest.raises(ValueError, match="options of the 'thin_plate' interpolator"):
+        Phi("piecewise_linear", inverse_consistent=True)
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=20.0)
+    src, faces = np.asarray(mesh.vertices) * AXES, np.asarray(mesh.faces)
+    dst = _affine(src) + np.random.default_rng(5).normal(scale=0.3, size=src.shape)
+    phi = Phi("thin_plate", 3.0, 0.03, 30, True)
+    out = phi(src, dst, faces=faces)
+    assert isinstance(out, InverseConsistentTransfer)
+    given = phi(src, dst, phi.basis(src, faces), dst_basis=phi.basis(dst, faces))
+    p = np.array([[1.0, 2.0, -1.0]])
+    np.testing.assert_allclose(out(p).points, given(p).points, atol=1e-12)
+    small = dict(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1)
+    module = GNNRegModule(**small, interpolator="thin_plate", interpolator_smoothing=3.0,
+                          interpolator_tangential_weight=0.03, interpolator_centres=30,
+                          interpolator_inverse_consistent=True)
+    assert module.phi == phi

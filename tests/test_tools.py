@@ -275,7 +275,7 @@ def test_transfer_between_two_phantoms_csv_and_markups(ckpt, phantom_root, tmp_p
     poses = summary["pose_stage"]
     assert set(poses) == {"source", "target"} and all(p.startswith("pose ") for p in poses.values())
     assert summary["interpolator"] == {"kind": "thin_plate", "smoothing": 3.0, "tangential_weight": 0.03,
-                                       "centres": 200}  # the smoke profile's Phi
+                                       "centres": 200, "inverse_consistent": True}  # the smoke profile's Phi
     ours = np.linalg.norm(moved - b["truth"], axis=1).mean()
     centres = np.linalg.norm(a["truth"] + (b["centre"] - a["centre"]) - b["truth"], axis=1).mean()
     unmoved = np.linalg.norm(a["truth"] - b["truth"], axis=1).mean()

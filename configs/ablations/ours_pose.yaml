@@ -12,3 +12,4 @@ model:
     interpolator_smoothing: 0.0
     interpolator_tangential_weight: 1.0
     interpolator_centres: 0
+    interpolator_inverse_consistent: false

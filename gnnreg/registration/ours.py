@@ -72,18 +72,22 @@ class GNNRegMethod(RegistrationMethod):
             self._landmarks = np.asarray(self.module.landmark_frame(), dtype=np.float64)
         return self._landmarks
 
+    def _map(self, src_key, src: np.ndarray, dst_key, dst: np.ndarray):
+        """Phi from ``src`` to ``dst`` with the cached bases of both (the second only when Phi
+        needs it: the inverse-consistent spline)."""
+        dst_basis = self._basis(dst_key, dst) if getattr(self.phi, "inverse_consistent", False) else None
+        return self.phi(src, dst, self._basis(src_key, src), dst_basis=dst_basis)
+
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         pred_world, logits = self._predict(target)
-        src = self.landmark_frame()
-        phi = self.phi(src, pred_world, self._basis("landmarks", src))
+        phi = self._map("landmarks", self.landmark_frame(), (target["case"], target["vertebra"]), pred_world)
         mask = mesh_mask_on_crop(target, pred_world, self.reference.faces.cpu().numpy(), self.crop_size, self.spacing)
         gt = target["mask"][0].numpy() > 0.5
         return ReferenceToTarget(mask, pred_world, phi, {"dice_cnn": dice(logits > 0, gt)})
 
     def pairwise(self, source: dict, target: dict) -> PointTransfer:
-        src = self._predict(source)[0]
-        basis = self._basis((source["case"], source["vertebra"]), src)
-        return self.phi(src, self._predict(target)[0], basis)
+        return self._map((source["case"], source["vertebra"]), self._predict(source)[0],
+                         (target["case"], target["vertebra"]), self._predict(target)[0])
 
 
 class DirectPairwiseMethod(GNNRegMethod):

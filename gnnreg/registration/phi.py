@@ -2,8 +2,8 @@
 (Sec. 2) or the smoothing thin-plate spline (:mod:`gnnreg.registration.thin_plate`).
 
 A model's choice is its ``interpolator`` / ``interpolator_smoothing`` / ``interpolator_tangential_weight`` /
-``interpolator_centres`` hyperparameters (stored in the checkpoint, so ``evaluate``, ``transfer`` and the
-training's validation TRE use the same ``Phi``);
+``interpolator_centres`` / ``interpolator_inverse_consistent`` hyperparameters (stored in the checkpoint, so
+``evaluate``, ``transfer`` and the training's validation TRE use the same ``Phi``);
 :meth:`Phi.basis` is the part that depends on the source points alone (the Delaunay
 tetrahedralisation, or the factorised spline system), to share between all maps out of one source.
 """
@@ -17,7 +17,7 @@ import torch
 
 from gnnreg.mesh.topology import vertex_normals
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator, triangulate
-from gnnreg.registration.thin_plate import ThinPlateBasis
+from gnnreg.registration.thin_plate import InverseConsistentTransfer, ThinPlateBasis
 
 INTERPOLATORS = ("piecewise_linear", "thin_plate")
 
@@ -37,6 +37,9 @@ class Phi:
     tangential_weight: float = 1.0
     #: how many source points carry the spline's kernel (0: all; farthest-point samples otherwise)
     centres: int = 0
+    #: carry points by the mean of the spline src -> dst and the inverse of the spline dst -> src
+    #: (:class:`gnnreg.registration.thin_plate.InverseConsistentTransfer`)
+    inverse_consistent: bool = False
 
     def __post_init__(self):
         if self.kind not in INTERPOLATORS:
@@ -50,9 +53,10 @@ class Phi:
             raise ValueError(f"interpolator_tangential_weight: must lie in (0, 1], got {self.tangential_weight}")
         if self.centres < 0:
             raise ValueError(f"interpolator_centres: must be >= 0, got {self.centres}")
-        if self.kind == "piecewise_linear" and (self.tangential_weight != 1.0 or self.centres):
-            raise ValueError("interpolator_tangential_weight / interpolator_centres: options of the "
-                             "'thin_plate' interpolator, not of the piecewise linear one")
+        thin_plate_only = self.tangential_weight != 1.0 or self.centres or self.inverse_consistent
+        if self.kind == "piecewise_linear" and thin_plate_only:
+            raise ValueError("interpolator_tangential_weight / interpolator_centres / interpolator_inverse_consistent: "
+                             "options of the 'thin_plate' interpolator, not of the piecewise linear one")
 
     @property
     def needs_normals(self) -> bool:
@@ -73,16 +77,23 @@ class Phi:
         return ThinPlateBasis(src, self.smoothing, normals=normals, tangential_weight=self.tangential_weight,
                               centres=self.centres)
 
-    def __call__(self, src, dst, basis=None, faces=None):
+    def __call__(self, src, dst, basis=None, faces=None, dst_basis=None):
         """``Phi`` from ``src`` to ``dst`` (both (N, 3), world mm), with ``basis`` from
-        :meth:`basis` of the same ``src`` (computed here when None, with ``faces``)."""
+        :meth:`basis` of the same ``src`` (computed here when None, with ``faces``) and, when
+        :attr:`inverse_consistent`, ``dst_basis`` the same of ``dst``."""
         if self.kind == "piecewise_linear":
             return PiecewiseLinearInterpolator(src, dst, triangulation=basis)
+        forward = self._checked(src, basis, faces).fit(dst)
+        if not self.inverse_consistent:
+            return forward
+        return InverseConsistentTransfer(forward, self._checked(dst, dst_basis, faces).fit(src))
+
+    def _checked(self, src, basis, faces):
         if basis is None:
-            basis = self.basis(src, faces)
-        elif (not np.array_equal(basis.src, src) or basis.smoothing != self.smoothing
-              or basis.tangential_weight != self.tangential_weight or basis.requested_centres != self.centres):
+            return self.basis(src, faces)
+        if (not np.array_equal(basis.src, src) or basis.smoothing != self.smoothing
+                or basis.tangential_weight != self.tangential_weight or basis.requested_centres != self.centres):
             raise ValueError("basis: it is not the thin-plate system of these src points at this smoothing, "
                              "tangential weight and centre count")
-        return basis.fit(dst)
+        return basis
 
