@@ -15,9 +15,9 @@ points fixed on them are known in every case:
   ``VB superior`` and ``VB inferior`` (the endplate centres).
 
 A part's primitive is evaluated at the warped local point ``w(q) = q + sum_m a_m sin(k_m . q + phi_m)``
-(:func:`data_modules.phantoms._warp`), so a point ``x`` of the primitive lies at the local ``q`` with
-``w(q) = x``, found by fixed-point iteration (the warp moves a point by at most a few mm over tens
-of mm, a contraction), then carried to world by the case's pose. The points are written with the
+(:func:`data_modules.phantom_warp.warp`, the generator's own), so a point ``x`` of the primitive lies at
+the local ``q`` with ``w(q) = x`` (:func:`data_modules.phantom_warp.unwarp`), then carried to world by
+the case's pose. The points are written with the
 dataset (``landmarks/<case>.mrk.json``, a 3D Slicer markups file whose control points are labelled
 ``<vertebra>/<landmark>``; :mod:`data_modules.datasets.folder`), and evaluation reports the TRE at
 them beside the paper's (:mod:`gnnreg.evaluation.runner`).
@@ -28,6 +28,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
+from data_modules.phantom_warp import unwarp
 
 #: the phantom's segment parts with landmarks on their axes, and the points on each axis
 SEGMENT_PARTS = ("SP", "RL", "LL", "RTP", "LTP", "RSAP", "LSAP", "RIAP", "LIAP", "RP", "LP")
@@ -53,28 +55,6 @@ def _shape_points(shape: dict) -> np.ndarray:
     points += [np.array([0.0, y, 0.0]), np.array([0.0, y + float(body["depth"]) / 2.0, 0.0]),
                np.array([0.0, y, half_h]), np.array([0.0, y, -half_h])]
     return np.stack(points)
-
-
-def _displacement(q: np.ndarray, modes: list[dict]) -> np.ndarray:
-    """``w(q) - q`` of the phantom's warp, in float64."""
-    out = np.zeros_like(q)
-    for m in modes:
-        phase = q @ np.asarray(m["k"], np.float64) + float(m["phase"])
-        out += np.sin(phase)[:, None] * np.asarray(m["amp"], np.float64)
-    return out
-
-
-def unwarp(x: np.ndarray, modes: list[dict], tol: float = 1e-9, max_iter: int = 200) -> np.ndarray:
-    """The local points ``q`` (N, 3) with ``w(q) = x``; ``RuntimeError`` if the iteration does not
-    converge to ``tol`` mm."""
-    x = np.asarray(x, np.float64)
-    q = x.copy()
-    for _ in range(max_iter):
-        q_new = x - _displacement(q, modes)
-        if np.abs(q_new - q).max() < tol:
-            return q_new
-        q = q_new
-    raise RuntimeError("unwarp: the phantom warp could not be inverted (no convergence)")
 
 
 def central_landmarks(params: dict) -> dict[str, np.ndarray]:

@@ -28,7 +28,7 @@ case's measured size (:func:`vertebra_sizes`) is in its ``params["sizes"]`` and 
 
 Variability. Every part has its own size and angle jitter (left and right sampled separately),
 the vertebra is posed (rotation about each axis, offset inside the field of view) and warped by a
-smooth random displacement of a few low-frequency sine modes (:func:`_warp`). Disc spaces range
+smooth random displacement of a few low-frequency sine modes (:func:`data_modules.phantom_warp.warp`). Disc spaces range
 from narrow (endplates nearly in contact) to healthy; the inferior articular processes sit inside
 the superior ones of the vertebra below (facet joints in contact).
 
@@ -73,6 +73,7 @@ from scipy.special import ndtr
 
 from data_modules.io import save_nifti
 from data_modules.phantom_landmarks import central_landmarks, write_landmarks
+from data_modules.phantom_warp import warp
 from data_modules.records import VERSE_LABELS
 from gnnreg import SUBREGIONS
 from gnnreg.atomic import atomic_dir
@@ -408,15 +409,6 @@ def _sample_warp(rng: np.random.Generator, amplitude: float, modes: int = 4) -> 
     return _plain(out)
 
 
-def _warp(q: np.ndarray, modes: list[dict]) -> np.ndarray:
-    """Smooth non-rigid warp ``q + sum_m amp_m sin(k_m . q + phase_m)`` of local points."""
-    out = q.copy()
-    for m in modes:
-        out += np.sin(q @ np.asarray(m["k"], np.float32) + np.float32(m["phase"]))[:, None] * np.asarray(
-            m["amp"], np.float32)
-    return out
-
-
 def _warp_bound(modes: list[dict]) -> float:
     return float(sum(np.linalg.norm(m["amp"]) for m in modes))
 
@@ -533,7 +525,7 @@ def _vertebra_world(points: np.ndarray, vert: dict, frame, *, regions: bool):
     lo, hi = _local_bounds(vert["shape"], _warp_bound(vert["warp"]) + 4.0)
     inside = _in_box(q, lo, hi)
     if inside.size:
-        dv, rv = _vertebra(_warp(q[inside], vert["warp"]), vert["shape"], regions=regions)
+        dv, rv = _vertebra(warp(q[inside], vert["warp"]), vert["shape"], regions=regions)
         d[inside] = dv
         y[inside] = q[inside, 1]
         if regions:

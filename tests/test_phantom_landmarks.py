@@ -12,8 +12,9 @@ import pytest
 from scipy import ndimage
 
 from data_modules.datasets.folder import read_folder_dataset
-from data_modules.phantom_landmarks import LANDMARKS, central_landmarks, landmark_part, unwarp
-from data_modules.phantoms import _sample_warp, _warp, make_phantom, write_phantom_dataset
+from data_modules.phantom_landmarks import LANDMARKS, central_landmarks, landmark_part
+from data_modules.phantom_warp import unwarp, warp
+from data_modules.phantoms import _sample_warp, make_phantom, write_phantom_dataset
 from data_modules.records import CaseRecord
 from gnnreg import SUBREGIONS
 from gnnreg.evaluation.report import build_tables, landmark_comparisons
@@ -37,7 +38,7 @@ def test_unwarp_inverts_the_generators_warp():
     x = rng.uniform(-50, 50, (200, 3))
     q = unwarp(x, modes)
     assert np.abs(q - x).max() > 0.5  # the warp moves points: the inverse is not the identity
-    np.testing.assert_allclose(_warp(q.astype(np.float32), modes), x, atol=1e-4)  # float32 generator
+    np.testing.assert_allclose(warp(q.astype(np.float32), modes), x, atol=1e-4)  # float32 generator
 
 
 def _voxels(case, world):
