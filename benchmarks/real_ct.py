@@ -249,10 +249,10 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(rows))
     print("\nTRE-pair (mm, mean of the 10 sub-region centroids; proposed sub-region labels):")
     print(f"Ours' Phi: {model.phi}")
+    from gnnreg.registration.phi import Phi
+
     rows = pair_tre(vertebrae, () if args.no_niftyreg else niftyreg_methods(args.threads), model.phi)
     for smoothing in args.smoothing:
-        from gnnreg.registration.phi import Phi
-
         phi = Phi("thin_plate", smoothing, args.tangential_weight, args.centres, args.inverse_consistent)
         for row, other in zip(rows, pair_tre(vertebrae, (), phi), strict=True):
             row[f"Ours, thin-plate s={smoothing:g} w_t={phi.tangential_weight:g} centres={phi.centres}"

@@ -75,7 +75,7 @@ class GNNRegMethod(RegistrationMethod):
     def _map(self, src_key, src: np.ndarray, dst_key, dst: np.ndarray):
         """Phi from ``src`` to ``dst`` with the cached bases of both (the second only when Phi
         needs it: the inverse-consistent spline)."""
-        dst_basis = self._basis(dst_key, dst) if getattr(self.phi, "inverse_consistent", False) else None
+        dst_basis = self._basis(dst_key, dst) if self.phi.inverse_consistent else None
         return self.phi(src, dst, self._basis(src_key, src), dst_basis=dst_basis)
 
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
