@@ -27,6 +27,7 @@ TOOLS = {
     "demo": "the main job on embedded data: phantoms -> prepare -> train -> evaluate -> tables",
     "experiment": "run the ablations/baselines of Table 3 (run, all, aggregate, sweep-agent)",
     "subregions": "propose the 9 cutting planes (sub-region labels) of a vertebra mask, or re-label from planes",
+    "report": "write a results document with its provenance from a run folder (and the README's results block)",
 }
 
 
@@ -72,10 +73,12 @@ def main(argv: list[str] | None = None) -> int:
     from gnnreg.cli_experiments import cmd_experiment
     from gnnreg.cli_subregions import cmd_subregions
     from gnnreg.cli_tools import cmd_segment, cmd_transfer
+    from gnnreg.evaluation.results_doc import cmd_report
 
     handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare, "evaluate": cmd_evaluate,
                 "subregions": cmd_subregions, "demo": cmd_demo,
-                "segment": cmd_segment, "transfer": cmd_transfer, "experiment": cmd_experiment}
+                "segment": cmd_segment, "transfer": cmd_transfer, "experiment": cmd_experiment,
+                "report": cmd_report}
     if command not in handlers:
         print(_usage(), file=sys.stderr)
         print(f"\nerror: unknown command {command!r}", file=sys.stderr)

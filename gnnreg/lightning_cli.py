@@ -24,12 +24,15 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.loggers import CSVLogger
 
+from gnnreg.machine import command_line, machine, now
+
 PACKAGES = ("torch", "lightning", "torch-geometric", "trimesh", "numpy", "scipy", "scikit-image",
             "nibabel", "SimpleITK", "monai", "wandb", "niftyreg")
 
 
 def run_info(seed) -> dict:
-    """Provenance of a run: git commit (and whether the tree was dirty), versions, seed."""
+    """Provenance of a run: git commit (and whether the tree was dirty), versions, seed, and when, on
+    what machine and by which command it ran (:mod:`gnnreg.machine`)."""
     root = Path(__file__).resolve().parents[1]
 
     def git(*args):
@@ -46,7 +49,8 @@ def run_info(seed) -> dict:
         except metadata.PackageNotFoundError:
             pass
     return {"git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(git("status", "--porcelain")),
-            "python": platform.python_version(), "packages": versions, "seed": seed}
+            "python": platform.python_version(), "packages": versions, "seed": seed,
+            "date": now(), "machine": machine(), "command": command_line()}
 
 
 class RunInfo(Callback):
