@@ -64,16 +64,9 @@ clean:
 # a killed fit resumes from its last.ckpt), tables in results/$(PROFILE)/tables/. Data: data/phantoms
 # (written as `make demo` does when missing; GNNREG_DATA_ROOT moves it). The default set is Table 3's
 # rows for every seed, NiftyReg-SSD/NMI, and the seven learning baselines of the appendix tables
-# (the cpu profile gives those the first seed only). Measured: the whole default set (31 runs) took 2 h 0 min
-# on a 2-core AMD EPYC (2 threads) at fc30679, partly beside a second job: ~75 s per ablation run (fit +
-# evaluation), ~2.5 min per NiftyReg variant (100 pairs), the learning baselines at their own budgets
-# (configs/experiments/cpu/<name>.yaml, 200-500 steps) 3-26 min each (VoxelMorph ~0.5 s a step alone,
-# WeaklySup's LocalNet ~2.5 s a one-thread forward + backward), after the reg_aladin pre-alignment paid
-# once. Re-run at b8a4b4d on a faster 2-core AMD EPYC (all 31 runs, the three WeaklySup variants at 400 steps): fit +
-# evaluation summed over the runs 105 min, 55 of them WeaklySup-BCE's beside other jobs (its two siblings took ~6 min
-# each alone), so about an hour alone: 68-91 s per ablation run, NiftyReg-SSD 55 s and -NMI 149 s, VoxelMorph 2-3 min
-# each, the reg_aladin pre-alignment ~7 min once. `make baselines-all` runs only the learning baselines; `make ablation-aggregate` rebuilds the
-# tables from the finished runs.
+# (the cpu profile gives those the first seed only). `make baselines-all` runs only the learning
+# baselines; `make ablation-aggregate` rebuilds the tables from the finished runs. What the whole set
+# costs is in docs/notes/2026-12-19-table3-ablations.md.
 SEEDS ?= 0 1
 LEARNING_BASELINES ?= weaklysup_bce weaklysup_dice weaklysup_bce_ssd voxelmorph_bce_ssd voxelmorph_dice \
                       voxelmorph_dice_ssd voxelmorph_dice_ncc

@@ -64,10 +64,11 @@ def offences(root: Path = ROOT, folders=SCANNED) -> list[str]:
     """``file:line: <rule>: <text>`` for every comment or docstring line that breaks a rule."""
     out = []
     for folder in folders:
-        for path in sorted((root / folder).rglob("*")):
+        base = root / folder
+        for path in [base] if base.is_file() else sorted(base.rglob("*")):
             if path.suffix == ".py":
                 texts = _python_texts(path)
-            elif path.suffix in (".yaml", ".yml", ".sh"):
+            elif path.suffix in (".yaml", ".yml", ".sh") or path.name == "Makefile":
                 texts = _hash_comments(path)
             else:
                 continue
@@ -83,6 +84,11 @@ def test_comments_and_docstrings_carry_no_figures_commits_or_trackers():
     bad = offences()
     print("\n".join(bad))
     assert not bad, f"{len(bad)} comment/docstring lines break the writing rules:\n" + "\n".join(bad)
+
+
+def test_makefile_comments_say_what_and_why_only():
+    bad = offences(ROOT, ("Makefile",))
+    assert not bad, "Makefile comments carrying figures, commits or trackers:\n" + "\n".join(bad)
 
 
 @pytest.mark.parametrize("text, rule", [
