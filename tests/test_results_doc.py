@@ -85,7 +85,8 @@ def test_report_says_what_a_run_did_not_record(tmp_path):
     info = json.loads(info_path.read_text())
     for key in ("machine", "command", "date"):
         info.pop(key)
-    info_path.write_text(json.dumps(info | {"checkpoints": []}))
+    info_path.write_text(json.dumps(info))
+    (run / "ours" / "run_info.json").unlink()
     folder = read_run(run)
     assert folder.kind == "demo"
     out = tmp_path / "r.md"

@@ -82,16 +82,17 @@ def _json(path: Path) -> dict:
         raise ValueError(f"{path}: not JSON ({exc})") from None
 
 
-def _training_records(info: dict, base: Path) -> list[tuple[str, dict]]:
-    """The ``run_info.json`` of each evaluated checkpoint's run folder (``RUN/checkpoints/x.ckpt``)."""
-    out = []
-    for ckpt in info.get("checkpoints", []):
-        path = Path(ckpt)
-        for candidate in (path, base / path):
-            record = _json(candidate.parent.parent / "run_info.json") if candidate.parent.name == "checkpoints" else {}
-            if record:
-                out.append((f"training ({candidate.parent.parent.name})", record))
-                break
+def _training_records(info: dict, extra: list[Path]) -> list[tuple[str, dict]]:
+    """The ``run_info.json`` of each evaluated checkpoint's run folder (``RUN/checkpoints/x.ckpt``,
+    relative to the working folder as the evaluation recorded it) and of the folders in ``extra``."""
+    folders = [Path(c).parent.parent for c in info.get("checkpoints", []) if Path(c).parent.name == "checkpoints"]
+    out, seen = [], set()
+    for folder in [*folders, *extra]:
+        record = _json(folder / "run_info.json")
+        key = folder.resolve()
+        if record and key not in seen:
+            seen.add(key)
+            out.append((f"training ({folder.name})", record))
     return out
 
 
@@ -103,8 +104,9 @@ def read_run(path: str | Path) -> RunFolder:
     if (evaluation / "metrics" / "summary.csv").is_file():
         info = _json(evaluation / "evaluation_info.json")
         records = [("evaluation", info)] if info else []
-        records += _training_records(info, Path.cwd())
         kind = "demo" if evaluation != path else "evaluation"
+        runs = sorted(p.parent for p in path.glob("*/run_info.json")) if kind == "demo" else []
+        records += _training_records(info, runs)
         return RunFolder(path, kind, evaluation / "tables", pd.read_csv(evaluation / "metrics" / "summary.csv"),
                          records)
     if (path / "runs_used.json").is_file():
