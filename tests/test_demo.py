@@ -33,6 +33,16 @@ def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, 
     assert {m: set(landmarks[landmarks["method"] == m]["case"]) for m in rows} == {m: keys["Ours"] for m in rows}
     assert summary["landmarks_pair"].notna().all() and summary["landmarks_reference"].notna().all()
     assert "## landmarks_tre_pair" in printed and "## landmark_tests" in printed
+    # the run records how it was made, and `gnnreg report` writes its numbers with that provenance
+    import json
+
+    info = json.loads((out / "evaluation" / "evaluation_info.json").read_text())
+    assert info["command"].startswith("gnnreg demo --profile smoke") and info["machine"]["cores"] >= 1
+    assert main(["report", "--run", str(out), "--out", str(tmp_path / "demo.md")]) == 0
+    doc = (tmp_path / "demo.md").read_text()
+    assert info["git_commit"][:12] in doc and info["machine"]["cpu"] in doc
+    for _, row in summary.iterrows():
+        assert f"| {row['method']} | " in doc and f"{row['tre_pair']:.2f} ± {row['tre_pair_std']:.2f}" in doc
     # the pose model's checkpoint records its pose stage; the paper row's does not use one
     import torch
 

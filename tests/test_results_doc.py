@@ -74,6 +74,7 @@ def test_report_writes_provenance_tables_and_the_readme_block(tmp_path, capsys):
     assert text.startswith("# x\n\nbefore\n\n" + BEGIN) and text.endswith(END + "\n\nafter\n")
     assert "old table" not in text and "| Ours | 3.43 ± 1.53 |" in text
     assert "Test CPU 9000" in text and COMMIT[:12] in text and "(docs/results/demo.md)" in text
+    assert "Command: `gnnreg demo --profile cpu --out runs/demo`." in text
     # run again: the block is replaced, not added
     assert main(["report", "--run", str(run), "--out", str(out), "--readme", str(readme)]) == 0
     assert readme.read_text().count(BEGIN) == 1 and readme.read_text().count("| Ours | 3.43") == 1

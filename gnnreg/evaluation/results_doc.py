@@ -130,15 +130,16 @@ def summary_table(summary: pd.DataFrame) -> str:
     cells = pd.DataFrame(index=summary.index, columns=cols, dtype=object)
     for c in cols:
         scale, decimals = SUMMARY_COLUMNS[c][1], _DECIMALS.get(c, 2)
-        mean = (summary[c] * scale).round(decimals)
+        mean = summary[c] * scale
         std = summary.get(f"{c}_std", pd.Series(np.nan, index=summary.index)) * scale
-        best = mean.max() if c == "Dice" else mean.min()
+        shown = pd.Series([float(f"{v:.{decimals}f}") for v in mean], index=mean.index)  # as printed: decides the bold
+        best = shown.max() if c == "Dice" else shown.min()
         for i in summary.index:
             if np.isnan(mean[i]):
                 cells.loc[i, c] = "–"
                 continue
             text = f"{mean[i]:.{decimals}f}" + ("" if np.isnan(std[i]) else f" ± {std[i]:.{decimals}f}")
-            cells.loc[i, c] = f"**{text}**" if mean[i] == best else text
+            cells.loc[i, c] = f"**{text}**" if shown[i] == best else text
     head = ["method", *(SUMMARY_COLUMNS[c][0] for c in cols)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for i in summary.index:
@@ -231,9 +232,11 @@ def readme_block(run: RunFolder, document: str | None = None) -> str:
         if table is None:
             raise FileNotFoundError(f"{run.tables_dir}: no table3_ablation.md to show")
     prov = provenance(run)
+    # the command that made the run folder: the evaluation's (a demo's own), else every step's
+    first = run.records[0][1].get("command") if run.records and run.kind != "experiments" else None
     lines = [BEGIN, "", table, "",
              f"Machine: {prov['machine']}. Commit: {prov['git commit']}. Date: {prov['date (UTC)']}.",
-             f"Command: {prov['command']}."]
+             f"Command: {f'`{first}`' if first else prov['command']}."]
     if document:
         lines.append(f"All tables and the full provenance: [{document}]({document}).")
     return "\n".join([*lines, "", END])
