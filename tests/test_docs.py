@@ -129,7 +129,8 @@ def _links(markdown: str) -> list[str]:
 
 
 def test_readme_and_docs_link_to_files_that_exist():
-    files = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    files = [ROOT / name for name in ("README.md", "CHANGELOG.md", "CONTRIBUTING.md")]
+    files += sorted((ROOT / "docs").rglob("*.md"))
     missing = [f"{md.relative_to(ROOT)}: {t}" for md in files if md.is_file()
                for t in _links(md.read_text()) if not (md.parent / t).exists()]
     assert not missing, "links to missing files: " + "; ".join(missing)
@@ -145,3 +146,21 @@ def test_readme_is_a_users_document():
     assert readme.count("<!-- results:begin -->") == 1 and readme.count("<!-- results:end -->") == 1
     assert not COMMIT.search(readme.split("<!-- results:begin -->")[0]), "a commit hash outside the results block"
     assert not TRACKER.search(readme), "the README cites a tracker or file users do not have"
+
+
+@pytest.mark.parametrize("message, ok", [
+    ("Short subject\n\nThe why.\n", True),
+    ("x" * 72 + "\n", True),
+    ("x" * 73 + "\n\nbody\n", False),
+    ("Subject\nno blank line\n", False),
+    ("# only a comment\n", False),
+])
+def test_commit_msg_hook_keeps_subjects_short(tmp_path, message, ok):
+    import subprocess
+
+    msg = tmp_path / "COMMIT_EDITMSG"
+    msg.write_text(message)
+    res = subprocess.run([str(ROOT / ".githooks" / "commit-msg"), str(msg)], capture_output=True, text=True)
+    assert (res.returncode == 0) == ok, res.stderr
+    if not ok:
+        assert res.returncode == 2 and res.stderr.startswith("error: ") and len(res.stderr.splitlines()) == 1
