@@ -72,7 +72,7 @@ def _profile(name: str) -> dict:
 
 def _reference_state(verts, faces, subregion, verts_world):
     try:
-        from gnnreg.model.reference import ReferenceState
+        from gnnreg.model.reference_state import ReferenceState
     except ImportError:  # older checkouts kept it in the LightningModule
         from gnnreg.lightning_module import ReferenceState
     try:
@@ -301,7 +301,7 @@ def _fit_step_time(cfg, module, batch, steps: int) -> float:
                             callbacks=[times], enable_checkpointing=False, enable_model_summary=False,
                             enable_progress_bar=False, num_sanity_val_steps=0, default_root_dir=tmp)
         with contextlib.suppress(ImportError):  # what gnnreg fit sets after creating its Trainer
-            from gnnreg.lightning_cli import torch_settings
+            from gnnreg.experiments.lightning_cli import torch_settings
 
             torch_settings()
         loader = torch.utils.data.DataLoader(Repeat(), batch_size=1, collate_fn=collate)

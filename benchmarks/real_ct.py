@@ -26,7 +26,7 @@ floor), of aligning the two given masks' centroids, and, where the NiftyReg bina
 network crops (centres aligned, :class:`gnnreg.baselines.methods.NiftyRegMethod`, as in the
 evaluation; ``--no-niftyreg`` leaves them out). Each vertebra's 10 target points are the
 centroids of its ground-truth surface's vertices per sub-region, as for the phantoms; the labels come
-from the planes that ``gnnreg subregions propose`` proposes (:func:`data_modules.subregions.propose_labels`,
+from the planes that ``gnnreg subregions propose`` proposes (:func:`data_modules.subregion_planes.propose_labels`,
 unreviewed) on every vertebra alike, so the pairs compare like with like.
 Exits 0 with a note when the real data are absent.
 """
@@ -122,7 +122,7 @@ def real_vertebra(model, labels, sample, seg) -> RealVertebra:
     """The ground truth and the model's outputs of one prepared real vertebra."""
     from data_modules.dataset import crop_item
     from data_modules.preprocess import SUBREGIONS, available_targets
-    from data_modules.subregions import propose_labels
+    from data_modules.subregion_planes import propose_labels
     from gnnreg.mesh import frames
     from gnnreg.model.pose_stage import surface_from_logits
 

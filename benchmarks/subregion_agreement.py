@@ -1,12 +1,12 @@
-"""Per-vertex agreement of the automatic sub-region planes (:mod:`data_modules.subregions`) with
+"""Per-vertex agreement of the automatic sub-region planes (:mod:`data_modules.subregion_planes`) with
 known sub-regions: the phantoms' voxel parts (:mod:`data_modules.phantoms`) and the real TPTBox
-L3 (its map converted by :mod:`data_modules.subregion_maps`).
+L3 (its map converted by :mod:`data_modules.tptbox_subregions`).
 
     python benchmarks/subregion_agreement.py [--phantoms 8] [--spacing 1.5]
 
 For each case: marching-cubes mesh of the vertebra (:func:`gnnreg.mesh.surface.mask_to_mesh`),
 true vertex labels = nearest labelled voxel (:func:`gnnreg.mesh.labels.vertex_labels_from_volume`),
-proposed labels = :func:`data_modules.subregions.propose_labels`; prints the recall of every true
+proposed labels = :func:`data_modules.subregion_planes.propose_labels`; prints the recall of every true
 category and the overall accuracy.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_modules.subregions import agreement, propose_labels
+from data_modules.subregion_planes import agreement, propose_labels
 from gnnreg import SUBREGIONS
 from gnnreg.mesh.frames import world_to_voxel
 from gnnreg.mesh.labels import vertex_labels_from_volume
@@ -49,7 +49,7 @@ def phantom_agreements(n: int = 8, spacing: float = 1.5, seed: int = 100) -> lis
 def tptbox_agreement(folder: Path = TPTBOX) -> dict | None:
     """Agreement on the real TPTBox L3, or None when the files are absent."""
     from data_modules.io import load_volume
-    from data_modules.subregion_maps import tptbox_to_paper
+    from data_modules.tptbox_subregions import tptbox_to_paper
 
     vert = folder / "sub-ct_seg-vert_label-22_msk.nii.gz"
     sub = folder / "sub-ct_seg-subreg_label-22_msk.nii.gz"

@@ -1,6 +1,6 @@
 """Data for gnnreg: readers per format and dataset, preprocessing (reorient, resample, crop,
 meshes, cache), vertebra phantoms, sub-region labelling and Lightning DataModules."""
 
-from data_modules.datamodule import VertebraDataModule  # noqa: E402
+from data_modules.vertebra_datamodule import VertebraDataModule  # noqa: E402
 
 __all__ = ["VertebraDataModule"]

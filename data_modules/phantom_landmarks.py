@@ -20,7 +20,7 @@ the local ``q`` with ``w(q) = x`` (:func:`data_modules.phantom_warp.unwarp`), th
 the case's pose. The points are written with the
 dataset (``landmarks/<case>.mrk.json``, a 3D Slicer markups file whose control points are labelled
 ``<vertebra>/<landmark>``; :mod:`data_modules.datasets.folder`), and evaluation reports the TRE at
-them beside the paper's (:mod:`gnnreg.evaluation.runner`).
+them beside the paper's (:mod:`gnnreg.evaluation.protocol`).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from gnnreg.evaluation.metrics import dice, point_set_assd
 from gnnreg.losses import CompositeLoss
 from gnnreg.model import CNNGNN
 from gnnreg.model.pose_stage import PoseResult, PoseStage
-from gnnreg.model.reference import ReferenceState
+from gnnreg.model.reference_state import ReferenceState
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
 from gnnreg.registration.phi import Phi
 
@@ -71,7 +71,7 @@ class GNNRegModule(L.LightningModule):
     of the reference onto itself is the identity. Measured on the validation split, four
     trained models: TRE-reference 2.08 -> 1.91, 2.27 -> 1.92, 2.11 -> 1.95, 2.05 -> 2.02 mm with
     the former reference target points (the mesh's centroids), 2.03 -> 1.81 mm for the first with
-    the vertebra's own (:mod:`data_modules.reference`); pairs are unchanged (they never use the
+    the vertebra's own (:mod:`data_modules.reference_mesh`); pairs are unchanged (they never use the
     reference mesh's points).
 
     ``residual`` (our addition): ``"free"`` (the paper) or ``"normal"``, each GNN step's

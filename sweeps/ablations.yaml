@@ -1,12 +1,12 @@
 # wandb sweep over Table 3: every ablation row x seeds 0 and 1 (grid, 20 runs).
 #   wandb sweep sweeps/ablations.yaml        # prints the sweep id
 #   wandb agent <entity>/<project>/<id>      # run from the repository root with the venv active
-# Each run is `gnnreg experiment sweep-agent --name=<name> --seed=<seed>` (python -m gnnreg.cli_experiments
+# Each run is `gnnreg experiment sweep-agent --name=<name> --seed=<seed>` (python -m gnnreg.cli.experiments
 # is the same program, not depending on which `gnnreg` is on PATH): it fits and evaluates into
 # results/<profile>/<name>/seed<k>/ exactly as `make ablation-all` does, skipping finished runs.
 # Profile, data and results locations come from the environment: GNNREG_PROFILE (default cpu),
 # GNNREG_DATA_ROOT, GNNREG_CACHE_DIR, GNNREG_RESULTS. Then `gnnreg experiment aggregate --profile P`.
-program: gnnreg/cli_experiments.py
+program: gnnreg/cli/experiments.py
 method: grid
 metric:
   name: tre_reference
@@ -15,7 +15,7 @@ command:
   - ${env}
   - ${interpreter}
   - -m
-  - gnnreg.cli_experiments
+  - gnnreg.cli.experiments
   - sweep-agent
   - ${args}
 parameters:

@@ -1,7 +1,7 @@
 # wandb sweep over the appendix TRE tables' baselines (grid, one run per variant, seed 0; add seeds
 # to `seed.values` for more). NiftyReg rows train nothing: the run only evaluates reg_f3d (needs
 # `make install-baselines`). Usage and environment as in sweeps/ablations.yaml.
-program: gnnreg/cli_experiments.py
+program: gnnreg/cli/experiments.py
 method: grid
 metric:
   name: tre_reference
@@ -10,7 +10,7 @@ command:
   - ${env}
   - ${interpreter}
   - -m
-  - gnnreg.cli_experiments
+  - gnnreg.cli.experiments
   - sweep-agent
   - ${args}
 parameters:

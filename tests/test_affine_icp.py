@@ -8,8 +8,8 @@ import torch
 from scipy import stats
 from test_icp import _bumpy_mesh
 
+from gnnreg.evaluation.protocol import EvaluationResults
 from gnnreg.evaluation.report import tre_comparisons
-from gnnreg.evaluation.runner import EvaluationResults
 from gnnreg.mesh import frames, icp
 from gnnreg.registration.affine_icp import AffineICPMethod
 

@@ -20,7 +20,7 @@ from gnnreg.baselines import losses
 from gnnreg.baselines.dense import DenseField, crop_to_world, identity_grid, warp
 from gnnreg.baselines.methods import DenseFieldMethod, NiftyRegMethod
 from gnnreg.baselines.module import load_dense_module
-from gnnreg.baselines.reference import ReferenceImage
+from gnnreg.baselines.reference_image import ReferenceImage
 from gnnreg.baselines.voxelmorph import VoxelMorphModule
 from gnnreg.baselines.weaklysup import WeaklySupModule
 from gnnreg.evaluation.metrics import dice

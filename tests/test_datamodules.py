@@ -12,7 +12,7 @@ import SimpleITK as sitk
 import yaml
 
 from data_modules.config import build_datamodule
-from data_modules.datamodules import MixedSpineDataModule, check_sources
+from data_modules.dataset_datamodules import MixedSpineDataModule, check_sources
 from data_modules.datasets.spiseg import SPISEG_LABELS
 from data_modules.datasets.totalseg import class_file_name
 from data_modules.datasets.xvertseg import XVERTSEG_LABELS
@@ -104,7 +104,7 @@ def test_dataset_module_from_yaml(tmp_path, kind):
     root = tmp_path / kind
     write_dataset(kind, root, subjects)
     options = {k: (str(tmp_path / "merged") if v == "MERGE" else v) for k, v in options.items()}
-    dm = build(tmp_path, {"class_path": f"data_modules.datamodules.{cls}",
+    dm = build(tmp_path, {"class_path": f"data_modules.dataset_datamodules.{cls}",
                           "init_args": {"root": str(root), "cache_dir": str(tmp_path / "cache"),
                                         "split": {"train": 1, "test": 1}, **options, **PREP}})
     assert type(dm).__name__ == cls and dm.dataset == kind
@@ -128,7 +128,7 @@ def test_mixed_sources_are_prefixed_and_split_by_subject(tmp_path):
             opts = {"image_glob": "images/*.nii.gz", "label_pattern": "../labels/{case}",
                     "label_names": {2: "L2", 3: "L3"}}
         sources.append({"dataset": kind, "root": str(tmp_path / kind), "options": opts})
-    dm = build(tmp_path, {"class_path": "data_modules.datamodules.MixedSpineDataModule",
+    dm = build(tmp_path, {"class_path": "data_modules.dataset_datamodules.MixedSpineDataModule",
                           "init_args": {"sources": sources, "cache_dir": str(tmp_path / "cache"),
                                         "split": {"train": 4, "test": 3}, "seed": 1, **PREP}})
     assert isinstance(dm, MixedSpineDataModule)

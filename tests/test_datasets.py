@@ -22,7 +22,7 @@ from data_modules.errors import DataError
 from data_modules.hu import HUOffsetWarning, detect_hu_offset
 from data_modules.io import load_volume
 from data_modules.records import PAPER_SUBREGIONS
-from data_modules.subregion_maps import TPTBOX_TO_PAPER, tptbox_to_paper
+from data_modules.tptbox_subregions import TPTBOX_TO_PAPER, tptbox_to_paper
 
 SHAPE = (20, 18, 24)
 

@@ -19,11 +19,11 @@ import torch
 import yaml
 
 from gnnreg import SUBREGIONS
-from gnnreg.cli_experiments import cmd_experiment
+from gnnreg.cli.experiments import cmd_experiment
 from gnnreg.evaluation.tables import ABLATION_METHODS
 from gnnreg.experiments import registry
 from gnnreg.experiments.aggregate import aggregate
-from gnnreg.experiments.runner import planned_runs
+from gnnreg.experiments.runs import planned_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -134,7 +134,7 @@ def test_sweep_files_validate(name, group, seeds):
     assert sweep["method"] == "grid"
     assert (ROOT / sweep["program"]).is_file()
     cmd = sweep["command"]
-    assert cmd[cmd.index("-m") + 1] == "gnnreg.cli_experiments" and "sweep-agent" in cmd and cmd[-1] == "${args}"
+    assert cmd[cmd.index("-m") + 1] == "gnnreg.cli.experiments" and "sweep-agent" in cmd and cmd[-1] == "${args}"
     params = sweep["parameters"]
     assert params["name"]["values"] == [e.name for e in group]
     assert all(v in registry.EXPERIMENTS for v in params["name"]["values"])
@@ -256,7 +256,7 @@ def test_all_every_config_skip_resume_and_aggregate(phantom_root, tmp_path, caps
 def test_all_stops_at_a_sigterm_instead_of_starting_the_next_run(phantom_root, tmp_path, capsys, monkeypatch):
     """A fit stopped by SIGTERM (``gnnreg fit`` exits 143, see tests/test_training.py) stops the whole
     ``experiment all`` with status 143: no FIT_DONE/DONE for that run, no later run started."""
-    from gnnreg.experiments import runner
+    from gnnreg.experiments import runs as runner
 
     calls = []
 
@@ -391,7 +391,7 @@ def test_an_experiments_own_budget_is_merged_last_in_its_profile_only(tmp_path):
     profile's shared budget after the experiment's own config, and the smoke profile does not see it."""
     import yaml
 
-    from gnnreg.experiments.runner import RunSettings, fit_args
+    from gnnreg.experiments.runs import RunSettings, fit_args
 
     exp = registry.get("voxelmorph_dice")
     budget = registry.ROOT / "configs" / "experiments" / "cpu" / "voxelmorph_dice.yaml"

@@ -17,11 +17,11 @@ import trimesh
 import yaml
 
 from data_modules.cache import case_key
-from data_modules.datamodule import VertebraDataModule
 from data_modules.datasets.folder import read_folder_dataset
 from data_modules.errors import DataError
 from data_modules.io import save_nifti
 from data_modules.preprocess import PreprocessConfig, crop_centre_world, prepare_case
+from data_modules.vertebra_datamodule import VertebraDataModule
 from gnnreg.mesh import frames
 from tests.conftest import real_data
 

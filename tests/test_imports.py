@@ -1,4 +1,4 @@
-"""The import graph points one way: commands (``gnnreg/cli*.py``) on top, the library below, no
+"""The import graph points one way: commands (the ``gnnreg/cli/`` package) on top, the library below, no
 circles. Built from the source with :mod:`ast`, imports inside functions included."""
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ def _module_name(path: Path, root: Path) -> str:
 
 
 def _is_command(module: str) -> bool:
-    """``gnnreg/cli.py`` and ``gnnreg/cli_*.py``: the console commands."""
-    return module == "gnnreg.cli" or module.startswith("gnnreg.cli_")
+    """``gnnreg.cli`` and its modules: the console commands."""
+    return module == "gnnreg.cli" or module.startswith("gnnreg.cli.")
 
 
 def _resolve(name: str, modules: set[str]) -> str | None:
@@ -86,15 +86,15 @@ def test_no_library_module_imports_a_command():
 
 
 def test_a_library_module_importing_a_command_is_found(tmp_path):
-    (tmp_path / "gnnreg").mkdir()
-    files = {"__init__": "", "cli": "from gnnreg import cli_tools\n", "cli_tools": "import gnnreg.lib\n",
-             "lib": "import gnnreg.client\ndef f():\n    from gnnreg.cli_tools import x\n", "client": ""}
+    (tmp_path / "gnnreg" / "cli").mkdir(parents=True)
+    files = {"__init__": "", "cli/__init__": "from gnnreg.cli import transfer\n", "cli/transfer": "import gnnreg.lib\n",
+             "lib": "import gnnreg.client\ndef f():\n    from gnnreg.cli.transfer import x\n", "client": ""}
     for name, text in files.items():
         (tmp_path / "gnnreg" / f"{name}.py").write_text(text)
     edges = import_graph(tmp_path, ("gnnreg",))
-    assert command_imports(edges) == ["gnnreg.lib -> gnnreg.cli_tools (line 3)"]  # gnnreg.client is no command
-    assert find_cycle(edges) in (["gnnreg.lib", "gnnreg.cli_tools", "gnnreg.lib"],
-                                 ["gnnreg.cli_tools", "gnnreg.lib", "gnnreg.cli_tools"])
+    assert command_imports(edges) == ["gnnreg.lib -> gnnreg.cli.transfer (line 3)"]  # gnnreg.client is no command
+    assert find_cycle(edges) in (["gnnreg.lib", "gnnreg.cli.transfer", "gnnreg.lib"],
+                                 ["gnnreg.cli.transfer", "gnnreg.lib", "gnnreg.cli.transfer"])
 
 
 @pytest.mark.parametrize("source, expected", [

@@ -26,7 +26,7 @@ STEP = 100  # cpu-profile schedules: delay, voxel and edge weights all well insi
 
 def _reference_state(verts, faces):
     try:
-        from gnnreg.model.reference import ReferenceState
+        from gnnreg.model.reference_state import ReferenceState
     except ImportError:  # older checkouts kept it in the LightningModule
         from gnnreg.lightning_module import ReferenceState
     return ReferenceState(verts, faces)

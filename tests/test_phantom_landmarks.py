@@ -17,8 +17,8 @@ from data_modules.phantom_warp import unwarp, warp
 from data_modules.phantoms import _sample_warp, make_phantom, write_phantom_dataset
 from data_modules.records import CaseRecord
 from gnnreg import SUBREGIONS
+from gnnreg.evaluation.protocol import Reference, evaluate
 from gnnreg.evaluation.report import build_tables, landmark_comparisons
-from gnnreg.evaluation.runner import Reference, evaluate
 from gnnreg.registration.methods import ReferenceToTarget, RegistrationMethod, affine_transfer
 from gnnreg.registration.points_io import PointSet, PointsFileError, write_points
 
@@ -147,7 +147,7 @@ def test_landmark_tests_are_their_own_bonferroni_family():
             for m, v in (("Ours", 1.0), ("NMI", 1.3), ("ICP", 2.0)) for i in range(6) for n in ("SP tip", "VB centre")]
     rows[0]["value"] += 0.05  # not a constant difference: a t statistic exists
     empty = pd.DataFrame(columns=["method", "case", "metric", "value"])
-    from gnnreg.evaluation.runner import EvaluationResults
+    from gnnreg.evaluation.protocol import EvaluationResults
 
     res = EvaluationResults(empty, empty, empty, empty, pd.DataFrame(columns=["method", "task", "seconds"]),
                             {}, empty, pd.DataFrame(rows))

@@ -16,7 +16,7 @@ from data_modules.errors import DataError
 from data_modules.hu import detect_hu_offset
 from data_modules.io import load_volume
 from data_modules.records import PAPER_SUBREGIONS, VERSE_LABELS
-from data_modules.subregion_maps import TPTBOX_SUBREGIONS, TPTBOX_TO_PAPER, tptbox_to_paper
+from data_modules.tptbox_subregions import TPTBOX_SUBREGIONS, TPTBOX_TO_PAPER, tptbox_to_paper
 from gnnreg.mesh.frames import voxel_to_world
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"

@@ -1,4 +1,4 @@
-"""The reference vertebra's choice: the medoid shape (data_modules.reference.medoid) and the
+"""The reference vertebra's choice: the medoid shape (data_modules.reference_mesh.medoid) and the
 DataModule's ``reference_choice``."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from data_modules.reference import medoid
+from data_modules.reference_mesh import medoid
 
 
 def _shape(bump: np.ndarray | None, affine: np.ndarray, seed: int):

@@ -13,9 +13,9 @@ import pytest
 from data_modules.errors import DataError
 from data_modules.io import save_nifti
 from data_modules.phantoms import make_phantom
-from data_modules.subregions import agreement, propose_labels, propose_planes, vertebra_frame
+from data_modules.subregion_planes import agreement, propose_labels, propose_planes, vertebra_frame
 from gnnreg import SUBREGIONS
-from gnnreg.cli_subregions import cmd_subregions
+from gnnreg.cli.subregions import cmd_subregions
 from gnnreg.mesh.io import labels_to_colors, read_ply
 from gnnreg.mesh.labels import PLANE_NAMES, labels_from_planes, read_planes, write_planes
 from gnnreg.mesh.surface import mask_to_mesh
@@ -34,7 +34,7 @@ PAIRS = (("RTP", "LTP"), ("RAP", "LAP"), ("RP", "LP"), ("RL", "LL"))
 #: vertex VB (the majority class, about 0.5 of the vertices) + 0.15, which the test also rules out.
 PHANTOM_FLOOR = 0.68
 #: TPTBox L3: measured 0.729. Its arch split into pedicle/lamina is itself a heuristic
-#: (data_modules.subregion_maps) and its articular processes overlap the pedicles in depth, which
+#: (data_modules.tptbox_subregions) and its articular processes overlap the pedicles in depth, which
 #: no plane of the 9-plane decision tree can separate; the floor guards against regressions.
 TPTBOX_FLOOR = 0.68
 

@@ -19,7 +19,7 @@ from data_modules.io import load_volume, save_nifti
 from data_modules.phantoms import make_phantom
 from gnnreg import SUBREGIONS
 from gnnreg.cli import main
-from gnnreg.cli_tools import _glue, cmd_segment, cmd_transfer
+from gnnreg.cli.transfer import _glue, cmd_segment, cmd_transfer
 from gnnreg.evaluation.metrics import dice
 from gnnreg.mesh import frames
 from gnnreg.mesh.io import labels_to_colors, read_ply

@@ -282,7 +282,7 @@ def test_lightning_console_script_is_the_same_cli_and_collides_with_nothing():
 
 
 def test_evaluate_splits_data_overrides_by_position():
-    from gnnreg.cli_evaluate import split_data_overrides
+    from gnnreg.cli.evaluate import split_data_overrides
 
     data, rest = split_data_overrides(["--n-pairs", "2", "--data.spacing", "2", "--data.root=x", "--out", "o"])
     assert data == ["--data.spacing", "2", "--data.root=x"]
@@ -317,7 +317,7 @@ def test_target_term_is_zero_for_an_affine_match_and_the_squared_shift_for_a_tra
     import trimesh
 
     from gnnreg.lightning_module import GNNRegModule
-    from gnnreg.model.reference import ReferenceState
+    from gnnreg.model.reference_state import ReferenceState
 
     sphere = trimesh.creation.icosphere(subdivisions=2)
     verts = sphere.vertices * np.array([0.5, 0.4, 0.3])

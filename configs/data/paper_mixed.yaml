@@ -5,7 +5,7 @@
 #   gnnreg prepare --config configs/data/paper_mixed.yaml
 #   gnnreg fit --config configs/paper.yaml --config configs/data/paper_mixed.yaml
 data:
-  class_path: data_modules.datamodules.MixedSpineDataModule
+  class_path: data_modules.dataset_datamodules.MixedSpineDataModule
   init_args:
     sources:
       - {name: xvertseg, dataset: xvertseg, root: /path/to/xVertSeg.v1, options: {}}

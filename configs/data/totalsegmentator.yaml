@@ -2,7 +2,7 @@
 # ...): the per-class masks are merged into merge_dir (the dataset folder is never written to).
 # For one multi-label file per image use label_pattern (e.g. "{case}_seg") instead.
 data:
-  class_path: data_modules.datamodules.TotalSegmentatorDataModule
+  class_path: data_modules.dataset_datamodules.TotalSegmentatorDataModule
   init_args:
     root: /path/to/Totalsegmentator_dataset
     image_glob: "*/ct.nii.gz"

@@ -1,7 +1,7 @@
 # VerSe 2019/2020 (BIDS rawdata/ + derivatives/, or the flat sample layout), lumbar vertebrae,
 # subject-level split (subject = the sub-XXX entity).  gnnreg prepare --config configs/data/verse.yaml
 data:
-  class_path: data_modules.datamodules.VerSeDataModule
+  class_path: data_modules.dataset_datamodules.VerSeDataModule
   init_args:
     root: /path/to/verse
     hu_offset: 0.0

@@ -29,7 +29,7 @@ import numpy as np
 
 from gnnreg.baselines import niftyreg as nr
 from gnnreg.baselines.prealign import crop_centre, write_centred
-from gnnreg.baselines.reference import ReferenceImage
+from gnnreg.baselines.reference_image import ReferenceImage
 from gnnreg.registration.interpolator import TransferResult
 from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod
 

@@ -36,7 +36,7 @@ from torch import nn
 
 from gnnreg.baselines import losses
 from gnnreg.baselines.dense import DenseField, item_crop_to_world, warp
-from gnnreg.baselines.reference import ReferenceImage
+from gnnreg.baselines.reference_image import ReferenceImage
 from gnnreg.evaluation.metrics import dice
 
 __all__ = ["DenseRegistrationModule", "load_dense_module", "mean_target_error"]

@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 
 from gnnreg.atomic import atomic_write
 from gnnreg.evaluation import figures
-from gnnreg.evaluation.runner import EvaluationResults, Reference, item_world
+from gnnreg.evaluation.protocol import EvaluationResults, Reference, item_world
 from gnnreg.evaluation.stats import paired_tests
 from gnnreg.evaluation.tables import (
     table_landmarks,

@@ -31,7 +31,7 @@ import pandas as pd
 from gnnreg.atomic import atomic_write
 from gnnreg.evaluation.tables import Table, build_table, table_ablation, table_tre, write_table
 from gnnreg.experiments.registry import ABLATIONS, BASELINES, EXPERIMENTS, PROFILES, get_profile
-from gnnreg.experiments.runner import DONE, planned_runs
+from gnnreg.experiments.runs import DONE, planned_runs
 
 __all__ = ["FinishedRun", "aggregate", "build_tables", "convergence_figures", "finished_runs", "load_metrics",
            "validation_curves"]

@@ -4,7 +4,7 @@ LightningCLI has no wandb-sweep integration (a sweep hands its parameters over a
 arguments or through ``wandb.config``, neither of which names a LightningCLI config), so the sweep
 does not parametrise ``gnnreg fit`` directly. Its parameters are the experiment ``name`` and the
 ``seed`` (and optionally the ``profile``); this module resolves them to the same
-:func:`gnnreg.experiments.runner.run_experiment` that ``gnnreg experiment run`` uses, so a sweep run
+:func:`gnnreg.experiments.runs.run_experiment` that ``gnnreg experiment run`` uses, so a sweep run
 and a ``make ablation-all`` run of the same (name, seed) write the same folder and skip each other's
 finished work.
 
@@ -23,7 +23,7 @@ import os
 from pathlib import Path
 
 from gnnreg.experiments.registry import EXPERIMENTS, PROFILES, get
-from gnnreg.experiments.runner import RunSettings, add_location_arguments, run_experiment, run_folder
+from gnnreg.experiments.runs import RunSettings, add_location_arguments, run_experiment, run_folder
 
 __all__ = ["parser", "sweep_agent"]
 

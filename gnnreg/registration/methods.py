@@ -1,7 +1,7 @@
 """The one interface every registration method of the evaluation implements.
 
 A method registers the fixed reference (the reference vertebra's crop and its mesh) to a target
-vertebra, and one target vertebra to another. Evaluation (:mod:`gnnreg.evaluation.runner`) only
+vertebra, and one target vertebra to another. Evaluation (:mod:`gnnreg.evaluation.protocol`) only
 talks to this interface, so "Ours", NiftyReg, VoxelMorph and WeaklySup are measured by the same
 code.
 

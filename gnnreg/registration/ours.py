@@ -13,10 +13,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from data_modules.reference import reference_from_mask
+from data_modules.reference_mesh import reference_from_mask
 from gnnreg.evaluation.metrics import dice
 from gnnreg.mesh import frames
-from gnnreg.model.reference import ReferenceState
+from gnnreg.model.reference_state import ReferenceState
 from gnnreg.registration.methods import PointTransfer, ReferenceToTarget, RegistrationMethod, mesh_mask_on_crop
 
 

@@ -1,10 +1,10 @@
 """Per-dataset DataModules and the paper's mixed-dataset DataModule, each selectable from YAML::
 
     data:
-      class_path: data_modules.datamodules.XVertSegDataModule
+      class_path: data_modules.dataset_datamodules.XVertSegDataModule
       init_args: {root: /path/to/xVertSeg.v1, vertebrae: [L1, L2, L3, L4, L5]}
 
-Each per-dataset class is a thin :class:`~data_modules.datamodule.VertebraDataModule` that fixes
+Each per-dataset class is a thin :class:`~data_modules.vertebra_datamodule.VertebraDataModule` that fixes
 ``dataset=`` and exposes its reader's options (:mod:`data_modules.datasets`) as typed arguments;
 every other argument (spacing, crop, split, reference, ...) passes through unchanged.
 
@@ -21,9 +21,9 @@ from __future__ import annotations
 import re
 from dataclasses import replace
 
-from data_modules.datamodule import VertebraDataModule
 from data_modules.datasets.registry import DATASET_READERS, read_dataset
 from data_modules.records import CaseRecord
+from data_modules.vertebra_datamodule import VertebraDataModule
 
 #: separator between a mixed source's name and its case / subject ids
 SOURCE_SEPARATOR = "-"

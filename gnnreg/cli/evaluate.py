@@ -60,7 +60,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def cmd_evaluate(argv: list[str]) -> int:
-    from gnnreg.experiments.evaluate import print_report, run_evaluation
+    from gnnreg.experiments.evaluate_checkpoints import print_report, run_evaluation
 
     data_overrides, rest = split_data_overrides(argv)
     args = parser().parse_args(rest)

@@ -6,8 +6,8 @@
     gnnreg experiment list                               the experiment names and their row labels
     gnnreg experiment sweep-agent --name=NAME --seed=S  what a wandb sweep's ``command`` runs
 
-Runs land in ``results/<profile>/<name>/seed<k>/`` (see :mod:`gnnreg.experiments.runner`), tables in
-``results/<profile>/tables/``. ``python -m gnnreg.cli_experiments ...`` is the same program (the
+Runs land in ``results/<profile>/<name>/seed<k>/`` (see :mod:`gnnreg.experiments.runs`), tables in
+``results/<profile>/tables/``. ``python -m gnnreg.cli.experiments ...`` is the same program (the
 sweeps call it so).
 """
 
@@ -23,7 +23,7 @@ DESCRIPTION = "ablation and baseline experiments: run, run all, aggregate into t
 
 
 def _add_locations(p: argparse.ArgumentParser) -> None:
-    from gnnreg.experiments.runner import add_location_arguments
+    from gnnreg.experiments.runs import add_location_arguments
 
     p.add_argument("--profile", default=os.environ.get("GNNREG_PROFILE", "cpu"), choices=["smoke", "cpu", "paper"],
                    help="configs/<profile>.yaml (default: $GNNREG_PROFILE or cpu)")
@@ -77,7 +77,7 @@ def _dispatch(args) -> int:
         for name, exp in EXPERIMENTS.items():
             print(f"{name:<22} {exp.label:<22} {exp.group:<9} {' '.join(exp.configs) or '--niftyreg ' + exp.niftyreg}")
         return 0
-    from gnnreg.experiments.runner import SIGTERM_STATUS, RunInterrupted, RunSettings, run_all, run_experiment
+    from gnnreg.experiments.runs import SIGTERM_STATUS, RunInterrupted, RunSettings, run_all, run_experiment
 
     settings = RunSettings(profile=args.profile, data_root=args.data_root, cache_dir=args.cache_dir,
                            results=args.results, wandb=not args.no_wandb, n_pairs=getattr(args, "n_pairs", None))

@@ -40,7 +40,7 @@ class ReferenceState:
 
     def model_to_world(self) -> np.ndarray:
         """The 4x4 map from the model-frame vertices to the world vertices (an exact affine:
-        :meth:`data_modules.reference.ReferenceMesh.model_verts`), recovered by least squares."""
+        :meth:`data_modules.reference_mesh.ReferenceMesh.model_verts`), recovered by least squares."""
         if self.verts_world is None:
             raise ValueError("ReferenceState.model_to_world: this reference has no world vertices")
         src = np.c_[self.verts_model.detach().cpu().double().numpy(), np.ones(len(self.verts_world))]

@@ -16,7 +16,7 @@ import sys
 # machines: 23 s instead of 0.5 s for 10k points measured here. Set before numpy is imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from gnnreg.cli_data import TOOLS as DATA_TOOLS  # noqa: E402 -- after the thread setting
+from gnnreg.cli.data import TOOLS as DATA_TOOLS  # noqa: E402 -- after the thread setting
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 TOOLS = {
@@ -52,10 +52,10 @@ def main(argv: list[str] | None = None) -> int:
 
     retain_freed_memory()  # big tensors: reuse freed pages instead of faulting them in again
     from data_modules.errors import DataError
-    from gnnreg.experiments.runner import SIGTERM_STATUS, RunInterrupted
+    from gnnreg.experiments.runs import SIGTERM_STATUS, RunInterrupted
 
     if command in LIGHTNING_SUBCOMMANDS:
-        from gnnreg.experiments.runner import run_lightning
+        from gnnreg.experiments.runs import run_lightning
 
         try:
             run_lightning([command, *rest])
@@ -66,12 +66,12 @@ def main(argv: list[str] | None = None) -> int:
                   "checkpoint with --ckpt_path last", file=sys.stderr)
             return SIGTERM_STATUS
         return 0
-    from gnnreg.cli_data import cmd_phantom, cmd_prepare
-    from gnnreg.cli_demo import cmd_demo
-    from gnnreg.cli_evaluate import cmd_evaluate
-    from gnnreg.cli_experiments import cmd_experiment
-    from gnnreg.cli_subregions import cmd_subregions
-    from gnnreg.cli_tools import cmd_segment, cmd_transfer
+    from gnnreg.cli.data import cmd_phantom, cmd_prepare
+    from gnnreg.cli.demo import cmd_demo
+    from gnnreg.cli.evaluate import cmd_evaluate
+    from gnnreg.cli.experiments import cmd_experiment
+    from gnnreg.cli.subregions import cmd_subregions
+    from gnnreg.cli.transfer import cmd_segment, cmd_transfer
 
     handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare, "evaluate": cmd_evaluate,
                 "subregions": cmd_subregions, "demo": cmd_demo,

@@ -19,7 +19,7 @@ from data_modules.dataset import VertebraDataset, collate, crop_item
 from data_modules.errors import DataError
 from data_modules.preprocess import SKIP_WARNING, PreprocessConfig, cut_warning, prepare_case
 from data_modules.records import CaseRecord
-from data_modules.reference import ReferenceMesh, build_reference
+from data_modules.reference_mesh import ReferenceMesh, build_reference
 from data_modules.splits import split_subjects
 from gnnreg.atomic import atomic_write
 
@@ -50,8 +50,8 @@ class VertebraDataModule(L.LightningDataModule):
             reference mesh; ``None`` = chosen by ``reference_choice``.
         reference_choice: ``random`` (drawn from the training split with ``seed``) or ``medoid``
             (the training vertebra the others differ least from after an affine fit,
-            :func:`data_modules.reference.medoid`; among at most
-            :data:`~data_modules.reference.MEDOID_MAX_VERTEBRAE` drawn with ``seed``; the choice is
+            :func:`data_modules.reference_mesh.medoid`; among at most
+            :data:`~data_modules.reference_mesh.MEDOID_MAX_VERTEBRAE` drawn with ``seed``; the choice is
             cached).
         reference_vertices: vertex count of the decimated reference mesh.
         reference_smoothing: Laplacian smoothing iterations of the reference surface.
@@ -200,11 +200,11 @@ class VertebraDataModule(L.LightningDataModule):
                                    f"(vertebra {self.reference_vertebra}) is not in the training split")
 
     def _medoid_source(self, train: list[Path]) -> Path:
-        """The medoid training vertebra (:func:`data_modules.reference.medoid`), cached by the
+        """The medoid training vertebra (:func:`data_modules.reference_mesh.medoid`), cached by the
         prepared samples' names (which carry their preprocessing keys)."""
         import json
 
-        from data_modules.reference import MEDOID_MAX_VERTEBRAE, medoid
+        from data_modules.reference_mesh import MEDOID_MAX_VERTEBRAE, medoid
 
         pool = sorted(train, key=lambda p: p.name)
         if len(pool) > MEDOID_MAX_VERTEBRAE:
@@ -226,7 +226,7 @@ class VertebraDataModule(L.LightningDataModule):
 
     def _reference(self, source: Path | None = None) -> ReferenceMesh:
         source = source or self._reference_source()
-        # "targets: vertebra": the reference's target points are its vertebra's own (data_modules.reference)
+        # "targets: vertebra": the reference's target points are its vertebra's own (data_modules.reference_mesh)
         key = digest([source.name, self.reference_vertices, self.reference_smoothing, "targets: vertebra"])
         path = self.cache.root / "references" / f"{source.name.split('.')[0]}.{key}.ply"
         if source == self.reference_source:

@@ -7,7 +7,7 @@
     gnnreg subregions export --planes P.json --labels LAB.nii.gz --vertebra L3 --out mesh.ply
         labels the vertebra's surface from a (reviewed, hand-edited) planes file.
 
-Planes come from :func:`data_modules.subregions.propose_planes`. Bad input ends with
+Planes come from :func:`data_modules.subregion_planes.propose_planes`. Bad input ends with
 ``error: <file>: <problem>`` (exit status 2) when run through :func:`gnnreg.cli.main`.
 """
 
@@ -92,7 +92,7 @@ def cmd_propose(args: argparse.Namespace) -> int:
     from data_modules.errors import DataError
     from data_modules.io import load_volume
     from data_modules.preprocess import check_pair
-    from data_modules.subregions import propose_planes
+    from data_modules.subregion_planes import propose_planes
     from gnnreg.mesh.labels import write_planes
 
     if not args.image.is_file():
@@ -137,7 +137,7 @@ def parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="action", required=True, metavar="{propose,export}")
     prop = sub.add_parser("propose", help="propose planes from a label map; write planes JSON + labelled PLY",
                           description="Propose the nine cutting planes of one vertebra automatically "
-                                      "(data_modules.subregions) and write them with a labelled mesh.")
+                                      "(data_modules.subregion_planes) and write them with a labelled mesh.")
     prop.add_argument("--image", required=True, type=Path, help="the CT the label map belongs to")
     _common(prop)
     prop.add_argument("--out", required=True, type=Path, help="output folder")

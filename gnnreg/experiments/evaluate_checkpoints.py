@@ -3,7 +3,7 @@ split of a config's data, written to a run folder: what ``gnnreg evaluate`` runs
 experiment runner runs after each fit.
 
 The methods are built from checkpoints alone (:func:`gnnreg.registration.checkpoint.load_module`,
-each model's :meth:`registration_method`), evaluated by :func:`gnnreg.evaluation.runner.evaluate`
+each model's :meth:`registration_method`), evaluated by :func:`gnnreg.evaluation.protocol.evaluate`
 (TRE-reference, TRE-pair on ``n_pairs`` random ordered pairs drawn with ``seed``, Dice/HD/ASSD) and
 written by :func:`gnnreg.evaluation.report.write_report`.
 """
@@ -37,9 +37,9 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
     import numpy as np
 
     from data_modules.config import build_datamodule
+    from gnnreg.evaluation.protocol import Reference, evaluate
     from gnnreg.evaluation.report import write_report
-    from gnnreg.evaluation.runner import Reference, evaluate
-    from gnnreg.lightning_cli import run_info
+    from gnnreg.experiments.lightning_cli import run_info
     from gnnreg.registration.checkpoint import check_compatible, load_module
 
     out = Path(out)

@@ -15,7 +15,7 @@ The fit is ``gnnreg fit --config configs/<profile>.yaml [--config configs/experi
 --seed_everything <k> --run_dir <folder> --data.root <root>``, run
 through the LightningCLI class in this process (:func:`run_lightning`); the evaluation is what
 ``gnnreg evaluate --checkpoint <folder>/checkpoints/last.ckpt --config <folder>/config.yaml`` runs
-(:func:`gnnreg.experiments.evaluate.run_evaluation`; the resolved config the fit saved, so evaluation
+(:func:`gnnreg.experiments.evaluate_checkpoints.run_evaluation`; the resolved config the fit saved, so evaluation
 sees exactly the training's data settings), with the random test pairs drawn with seed 0 for every
 run so that all methods and seeds see the same pairs.
 The seed varies network initialisation and training order only; the data split and the reference
@@ -127,7 +127,7 @@ def fit_args(exp: Experiment, settings: RunSettings, seed: int, folder: Path, re
 
 
 def evaluate_options(exp: Experiment, settings: RunSettings, folder: Path) -> dict:
-    """The :func:`gnnreg.experiments.evaluate.run_evaluation` arguments of one run (the options of
+    """The :func:`gnnreg.experiments.evaluate_checkpoints.run_evaluation` arguments of one run (the options of
     ``gnnreg evaluate``)."""
     common = {"out": folder, "n_pairs": settings.n_pairs, "seed": 0}
     if exp.niftyreg is not None:
@@ -147,12 +147,12 @@ class RunInterrupted(RuntimeError):
 
 
 def run_lightning(args: list[str]) -> None:
-    """``gnnreg fit|validate|test|predict ...`` through :class:`gnnreg.lightning_cli.GNNRegCLI` in this
+    """``gnnreg fit|validate|test|predict ...`` through :class:`gnnreg.experiments.lightning_cli.GNNRegCLI` in this
     process. Raises :class:`RunInterrupted` when SIGTERM stopped it (Lightning itself ends the loop
     with a SystemExit of status 0) and lets LightningCLI's SystemExit on bad arguments through."""
     from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-    from gnnreg.lightning_cli import run_lightning_cli
+    from gnnreg.experiments.lightning_cli import run_lightning_cli
 
     # sys.argv as if `gnnreg <args>` had been typed: LightningCLI reads it, and Lightning's DDP
     # launcher re-runs it in its child processes
@@ -176,10 +176,10 @@ def _cli(args: list[str]) -> None:
 
 
 def _evaluate(options: dict) -> None:
-    """:func:`gnnreg.experiments.evaluate.run_evaluation`, printing what ``gnnreg evaluate`` prints;
+    """:func:`gnnreg.experiments.evaluate_checkpoints.run_evaluation`, printing what ``gnnreg evaluate`` prints;
     bad input raises a RuntimeError (a failed run, as a failed fit)."""
     from data_modules.errors import DataError
-    from gnnreg.experiments.evaluate import print_report, run_evaluation
+    from gnnreg.experiments.evaluate_checkpoints import print_report, run_evaluation
 
     try:
         print_report(run_evaluation(**options), options["out"])

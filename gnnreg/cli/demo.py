@@ -17,7 +17,7 @@ import os
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DESCRIPTION = "the main job on embedded data: phantoms -> prepare -> train -> evaluate -> tables"
 
 
@@ -27,7 +27,7 @@ def _step(msg: str) -> float:
 
 
 def _fit(config_args: list[str], data: list[str], run_dir: Path, extra: list[str]) -> Path:
-    from gnnreg.experiments.runner import run_lightning
+    from gnnreg.experiments.runs import run_lightning
 
     args = ["fit", *config_args, *data, "--run_dir", str(run_dir), *extra]
     if (run_dir / "checkpoints" / "last.ckpt").is_file():
@@ -48,8 +48,8 @@ def _default_label(config: Path) -> str | None:
 
 def cmd_demo(argv: list[str]) -> int:
     from data_modules.phantoms import write_phantom_dataset
-    from gnnreg.cli_data import cmd_prepare
-    from gnnreg.experiments.evaluate import print_report, run_evaluation
+    from gnnreg.cli.data import cmd_prepare
+    from gnnreg.experiments.evaluate_checkpoints import print_report, run_evaluation
 
     p = argparse.ArgumentParser(prog="gnnreg demo", description=DESCRIPTION)
     p.add_argument("--profile", default="cpu", help="configs/<profile>.yaml (cpu, paper, smoke)")

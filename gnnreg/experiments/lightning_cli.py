@@ -30,7 +30,7 @@ PACKAGES = ("torch", "lightning", "torch-geometric", "trimesh", "numpy", "scipy"
 
 def run_info(seed) -> dict:
     """Provenance of a run: git commit (and whether the tree was dirty), versions, seed."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
 
     def git(*args):
         try:

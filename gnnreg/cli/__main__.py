@@ -1,0 +1,7 @@
+"""``python -m gnnreg.cli``: the ``gnnreg`` console script."""
+
+import sys
+
+from gnnreg.cli import main
+
+sys.exit(main())
