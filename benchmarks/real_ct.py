@@ -151,7 +151,7 @@ def pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> list[dict]
     ``image_methods``: pairwise :class:`gnnreg.registration.methods.RegistrationMethod` s run on
     the two network crops (a column each, under the method's ``name``); ``phi``: Ours' interpolator
     (the model's :class:`gnnreg.registration.phi.Phi`; default the paper's)."""
-    from gnnreg.mesh import icp
+    from gnnreg.mesh import frames, icp
     from gnnreg.registration.correspondence import pairwise_through_reference
     from gnnreg.registration.phi import Phi
 
@@ -169,9 +169,9 @@ def pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> list[dict]
                "Ours": tre((phi or Phi())(src, dst, faces=s.seg.faces)(s.points).points, t.points)}
         if s.unet_surface is not None and t.unet_surface is not None:
             fit = icp.fit_pose(s.unet_surface[0], *t.unet_surface[:1], "affine", target_normals=t.unet_surface[1])
-            row["Affine ICP"] = tre(icp.apply(fit.affine, s.points), t.points)
+            row["Affine ICP"] = tre(frames.apply_affine(fit.affine, s.points), t.points)
         fit = icp.fit_pose(s.verts, t.verts, "affine", target_normals=t.normals)
-        row["Affine ICP (GT masks)"] = tre(icp.apply(fit.affine, s.points), t.points)
+        row["Affine ICP (GT masks)"] = tre(frames.apply_affine(fit.affine, s.points), t.points)
         row["centre alignment"] = tre(s.points + (t.centroid - s.centroid), t.points)
         for method in image_methods:
             row[method.name] = tre(method.pairwise(s.item, t.item)(s.points).points, t.points)

@@ -77,6 +77,7 @@ from data_modules.phantom_warp import warp
 from data_modules.records import VERSE_LABELS
 from gnnreg import SUBREGIONS
 from gnnreg.atomic import atomic_dir
+from gnnreg.mesh.frames import apply_affine
 
 GENERATOR_VERSION = "2"
 log = logging.getLogger(__name__)
@@ -738,7 +739,7 @@ def vertebra_sizes(mask: np.ndarray, affine: np.ndarray, morphometry: dict | Non
     posterior voxel (spinous-process tip) lies behind the mask centroid and the most lateral one
     (transverse-process tip) beside it; ``morphometry`` (the sampled measures) is added as is."""
     ijk = np.argwhere(mask).astype(float)
-    world = ijk @ np.asarray(affine)[:3, :3].T + np.asarray(affine)[:3, 3]
+    world = apply_affine(affine, ijk)
     voxel = np.linalg.norm(np.asarray(affine)[:3, :3], axis=0)
     ras = nib.orientations.io_orientation(affine)  # world axis of each voxel axis
     step = np.zeros(3)

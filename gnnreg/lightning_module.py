@@ -16,6 +16,7 @@ import torch
 
 from gnnreg.evaluation.metrics import dice, point_set_assd
 from gnnreg.losses import CompositeLoss
+from gnnreg.mesh.frames import apply_affine
 from gnnreg.model import CNNGNN
 from gnnreg.model.pose_stage import PoseResult, PoseStage
 from gnnreg.model.reference_state import ReferenceState
@@ -32,9 +33,7 @@ def _arguments_of(cls, hparams) -> dict:
 
 
 def to_world(model_to_world: torch.Tensor, verts: torch.Tensor) -> np.ndarray:
-    m = model_to_world.detach().double().cpu().numpy()
-    v = verts.detach().double().cpu().numpy()
-    return v @ m[:3, :3].T + m[:3, 3]
+    return apply_affine(model_to_world.detach().double().cpu().numpy(), verts.detach().double().cpu().numpy())
 
 
 class GNNRegModule(L.LightningModule):
@@ -345,7 +344,7 @@ class GNNRegModule(L.LightningModule):
             carried = (lam[k_ref, :, None].to(verts.device) * verts[b][corners[k_ref].to(verts.device)]).sum(1)
             w2m = torch.linalg.inv(batch["model_to_world"][b].double())
             truth = batch["targets"][b][k_item].double().to(w2m.device)
-            truth = (truth @ w2m[:3, :3].T + w2m[:3, 3]).to(verts.dtype).to(verts.device)
+            truth = apply_affine(w2m, truth).to(verts.dtype).to(verts.device)
             losses.append((carried - truth).square().sum(-1).mean())
         if not losses:
             raise ValueError("lambda_target > 0: no training vertebra shares a target with the reference")

@@ -34,14 +34,14 @@ def test_affine_icp_on_label_surfaces_recovers_a_known_affine_map():
     src_world = np.asarray(mesh.vertices) * 0.8 + np.array([100.0, -40.0, 250.0])
     truth = icp.homogeneous(np.array([[1.08, 0.06, 0.0], [-0.05, 0.97, 0.05], [0.03, 0.0, 1.04]]),
                             np.array([-180.0, 60.0, -90.0]))
-    tgt_world = icp.apply(truth, src_world)
+    tgt_world = frames.apply_affine(truth, src_world)
     src = _item("a", src_world, mesh.faces, src_world.mean(axis=0))
     tgt = _item("b", tgt_world, mesh.faces, tgt_world.mean(axis=0) + np.array([1.0, -2.0, 0.5]))
     method = AffineICPMethod(src_world, mesh.faces, CROP, SPACING, surface="gt")
     assert method.name == "Affine ICP (GT masks)"
     points = src_world[::50] + np.array([0.5, -0.3, 0.2])  # near, not on, the surface
     moved = method.pairwise(src, tgt)(points).points
-    np.testing.assert_allclose(moved, icp.apply(truth, points), atol=0.05)
+    np.testing.assert_allclose(moved, frames.apply_affine(truth, points), atol=0.05)
     r = method.reference_to_target(tgt)
     np.testing.assert_allclose(r.reference_vertices, tgt_world, atol=0.05)
     assert r.extras == {"pose_fell_back": 0.0} and r.mask.shape == CROP and r.mask.any()

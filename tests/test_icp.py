@@ -7,7 +7,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from gnnreg.mesh import icp
+from gnnreg.mesh import frames, icp
 
 
 def _bumpy_mesh(seed=0, subdivisions=4):
@@ -67,12 +67,12 @@ def test_fit_pose_recovers_a_known_map_whatever_the_vertex_order(kind):
                        max_points=10**6)
     assert fit.stage == kind and not fit.rejected
     extent = np.ptp(tgt, axis=0).max()
-    err = np.abs(icp.apply(fit.affine, src) - icp.apply(truth, src)).max()
+    err = np.abs(frames.apply_affine(fit.affine, src) - frames.apply_affine(truth, src)).max()
     assert err < 1e-3 * extent, (kind, err, extent)
     # a lower stage cannot represent the scaled / sheared map exactly
     if kind != "rigid":
         lower = icp.fit_pose(src, tgt, "rigid", target_normals=normals, trim=0.05, max_points=10**6)
-        assert np.abs(icp.apply(lower.affine, src) - icp.apply(truth, src)).max() > 10 * err
+        assert np.abs(frames.apply_affine(lower.affine, src) - frames.apply_affine(truth, src)).max() > 10 * err
 
 
 
@@ -91,7 +91,7 @@ def test_fit_pose_iterates_on_a_subsample_and_polishes_on_every_point():
         fit = icp.fit_pose(src, tgt, "affine", target_normals=normals, trim=0.05, iterations=(60, 60, 60),
                            max_points=10**6, icp_points=len(src) // 4, **kw)
         assert fit.stage == "affine"
-        return np.abs(icp.apply(fit.affine, src) - icp.apply(truth, src)).max()
+        return np.abs(frames.apply_affine(fit.affine, src) - frames.apply_affine(truth, src)).max()
 
     coarse, polished = error(), error(polish_iterations=20)
     assert polished < 1e-3 * extent, (polished, extent)
@@ -111,7 +111,7 @@ def test_fit_pose_trims_outlier_blobs():
     extent = np.ptp(tgt, axis=0).max()
 
     def err(f):
-        return np.linalg.norm(icp.apply(f.affine, src) - icp.apply(truth, src), axis=1).mean()
+        return np.linalg.norm(frames.apply_affine(f.affine, src) - frames.apply_affine(truth, src), axis=1).mean()
 
     assert dirty.stage == "similarity"
     assert err(dirty) < 0.01 * extent
@@ -159,7 +159,7 @@ def test_a_refused_best_start_is_retried_from_the_other_starts():
     assert fit.rejected == {"affine": "refused by the test"}
     assert "from rotation start 2 by score" in fit.describe()
     extent = np.ptp(tgt, axis=0).max()
-    assert np.abs(icp.apply(fit.affine, src) - icp.apply(truth, src)).max() < 1e-3 * extent
+    assert np.abs(frames.apply_affine(fit.affine, src) - frames.apply_affine(truth, src)).max() < 1e-3 * extent
     # every start's affine fit refused (each chain: affine refused, similarity passes): the best
     # similarity fit over the seven chains, the best start's reason reported
     checks = icp.PoseChecks(max_residual_mm=1e9, min_overlap=0.0, max_anisotropy=1.0 + 1e-9)
@@ -182,10 +182,10 @@ def test_umeyama_and_least_squares_against_exact_maps():
     rng = np.random.default_rng(3)
     x = rng.normal(size=(50, 3))
     truth = _transform("similarity", rng)
-    np.testing.assert_allclose(icp.umeyama(x, icp.apply(truth, x)), truth, atol=1e-10)
+    np.testing.assert_allclose(icp.umeyama(x, frames.apply_affine(truth, x)), truth, atol=1e-10)
     aff = _transform("affine", rng)
-    np.testing.assert_allclose(icp.least_squares_affine(x, icp.apply(aff, x)), aff, atol=1e-10)
-    rigid = icp.umeyama(x, icp.apply(truth, x), scaling=False)
+    np.testing.assert_allclose(icp.least_squares_affine(x, frames.apply_affine(aff, x)), aff, atol=1e-10)
+    rigid = icp.umeyama(x, frames.apply_affine(truth, x), scaling=False)
     np.testing.assert_allclose(np.linalg.det(rigid[:3, :3]), 1.0, atol=1e-10)
 
 

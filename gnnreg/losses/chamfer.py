@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from gnnreg.mesh.icp import KDTree
+from gnnreg.mesh.kdtree import KDTree
 
 #: Largest number of pairwise distances materialised at once by :func:`nearest_index`.
 MAX_PAIRWISE = 20_000_000
@@ -48,7 +48,7 @@ def nearest_index(
 
     ``method="cdist"``: brute force with ``torch.cdist`` + ``argmin``, chunked over query rows so
     that at most ``max_pairwise`` distances exist at once (the fast path on a GPU).
-    ``method="kdtree"``: pykdtree's k-d tree (exact; the pose stage's, :data:`gnnreg.mesh.icp.KDTree`;
+    ``method="kdtree"``: pykdtree's k-d tree (exact; the pose stage's, :data:`gnnreg.mesh.kdtree.KDTree`;
     on a CPU, 10k x 40k points take milliseconds instead of about 10 s of brute force; 1.5-2.6x
     faster than scipy's ``cKDTree`` on the loss's 1500 x 6000 sets, with the same neighbours).
     ``"auto"`` picks the k-d tree for finite CPU

@@ -15,14 +15,26 @@
 
 from __future__ import annotations
 
+import sys
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 ALIGN_CORNERS = True
 
 
-def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 homogeneous ``affine`` to ``points`` of shape (..., 3)."""
+def apply_affine(affine, points):
+    """Apply a 4x4 homogeneous ``affine`` to ``points`` of shape (..., 3): ``points @ A.T + t``.
+
+    NumPy input (or anything array-like) is computed in float64. A torch tensor stays a tensor of
+    its own dtype and device; its ``affine`` must then be a tensor of the same dtype. Torch is not
+    imported here: this module is loaded before it by the k-d tree's users (:mod:`.kdtree`)."""
+    torch_module = sys.modules.get("torch")
+    if torch_module is not None and isinstance(points, torch_module.Tensor):
+        return points @ affine[:3, :3].T + affine[:3, 3]
     points = np.asarray(points, dtype=np.float64)
     return points @ np.asarray(affine)[:3, :3].T + np.asarray(affine)[:3, 3]
 
@@ -69,8 +81,7 @@ def model_to_normalised(crop_shape: tuple[int, int, int], spacing_mm: float) -> 
 
 def to_grid(points_model: torch.Tensor, model_to_norm: torch.Tensor) -> torch.Tensor:
     """Model-frame points (..., 3) -> ``grid_sample`` grid (..., 3) ordered (x, y, z)."""
-    norm_ijk = points_model @ model_to_norm[:3, :3].T + model_to_norm[:3, 3]
-    return norm_ijk.flip(-1)
+    return apply_affine(model_to_norm, points_model).flip(-1)
 
 
 def ras_to_lps(points: np.ndarray) -> np.ndarray:

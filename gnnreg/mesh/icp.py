@@ -25,35 +25,14 @@ Units are the caller's (the checks are in millimetres, so give points in mm).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-
-def _load_kdtree():
-    """pykdtree's ``KDTree``. Its queries run in OpenMP. Once torch is loaded, they run in torch's
-    OpenMP runtime (torch loads it globally first) and follow torch's thread count, which a
-    DataLoader worker sets to 1. Loaded before torch, pykdtree uses a libgomp of its own, which
-    reads ``OMP_NUM_THREADS`` once, when it loads; that is set to one thread here. A process
-    forked from one whose OpenMP pool has run hangs in its next parallel region unless it runs one
-    thread (seen here with torch's own convolutions as with the queries)."""
-    saved = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = "1"
-    try:
-        from pykdtree.kdtree import KDTree
-    finally:
-        if saved is None:
-            del os.environ["OMP_NUM_THREADS"]
-        else:
-            os.environ["OMP_NUM_THREADS"] = saved
-    return KDTree
-
-
-KDTree = _load_kdtree()
-
+from gnnreg.mesh.frames import apply_affine
+from gnnreg.mesh.kdtree import KDTree
 
 #: the pose stages in order; ``centroid`` is the translation between the two centroids
 STAGES = ("centroid", "rigid", "similarity", "affine")
@@ -65,10 +44,6 @@ def homogeneous(linear: np.ndarray, translation: np.ndarray) -> np.ndarray:
     m[:3, :3] = linear
     m[:3, 3] = translation
     return m
-
-
-def apply(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ affine[:3, :3].T + affine[:3, 3]
 
 
 def umeyama(x: np.ndarray, y: np.ndarray, weights: np.ndarray | None = None, scaling: bool = True) -> np.ndarray:
@@ -279,7 +254,7 @@ def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: KDTree, tr
 def _icp(src, tgt, tgt_normals, tgt_tree, affine, stage, iterations, trim, tol=1e-4):
     prev = np.inf  # stops when the trimmed Chamfer distance changes by less than tol (relative)
     for _ in range(int(iterations)):
-        moved = apply(affine, src)
+        moved = apply_affine(affine, src)
         idx, y, n, cost = _pairs(moved, tgt, tgt_normals, tgt_tree, trim)
         affine = solve_increment(moved[idx], y, n, stage) @ affine
         if stage != "affine":  # keep the composed map exactly in its group
@@ -307,7 +282,7 @@ def surface_overlap(d_fwd: np.ndarray, d_bwd: np.ndarray, overlap_mm: float) -> 
 
 
 def _score(src, tgt, tgt_tree, affine, trim, overlap_mm):
-    moved = apply(affine, src)
+    moved = apply_affine(affine, src)
     d_fwd, _ = tgt_tree.query(moved)
     d_bwd, _ = KDTree(moved).query(tgt)
     residual = 0.5 * (d_fwd[_kept(d_fwd, trim)].mean() + d_bwd[_kept(d_bwd, trim)].mean())

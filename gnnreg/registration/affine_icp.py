@@ -81,7 +81,7 @@ class AffineICPMethod(RegistrationMethod):
 
     def reference_to_target(self, target: dict) -> ReferenceToTarget:
         affine = self._fit(self.ref_verts, target, f"reference->{target['case']}")
-        moved = icp.apply(affine, self.ref_verts)
+        moved = frames.apply_affine(affine, self.ref_verts)
         mask = mesh_mask_on_crop(target, moved, self.ref_faces, self.crop_size, self.spacing)
         fit = self.fits[f"reference->{target['case']}"]
         return ReferenceToTarget(mask, moved, affine_transfer(affine),

@@ -41,7 +41,7 @@ def affine_transfer(affine: np.ndarray) -> PointTransfer:
 
     def transfer(points: np.ndarray) -> TransferResult:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return TransferResult(pts @ affine[:3, :3].T + affine[:3, 3], np.zeros(len(pts), dtype=bool))
+        return TransferResult(frames.apply_affine(affine, pts), np.zeros(len(pts), dtype=bool))
 
     return transfer
 
