@@ -14,7 +14,8 @@ from scipy import ndimage
 from data_modules.datasets.folder import read_folder_dataset
 from data_modules.phantom_landmarks import LANDMARKS, central_landmarks, landmark_part
 from data_modules.phantom_warp import unwarp, warp
-from data_modules.phantoms import _sample_warp, make_phantom, write_phantom_dataset
+from data_modules.phantoms import make_phantom, write_phantom_dataset
+from data_modules.phantoms.anatomy import _sample_warp
 from data_modules.records import CaseRecord
 from gnnreg import SUBREGIONS
 from gnnreg.evaluation.protocol import Reference, evaluate

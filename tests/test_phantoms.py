@@ -20,12 +20,12 @@ from data_modules.phantoms import (
     SP_SCALE,
     SUBJECT_SCALE,
     TP_SCALE,
-    _sample_scene,
     case_seed,
     make_phantom,
     vertebra_sizes,
     write_phantom_dataset,
 )
+from data_modules.phantoms.case import _sample_scene
 from gnnreg import SUBREGIONS
 
 ID = {name: i + 1 for i, name in enumerate(SUBREGIONS)}
