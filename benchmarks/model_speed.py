@@ -66,7 +66,12 @@ STAGES = [
 
 
 def _profile(name: str) -> dict:
-    cfg = yaml.safe_load((ROOT / "configs" / f"{name}.yaml").read_text())
+    try:
+        from gnnreg.config_files import merged_config
+    except ImportError:  # an older checkout: complete profiles
+        cfg = yaml.safe_load((ROOT / "configs" / f"{name}.yaml").read_text())
+    else:
+        cfg = merged_config(ROOT / "configs" / f"{name}.yaml")
     return {"model": cfg["model"]["init_args"], "data": cfg["data"]["init_args"], "trainer": cfg["trainer"]}
 
 
@@ -98,9 +103,15 @@ def _setup(name: str, device: str, crop_override, overrides=()):
     from gnnreg.mesh import frames
 
     cfg = _profile(name)
-    for item in overrides:  # KEY=VALUE of the model section, the value read as YAML
+    for item in overrides:  # KEY=VALUE of the model section (dotted KEY: inside a part), the value read as YAML
         key, _, value = item.partition("=")
-        cfg["model"][key] = yaml.safe_load(value)
+        *path, leaf = key.split(".")
+        node = cfg["model"]
+        for part in path:
+            if not isinstance(node.get(part), dict):
+                node[part] = {}
+            node = node[part]
+        node[leaf] = yaml.safe_load(value)
     crop = tuple(crop_override or cfg["data"]["crop_size"])
     spacing = float(cfg["data"]["spacing"])
     n_vertices = int(cfg["data"]["reference_vertices"]) or 1500
@@ -131,7 +142,7 @@ def _setup(name: str, device: str, crop_override, overrides=()):
     }
     if getattr(getattr(module, "pose_stage", None), "enabled", False):
         # An untrained U-Net's mask is noise, and its surface's size swings with float rounding
-        # (0.2 or 1.2 s of marching cubes and ICP before and after a change of rounding only): the
+        # (the marching cubes and ICP cost changes with a change of rounding only): the
         # inference pose stage fits the vertebra-sized ground-truth surface instead.
         # benchmarks/registration_speed.py times the marching cubes of real masks.
         surface = (gt.cpu().numpy(), batch["normals"][0].cpu().numpy())
@@ -477,7 +488,7 @@ def main() -> None:
     p.add_argument("--fit-steps", type=int, default=6, help="Lightning fit steps timed (0: skip)")
     p.add_argument("--json", type=Path, help="also write the merged results here")
     p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                   help="override model settings of the profile, e.g. pose_init=none")
+                   help="override model settings of the profile, e.g. pose_stage.init_args.mode=none")
     p.add_argument("--one", help=argparse.SUPPRESS)
     p.add_argument("--no-train", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()

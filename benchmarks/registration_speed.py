@@ -3,8 +3,8 @@ ordered pairs of N test vertebrae (N = 5, 10, 20).
 
 "Ours" needs N network passes and then N^2 interpolators (Phi over the deformed meshes); NiftyReg
 needs N^2 reg_f3d runs; VoxelMorph N^2 forward passes; Affine ICP N surfaces and N^2 ICP fits.
-"Ours" is timed as the paper's method (``pose_init: none``); the classical pose stage it may add
-(issue 11) is timed on its own per vertebra: marching cubes of the mask plus the ICP, which is
+"Ours" is timed as the paper's method (pose stage ``none``); the classical pose stage it may add
+is timed on its own per vertebra: marching cubes of the mask plus the ICP, which is
 what a trained model adds to each network pass. Network weights do not change the cost, so
 untrained models with the profile's architecture are timed on real prepared phantom crops.
 
@@ -39,6 +39,7 @@ def main() -> None:
     from data_modules.config import build_datamodule
     from gnnreg.baselines.methods import NiftyRegMethod
     from gnnreg.baselines.voxelmorph import VoxelMorphModule
+    from gnnreg.config_files import merged_config
     from gnnreg.lightning_module import GNNRegModule
     from gnnreg.model.pose_stage import PoseStage, surface_from_logits
     from gnnreg.registration.affine_icp import AffineICPMethod
@@ -57,7 +58,7 @@ def main() -> None:
     p.add_argument("--json", type=Path, help="also write the table's rows here")
     args = p.parse_args()
     config = ROOT / "configs" / f"{args.profile}.yaml"
-    cfg = yaml.safe_load(config.read_text())
+    cfg = merged_config(config)
     cache = ["--data.cache_dir", args.cache_dir] if args.cache_dir else []
     dm = build_datamodule(["--config", str(config), "--data.root", args.data, "--data.split",
                            "{train: 0.1, test: 0.9}", *cache], "benchmark", "")
@@ -67,8 +68,8 @@ def main() -> None:
     n_max = min(max(args.n), len(ds))
     items = [ds[i] for i in range(n_max)]
     spacing = dm.preprocess.spacing
-    ours = GNNRegModule(spacing_mm=spacing, **{k: v for k, v in cfg["model"]["init_args"].items()
-                                                if k not in ("spacing_mm", "pose_init")})
+    model = cfg["model"]["init_args"]
+    ours = GNNRegModule(spacing_mm=spacing, **{k: v for k, v in model.items() if k not in ("spacing_mm", "pose_stage")})
     ours.set_data(dm)
     vxm_cfg = yaml.safe_load((ROOT / "configs" / "baselines" / "voxelmorph_bce_ssd.yaml").read_text())
     vxm = VoxelMorphModule(spacing_mm=spacing, **vxm_cfg["model"]["init_args"])
@@ -111,8 +112,8 @@ def main() -> None:
             totals[n] = (mean * len(pairs), limit < len(pairs))
         rows.append((name, min(per_pair), _rss_gib(), rss0, totals))
     # the pose stage per vertebra: the mask's surface (marching cubes) + ICP, as in a network pass
-    mode = cfg["model"]["init_args"].get("pose_init", "none")
-    stage = PoseStage(mode if mode != "none" else "affine", dm.preprocess.crop_size, spacing)
+    mode = ((model.get("pose_stage") or {}).get("init_args") or {}).get("mode", "none")
+    stage = PoseStage(mode if mode != "none" else "affine").set_geometry(dm.preprocess.crop_size, spacing)
     ref_model = ours.reference.verts_model
     pose_times, surface_times = [], []
     for item in items:

@@ -1,5 +1,5 @@
 """A DataModule from configs, as ``gnnreg prepare`` / ``evaluate`` and the experiment runner build
-it: the ``data`` sections of one or more gnnreg/LightningCLI YAML files (applied in order, as in
+it: the ``data`` sections of one or more gnnreg/LightningCLI YAML files (each after its bases, applied in order, as in
 LightningCLI; a section without ``class_path`` is a :class:`data_modules.VertebraDataModule`),
 then ``--data.KEY VALUE`` overrides."""
 
@@ -23,8 +23,11 @@ def _data_parser(prog: str, description: str):
 
 
 def build_datamodule(argv: list[str], prog: str, description: str):
-    """Parse ``--config CFG`` + ``--data.*`` overrides into an instantiated DataModule."""
+    """Parse ``--config CFG`` + ``--data.*`` overrides into an instantiated DataModule; a config's
+    ``base`` files (:mod:`gnnreg.config_files`) are read before it."""
     import yaml
+
+    from gnnreg.config_files import config_chain
 
     parser = _data_parser(prog, description)
     configs, rest = [], []
@@ -37,16 +40,16 @@ def build_datamodule(argv: list[str], prog: str, description: str):
             configs.append(Path(path))
         else:
             rest.append(arg)
-    # the data sections of several --config files apply in order, as in LightningCLI
+    # the data sections of several --config files (each after its bases) apply in order, as in LightningCLI
     sections = []
-    for config in configs:
-        if not config.is_file():
-            raise FileNotFoundError(f"{config}: config file not found")
+    for config in [c for given in configs for c in config_chain(given)]:
         loaded = yaml.safe_load(config.read_text()) or {}
         section = loaded.get("data")
         if section is not None:
-            if "class_path" not in section:
-                section = {"class_path": "data_modules.VertebraDataModule", "init_args": section}
+            if "class_path" not in section:  # init_args of the class so far (the first: a VertebraDataModule)
+                section = {"init_args": section.get("init_args", {}) if set(section) <= {"init_args"} else section}
+                if not sections:
+                    section["class_path"] = "data_modules.VertebraDataModule"
             sections.append(section)
     if not sections:
         sections = [{"class_path": "data_modules.VertebraDataModule"}]

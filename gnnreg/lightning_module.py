@@ -1,158 +1,109 @@
-"""The LightningModule: the CNN-GNN network, the paper's composite loss with its schedules, the
-optimisers of Vox2Cortex, and validation on the paper's metrics (Dice, ASSD, mean TRE-reference).
+"""The LightningModule of the paper's "Ours": its training, validation and prediction steps and its
+optimiser, over the parts a config composes (network, loss, pose stage, Phi, optimisation).
 
-All network and loss settings are flat constructor arguments so an ablation config overrides
-exactly one key (``configs/ablations/*.yaml``); ``save_hyperparameters`` stores them and the
-reference mesh travels inside the checkpoint, so a checkpoint alone rebuilds the model.
+Each part is a ``class_path`` / ``init_args`` object with its own defaults (:mod:`gnnreg.parts`); the
+module stores them as such in its hyperparameters and the reference mesh travels inside the
+checkpoint, so a checkpoint alone rebuilds the model.
 """
 
 from __future__ import annotations
-
-import inspect
 
 import lightning as L
 import numpy as np
 import torch
 
-from gnnreg.evaluation.metrics import dice, point_set_assd
+from gnnreg.evaluation.validation import to_world, validation_rows
+from gnnreg.flat_hparams import parts_from_flat
 from gnnreg.losses import CompositeLoss
-from gnnreg.mesh.frames import apply_affine
+from gnnreg.losses.target import TargetTerm
 from gnnreg.model import CNNGNN
 from gnnreg.model.pose_stage import PoseResult, PoseStage
 from gnnreg.model.reference_state import ReferenceState
-from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
-from gnnreg.registration.phi import Phi
+from gnnreg.optimisation import Optimisation
+from gnnreg.parts import build, spec
+from gnnreg.registration.phi import BasisCache, Phi
+
+__all__ = ["REFERENCE_LANDMARKS", "GNNRegModule", "to_world"]
 
 #: what carries the reference's own points to a target (see ``reference_landmarks``)
 REFERENCE_LANDMARKS = ("mesh", "image")
 
 
-def _arguments_of(cls, hparams) -> dict:
-    names = inspect.signature(cls).parameters
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in hparams.items() if k in names}
-
-
-def to_world(model_to_world: torch.Tensor, verts: torch.Tensor) -> np.ndarray:
-    return apply_affine(model_to_world.detach().double().cpu().numpy(), verts.detach().double().cpu().numpy())
-
-
 class GNNRegModule(L.LightningModule):
     """CNN-GNN registration-by-segmentation (the paper's "Ours").
 
-    Network (see :class:`gnnreg.model.CNNGNN`): ``encoder_channels``, ``gnn_hidden``,
-    ``gnn_layers_per_step``, ``steps`` (M), ``alphas`` (mm along the normal, Eq. 3),
-    ``feature_levels``, ``global_pose`` ("none" = the paper; "affine"/"similarity" = ours + global).
-    ``spacing_mm`` is linked from the data config.
-
-    Loss (see :class:`gnnreg.losses.CompositeLoss`): ``lambda_*``, the three schedules,
-    ``use_curvature``, ``kappa_max``, ``displacement_weighting``, ``disp_reg``.
-
-    Pose stage (our addition, :mod:`gnnreg.model.pose_stage`): ``pose_init`` ("none" = the paper;
-    "rigid" / "similarity" / "affine" = ICP of the reference to the target surface before the GNN);
-    ``pose_target``: the training-time target surface, "gt" (the ground-truth mesh) or
-    "predicted" (the U-Net's mask, as at inference, which always uses the prediction);
-    ``pose_trim``: the ICP's trimmed fraction.
-
-    ``lambda_part`` (our addition): weight of the part-aware Chamfer
-    (:func:`gnnreg.losses.chamfer.part_chamfer`); 0 = the paper's loss.
-    ``lambda_target`` (our addition): weight of the landmark term (:meth:`target_term`): the
-    reference's sub-region centroids carried by Phi onto each training vertebra against that
-    vertebra's own centroids; 0 = the paper's loss.
-
-    ``reference_landmarks`` (our addition): what carries the reference's own points (its atlas
-    landmarks, its sub-region centroids) to a target. ``"mesh"`` (the paper, Sec. 2): the pairs
-    (v_ref, v_ref + d) from the smoothed reference mesh. ``"image"``: the pairs (D_ref, D_target),
-    D_ref the network's deformation of the reference vertebra's own crop (kept in the checkpoint),
-    i.e. the reference treated as one more image on the pairwise path. The network does not map
-    the smoothed mesh onto its own vertebra exactly (applied to the reference image it moves the
-    reference's sub-region centroids by 0.4-2.6 mm on the phantoms: the vertices slide within the
-    parts), and the same shift then biases every reference -> target map; with ``"image"`` the map
-    of the reference onto itself is the identity. Measured on the validation split, four
-    trained models: TRE-reference 2.08 -> 1.91, 2.27 -> 1.92, 2.11 -> 1.95, 2.05 -> 2.02 mm with
-    the former reference target points (the mesh's centroids), 2.03 -> 1.81 mm for the first with
-    the vertebra's own (:mod:`data_modules.reference_mesh`); pairs are unchanged (they never use the
-    reference mesh's points).
-
-    ``residual`` (our addition): ``"free"`` (the paper) or ``"normal"``, each GNN step's
-    displacement projected onto the vertex normals (:class:`gnnreg.model.CNNGNN`).
-
-    ``unet_precision``: the U-Net's arithmetic, ``"32"`` (float32, the default), ``"bf16"``
-    (bfloat16 autocast) or ``"auto"`` (bfloat16 where the hardware computes it natively), in
-    training and inference alike (:class:`gnnreg.model.unet.ResidualUNet3D`); ``unet_memory_format``
-    its weights' and activations' layout, ``"contiguous"`` or ``"channels_last"`` (which is faster
-    depends on the sizes).
-
-    ``variable_reference``: train with a random training vertebra's mesh as input each step
-    (the "Variable ref." ablation; needs ``data.reference_pool: true``).
-
-    ``interpolator`` / ``interpolator_smoothing`` / ``interpolator_tangential_weight`` /
-    ``interpolator_centres`` / ``interpolator_inverse_consistent``: the ``Phi`` that carries points over the
-    correspondence (:class:`gnnreg.registration.phi.Phi`; inference only, stored in the checkpoint).
+    Args:
+        network: the CNN-GNN (:class:`gnnreg.model.CNNGNN`); its ``spacing_mm`` is the module's.
+        loss: the composite loss with its weights and schedules (:class:`gnnreg.losses.CompositeLoss`),
+            including the weight of the landmark term (:class:`gnnreg.losses.target.TargetTerm`).
+        pose_stage: the classical pose stage before the GNN (our addition,
+            :class:`gnnreg.model.pose_stage.PoseStage`); its mode ``none`` is the paper's path.
+        phi: the ``Phi`` that carries points over the correspondence
+            (:class:`gnnreg.registration.phi.Phi`): the validation TRE, ``evaluate`` and ``transfer``.
+        optimisation: learning rates and weight decay (:class:`gnnreg.optimisation.Optimisation`).
+        spacing_mm: the data's voxel spacing (linked from the data config); None: the network's.
+        reference_landmarks: what carries the reference's own points (its atlas landmarks, its
+            sub-region centroids) to a target (our addition). ``"mesh"`` (the paper, Sec. 2): the
+            pairs (v_ref, v_ref + d) from the smoothed reference mesh. ``"image"``: the pairs
+            (D_ref, D_target), D_ref the network's deformation of the reference vertebra's own crop
+            (kept in the checkpoint): the reference treated as one more image on the pairwise path,
+            so the map of the reference onto itself is the identity, while the network does not map
+            the smoothed mesh onto its own vertebra exactly.
+        variable_reference: train with a random training vertebra's mesh as input each step (the
+            "Variable ref." ablation; needs ``data.reference_pool: true``).
+        **flat_hparams: the flat keys of earlier versions (``lambda_edge``, ``pose_init``,
+            ``interpolator``, ...), as old checkpoints hold them; mapped onto the parts
+            (:func:`gnnreg.flat_hparams.parts_from_flat`) and not to be combined with them.
     """
 
     def __init__(
         self,
-        encoder_channels: list[int] = (16, 32, 64, 128, 256),
-        gnn_hidden: int = 64,
-        gnn_layers_per_step: int = 3,
-        steps: int = 4,
-        alphas: list[float] = (-2.0, -1.0, 0.0, 1.0, 2.0),
-        feature_levels: list[int] | None = None,
-        global_pose: str = "none",
-        spacing_mm: float = 0.5,
-        lambda_seg: float = 1.0,
-        lambda_chamfer: float = 1.0,
-        lambda_norm_inter: float = 0.01,
-        lambda_norm_intra: float = 0.001,
-        lambda_edge: float = 5.0,
-        lambda_disp: float = 0.1,
-        seg_schedule: dict | float | None = None,
-        delay_schedule: dict | float | None = None,
-        edge_schedule: dict | float | None = None,
-        use_curvature: bool = True,
-        kappa_max: float = 5.0,
-        displacement_weighting: str = "inverse_length",
-        disp_reg: bool = True,
-        lr_cnn: float = 1e-4,
-        lr_gnn: float = 5e-5,
-        weight_decay: float = 0.0,
-        variable_reference: bool = False,
-        pose_init: str = "none",
-        pose_target: str = "gt",
-        pose_trim: float = 0.1,
-        lambda_part: float = 0.0,
-        lambda_target: float = 0.0,
+        network: CNNGNN | None = None,
+        loss: CompositeLoss | None = None,
+        pose_stage: PoseStage | None = None,
+        phi: Phi | None = None,
+        optimisation: Optimisation | None = None,
+        spacing_mm: float | None = None,
         reference_landmarks: str = "mesh",
-        residual: str = "free",
-        unet_precision: str = "32",
-        unet_memory_format: str = "contiguous",
-        interpolator: str = "piecewise_linear",
-        interpolator_smoothing: float = 0.0,
-        interpolator_tangential_weight: float = 1.0,
-        interpolator_centres: int = 0,
-        interpolator_inverse_consistent: bool = False,
+        variable_reference: bool = False,
+        **flat_hparams,
     ):
         super().__init__()
-        self.save_hyperparameters()
-        # how points ride on the correspondence
-        self.phi = Phi(interpolator, interpolator_smoothing, interpolator_tangential_weight, interpolator_centres,
-                       interpolator_inverse_consistent)
+        if flat_hparams:
+            given = [n for n, v in (("network", network), ("loss", loss), ("pose_stage", pose_stage), ("phi", phi),
+                                    ("optimisation", optimisation)) if v is not None]
+            if given:
+                raise ValueError(f"GNNRegModule: flat hyperparameters {sorted(flat_hparams)} given with the parts "
+                                 f"{given}: give each setting inside its part")
+            parts = parts_from_flat(flat_hparams)
+            network, loss, pose_stage, phi, optimisation = (parts[k] for k in ("network", "loss", "pose_stage",
+                                                                               "phi", "optimisation"))
+            spacing_mm = parts.get("spacing_mm", spacing_mm)
+            reference_landmarks = parts.get("reference_landmarks", reference_landmarks)
+            variable_reference = parts.get("variable_reference", variable_reference)
+        self.network = build(network, CNNGNN, "network")
+        self.loss = build(loss, CompositeLoss, "loss")
+        self.pose_stage = build(pose_stage, PoseStage, "pose_stage")
+        self.phi = build(phi, Phi, "phi")
+        self.optimisation = build(optimisation, Optimisation, "optimisation")
+        if spacing_mm is None:
+            spacing_mm = self.network.spacing_mm if self.network.spacing_mm is not None else 0.5
+        if self.network.spacing_mm is None:
+            self.network.spacing_mm = float(spacing_mm)
+        elif abs(self.network.spacing_mm - spacing_mm) > 1e-9:
+            raise ValueError(f"spacing_mm={spacing_mm} differs from the network's spacing_mm={self.network.spacing_mm}")
         if reference_landmarks not in REFERENCE_LANDMARKS:
             raise ValueError(f"reference_landmarks: expected one of {REFERENCE_LANDMARKS}, got {reference_landmarks!r}")
-        if pose_target not in ("gt", "predicted"):
-            raise ValueError(f"pose_target: expected 'gt' or 'predicted', got {pose_target!r}")
-        self.pose_stage = PoseStage(pose_init, None, spacing_mm, pose_trim)
-        # the flat hyperparameters feed the network and the loss by name (one key per ablation)
-        self.network = CNNGNN(**_arguments_of(CNNGNN, self.hparams))
-        self.loss = CompositeLoss(**_arguments_of(CompositeLoss, self.hparams))
+        self.pose_stage.set_geometry(None, spacing_mm)
+        self.save_hyperparameters({
+            "network": spec(self.network), "loss": spec(self.loss), "pose_stage": spec(self.pose_stage),
+            "phi": spec(self.phi), "optimisation": spec(self.optimisation), "spacing_mm": float(spacing_mm),
+            "reference_landmarks": reference_landmarks, "variable_reference": bool(variable_reference)})
         self.reference: ReferenceState | None = None
         self.reference_pool: list[ReferenceState] = []
         self.crop_size: tuple[int, int, int] | None = None
-        # (case, vertebra, reference) -> (world-frame pose, PoseFit): see _gt_poses
-        self._pose_cache: dict[tuple, tuple[np.ndarray, object]] = {}
-        self._target_weights: dict[int, tuple] = {}  # per reference: Phi's corners and weights of its targets
-        # per (reference, Phi): the basis every Phi out of the reference mesh shares (Phi.basis)
-        self._reference_bases: dict[tuple, object] = {}
+        self.target_term = TargetTerm()
+        self.reference_bases = BasisCache()  # the Phi bases of the reference mesh
         self._epoch_landmarks: tuple | None = None  # this evaluation epoch's landmark frame (reference_landmarks)
 
     # ----------------------------------------------------------------- reference mesh
@@ -171,7 +122,7 @@ class GNNRegModule(L.LightningModule):
             raise ValueError(f"model spacing_mm={self.hparams.spacing_mm} differs from the data's spacing "
                              f"{spacing}: a checkpoint from an incompatible config")
         self.crop_size = tuple(dm.preprocess.crop_size)
-        self.pose_stage.crop_size = self.crop_size
+        self.pose_stage.set_geometry(self.crop_size)
         if self.reference is None:  # a checkpoint's reference wins over the data's
             self.reference = ReferenceState.from_mesh(dm.reference_mesh, self.crop_size, spacing)
         if self.hparams.variable_reference:
@@ -179,11 +130,12 @@ class GNNRegModule(L.LightningModule):
                 raise ValueError("variable_reference=True needs data.reference_pool: true")
             self.reference_pool = [ReferenceState.from_mesh(r, self.crop_size, spacing)
                                    for r in dm.reference_pool]
-        if self.hparams.lambda_part > 0 and self.reference.subregion is None:
-            raise ValueError(f"lambda_part={self.hparams.lambda_part} (the part-aware Chamfer) needs sub-region "
+        lambda_part = self.loss.lambdas["part"]
+        if lambda_part > 0 and self.reference.subregion is None:
+            raise ValueError(f"lambda_part={lambda_part} (the part-aware Chamfer) needs sub-region "
                              f"labels, and the data under {getattr(dm, 'root', '?')} has no sub-region map "
                              "for the reference vertebra: add the maps (see `gnnreg subregions`) or set "
-                             "--model.init_args.lambda_part 0")
+                             "--model.init_args.loss.init_args.lambda_part 0")
         if self.hparams.reference_landmarks == "image" and self.reference.image is None:
             item = dm.reference_item()
             self.reference.image, self.reference.image_to_world = item["image"], item["model_to_world"]
@@ -234,7 +186,7 @@ class GNNRegModule(L.LightningModule):
             self.reference = ReferenceState(**state)
         crop = checkpoint.get("crop_size")
         self.crop_size = None if crop is None else tuple(crop)
-        self.pose_stage.crop_size = self.crop_size
+        self.pose_stage.set_geometry(self.crop_size)
 
     # ----------------------------------------------------------------- forward / loss
     def forward(self, image: torch.Tensor, reference: ReferenceState | None = None, batch: dict | None = None) -> dict:
@@ -247,8 +199,8 @@ class GNNRegModule(L.LightningModule):
         pose = None
         if self.pose_stage.enabled:
             def pose(logits):
-                if batch is not None and self.training and self.hparams.pose_target == "gt":
-                    result.append(self._gt_poses(ref, batch))
+                if batch is not None and self.training and self.pose_stage.target == "gt":
+                    result.append(self.pose_stage.ground_truth_poses(ref, batch))
                 else:
                     result.append(self.pose_stage(verts, self.pose_stage.predicted_targets(logits)))
                 return result[-1].affine
@@ -258,40 +210,6 @@ class GNNRegModule(L.LightningModule):
             out["pose_fits"] = result[-1].fits
         return out
 
-    def _gt_poses(self, ref: ReferenceState, batch: dict) -> PoseResult:
-        """Training-time poses to the ground-truth surfaces (``pose_target: gt``).
-
-        The ground truth of a vertebra does not change between steps, only the crop around it (the
-        random offset and augmentation), so each vertebra is fitted once, the accepted pose kept
-        in world mm, and carried into every later crop's model frame:
-        ``P_model = model_to_world_item^-1 . P_world . model_to_world_ref``. A fit that fell back
-        to centre alignment is not kept (its identity belongs to that one crop)."""
-        ref_m2w = ref.model_to_world()
-        verts = ref.verts_model
-        poses, fits = [], []
-        for b in range(len(batch["verts"])):
-            key = (batch["case"][b], batch["vertebra"][b], id(ref))
-            m2w = batch["model_to_world"][b].detach().double().cpu().numpy()
-            if key not in self._pose_cache:
-                fitted = self.pose_stage(verts, [(batch["verts"][b], batch["normals"][b])])
-                pose_model, fit = fitted.affine[0].detach().double().cpu().numpy(), fitted.fits[0]
-                if fit.stage == "centroid":
-                    poses.append(pose_model)
-                    fits.append(fit)
-                    continue
-                self._pose_cache[key] = (m2w @ pose_model @ np.linalg.inv(ref_m2w), fit)
-            pose_world, fit = self._pose_cache[key]
-            poses.append(np.linalg.inv(m2w) @ pose_world @ ref_m2w)
-            fits.append(fit)
-        affine = torch.as_tensor(np.stack(poses), dtype=verts.dtype, device=verts.device)
-        return PoseResult(affine, fits)
-
-    def _reference_basis(self, ref: ReferenceState, phi: Phi):
-        key = (id(ref), phi)
-        if key not in self._reference_bases:
-            self._reference_bases[key] = phi.basis(ref.verts_world, ref.faces.cpu().numpy())
-        return self._reference_bases[key]
-
     def _input_reference(self) -> ReferenceState:
         if self.hparams.variable_reference and self.training and self.reference_pool:
             i = int(torch.randint(len(self.reference_pool), (1,)))
@@ -300,7 +218,7 @@ class GNNRegModule(L.LightningModule):
 
     def compute_loss(self, batch: dict, ref: ReferenceState, out: dict):
         # kappa(u | kappa_max) = min(1 + |mean curvature|, kappa_max), as gnnreg.mesh.curvature.curvature_weights
-        gt_weights = [torch.clamp(1.0 + k.abs(), max=self.hparams.kappa_max) for k in batch["curvature"]]
+        gt_weights = [torch.clamp(1.0 + k.abs(), max=self.loss.kappa_max) for k in batch["curvature"]]
         meshes = out["meshes"]
         # D_p regularised on the local (GNN) part: the pose and global affine stages, when on, are
         # smooth by construction and would otherwise be penalised by the graph Laplacian
@@ -310,45 +228,12 @@ class GNNRegModule(L.LightningModule):
         total, terms, weights = self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
                                           ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"],
                                           gt_weights, pred_labels=pred_labels, gt_labels=batch.get("subregion"))
-        if self.hparams.lambda_target > 0:
-            terms["target"] = self.target_term(batch, ref, meshes[-1])
-            weights["target"] = float(self.hparams.lambda_target)
-            total = total + self.hparams.lambda_target * terms["target"]
+        if self.loss.lambda_target > 0:
+            triangulation = self.reference_bases(Phi(), id(ref), ref.verts_world, ref.faces.cpu().numpy())
+            terms["target"] = self.target_term(batch, ref, meshes[-1], triangulation)
+            weights["target"] = self.loss.lambda_target
+            total = total + self.loss.lambda_target * terms["target"]
         return total, terms, weights
-
-    def target_term(self, batch: dict, ref: ReferenceState, verts: torch.Tensor) -> torch.Tensor:
-        """Landmark term (our addition, not in the paper): the mean squared distance, in the model
-        frame, between the reference's targets carried by Phi onto the predicted mesh and the
-        vertebra's own targets (the sub-region centroids, Sec. 3),
-        ``L_target = 1/K sum_k || sum_j lam_kj v_pred[c_kj] - t_k ||^2``,
-        with the corners ``c`` and barycentric coordinates ``lam`` of each reference target in the
-        reference's tetrahedralisation (fixed, so Phi is linear in ``v_pred``). It trains with the
-        labels the evaluation measures: the sub-region maps of the training data."""
-        if ref.targets_world is None or "targets" not in batch:
-            raise ValueError("lambda_target > 0 needs target points (sub-region maps) on the reference and on "
-                             "every training vertebra")
-        key = id(ref)
-        if key not in self._target_weights:
-            phi = PiecewiseLinearInterpolator(ref.verts_world, ref.verts_world,
-                                              triangulation=self._reference_basis(ref, Phi()))
-            corners, lam, inside = phi.barycentric_weights(ref.targets_world)
-            self._target_weights[key] = (torch.as_tensor(corners), torch.as_tensor(lam, dtype=verts.dtype), inside)
-        corners, lam, inside = self._target_weights[key]
-        losses = []
-        for b in range(verts.shape[0]):
-            names = list(batch["target_names"][b])
-            rows = [(k, names.index(n)) for k, n in enumerate(ref.target_names) if inside[k] and n in names]
-            if not rows:
-                continue
-            k_ref, k_item = (torch.as_tensor(r) for r in zip(*rows, strict=True))
-            carried = (lam[k_ref, :, None].to(verts.device) * verts[b][corners[k_ref].to(verts.device)]).sum(1)
-            w2m = torch.linalg.inv(batch["model_to_world"][b].double())
-            truth = batch["targets"][b][k_item].double().to(w2m.device)
-            truth = apply_affine(w2m, truth).to(verts.dtype).to(verts.device)
-            losses.append((carried - truth).square().sum(-1).mean())
-        if not losses:
-            raise ValueError("lambda_target > 0: no training vertebra shares a target with the reference")
-        return torch.stack(losses).mean()
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         ref = self._input_reference()
@@ -364,36 +249,16 @@ class GNNRegModule(L.LightningModule):
 
     # ----------------------------------------------------------------- evaluation
     def evaluate_batch(self, batch: dict) -> list[dict]:
-        """Per-vertebra Dice (voxel), ASSD (predicted vs ground-truth mesh vertices, mm) and the
-        mean TRE-reference over the sub-region target points (mm), as the paper measures them."""
-        out = self(batch["image"])
-        rows = []
-        for b in range(batch["image"].shape[0]):
-            pred_mask = (out["seg_logits"][b, 0] > 0).cpu().numpy()
-            m2w = batch["model_to_world"][b]
-            pred_world = to_world(m2w, out["meshes"][-1][b])
-            gt_world = to_world(m2w, batch["verts"][b])
-            row = {"case": batch["case"][b], "vertebra": batch["vertebra"][b],
-                   "dice": dice(pred_mask, batch["mask"][b, 0].cpu().numpy() > 0.5),
-                   "assd": point_set_assd(pred_world, gt_world)}
-            ref = self.reference
-            if ref.targets_world is not None and "targets" in batch:
-                src, basis = self._landmarks()
-                moved = self.phi(src, pred_world, basis, faces=ref.faces.cpu().numpy())(ref.targets_world).points
-                names = batch["target_names"][b]
-                truth = batch["targets"][b].numpy()
-                errors = [np.linalg.norm(moved[ref.target_names.index(n)] - truth[i])
-                          for i, n in enumerate(names) if n in ref.target_names]
-                row["tre_reference"] = float(np.mean(errors))
-            rows.append(row)
-        return rows
+        """Per-vertebra Dice, ASSD and mean TRE-reference (:func:`gnnreg.evaluation.validation.validation_rows`)."""
+        return validation_rows(self(batch["image"]), batch, self.reference, self.phi, self._landmarks)
 
     def _landmarks(self):
         """(the landmark frame, its ``Phi`` basis) that carry the reference's target points in
         :meth:`evaluate_batch`, as the evaluation does (``reference_landmarks``, ``interpolator``);
         with ``"image"`` computed once per validation / test epoch, since it depends on the weights."""
         if self.hparams.reference_landmarks == "mesh":
-            return self.reference.verts_world, self._reference_basis(self.reference, self.phi)
+            ref = self.reference
+            return ref.verts_world, self.reference_bases(self.phi, id(ref), ref.verts_world, ref.faces.cpu().numpy())
         if self._epoch_landmarks is None:
             src = self.landmark_frame()
             self._epoch_landmarks = (src, self.phi.basis(src, self.reference.faces.cpu().numpy()))
@@ -424,10 +289,4 @@ class GNNRegModule(L.LightningModule):
                 "seg_logits": out["seg_logits"].detach().cpu()}
 
     def configure_optimizers(self):
-        cnn = list(self.network.unet.parameters())
-        cnn_ids = {id(p) for p in cnn}
-        gnn = [p for p in self.network.parameters() if id(p) not in cnn_ids]
-        return torch.optim.Adam([{"params": cnn, "lr": self.hparams.lr_cnn},
-                                 {"params": gnn, "lr": self.hparams.lr_gnn}],
-                                weight_decay=self.hparams.weight_decay,
-                                fused=True)  # one kernel per parameter: 2.5 -> 0.6 ms a step on a CPU
+        return self.optimisation.optimizer(self.network)

@@ -167,18 +167,27 @@ def _keys(node) -> set[str]:
     return {k for k in node} | {f"{k}.{sub}" for k, v in node.items() for sub in _keys(v)}
 
 
-def test_paper_profile_has_cpu_keys_and_paper_values():
-    cpu = yaml.safe_load((CONFIGS / "cpu.yaml").read_text())
-    paper = yaml.safe_load((CONFIGS / "paper.yaml").read_text())
-    assert _keys(paper) == _keys(cpu)
+def test_profiles_are_the_base_plus_deltas_and_paper_has_the_papers_values():
+    from gnnreg.config_files import config_chain, merged_config
+
+    assert config_chain(CONFIGS / "smoke.yaml") == [CONFIGS / "base.yaml", CONFIGS / "cpu.yaml", CONFIGS / "smoke.yaml"]
+    base = yaml.safe_load((CONFIGS / "base.yaml").read_text())
+    for name in ("cpu", "smoke", "paper"):  # a delta: the base's sections, fewer keys than the base
+        delta = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
+        assert set(delta) - {"base"} <= set(base) and len(_keys(delta)) < len(_keys(base)), name
+    paper = merged_config(CONFIGS / "paper.yaml")
     model, data = paper["model"]["init_args"], paper["data"]["init_args"]
+    net, loss = model["network"]["init_args"], model["loss"]["init_args"]
     assert data["spacing"] == 0.5 and data["crop_size"] == [192, 192, 128] and data["margin"] == 8
-    assert model["encoder_channels"] == [16, 32, 64, 128, 256] and model["steps"] == 4
-    assert (model["gnn_hidden"], model["gnn_layers_per_step"]) == (64, 3)
-    assert model["alphas"] == [-2.0, -1.0, 0.0, 1.0, 2.0]
-    assert model["delay_schedule"] == {"kind": "delay", "center": 3000, "scale": 1}
-    assert model["seg_schedule"] == model["edge_schedule"] == {"kind": "decay", "center": 10000, "scale": 1000}
-    assert (model["lr_cnn"], model["lr_gnn"]) == (1e-4, 5e-5)
+    assert net["encoder_channels"] == [16, 32, 64, 128, 256] and net["steps"] == 4
+    assert (net["gnn_hidden"], net["gnn_layers_per_step"]) == (64, 3)
+    assert net["alphas"] == [-2.0, -1.0, 0.0, 1.0, 2.0]
+    assert loss["delay_schedule"] == {"kind": "delay", "center": 3000, "scale": 1}
+    assert loss["seg_schedule"] == loss["edge_schedule"] == {"kind": "decay", "center": 10000, "scale": 1000}
+    opt = model["optimisation"]["init_args"]
+    assert (opt["lr_cnn"], opt["lr_gnn"]) == (1e-4, 5e-5)
+    assert model["pose_stage"]["init_args"]["mode"] == "none"
+    assert model["phi"]["init_args"]["kind"] == "piecewise_linear"
 
 
 @pytest.mark.parametrize("name", ["paper_mixed", "verse", "totalsegmentator"])

@@ -38,5 +38,5 @@ def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, 
 
     for run, mode, part in (("ours", "none", 0.0), ("ours_pose", "affine", 3.0)):
         ckpt = torch.load(out / run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
-        assert ckpt["hyper_parameters"]["pose_init"] == mode
-        assert ckpt["hyper_parameters"]["lambda_part"] == part
+        assert ckpt["hyper_parameters"]["pose_stage"]["init_args"]["mode"] == mode
+        assert ckpt["hyper_parameters"]["loss"]["init_args"]["lambda_part"] == part

@@ -28,24 +28,23 @@ from gnnreg.experiments.runs import planned_runs
 ROOT = Path(__file__).resolve().parents[1]
 
 #: What each ablation must change relative to "ours" (dotted key -> resolved value), from Sec. 4.5.
+M = "model.init_args."
+NET, LOSS, POSE = M + "network.init_args.", M + "loss.init_args.", M + "pose_stage.init_args."
 EXPECTED_CHANGES = {
     "ours": {},
-    "variable_ref": {"model.init_args.variable_reference": True, "data.init_args.reference_pool": True},
-    "no_normal_features": {"model.init_args.alphas": [0.0]},
-    "constant_lambda_vox": {"model.init_args.seg_schedule": 1.0},
-    "classical_chamfer": {"model.init_args.use_curvature": False},
-    "laplacian": {"model.init_args.displacement_weighting": "uniform"},
-    "no_disp_reg": {"model.init_args.disp_reg": False},
-    "constant_lambda_edge": {"model.init_args.edge_schedule": 1.0},
-    "ours_global": {"model.init_args.global_pose": "similarity", "data.init_args.augment_rotation_deg": 10.0,
+    "variable_ref": {M + "variable_reference": True, "data.init_args.reference_pool": True},
+    "no_normal_features": {NET + "alphas": [0.0]},
+    "constant_lambda_vox": {LOSS + "seg_schedule": 1.0},
+    "classical_chamfer": {LOSS + "use_curvature": False},
+    "laplacian": {LOSS + "displacement_weighting": "uniform"},
+    "no_disp_reg": {LOSS + "disp_reg": False},
+    "constant_lambda_edge": {LOSS + "edge_schedule": 1.0},
+    "ours_global": {NET + "global_pose": "similarity", "data.init_args.augment_rotation_deg": 10.0,
                     "data.init_args.augment_scale": 0.05},
-    "ours_pose": {"model.init_args.pose_init": "affine"},
-    "ours_pose_part": {"model.init_args.pose_init": "affine", "model.init_args.lambda_part": 3.0,
-                       "model.init_args.reference_landmarks": "image", "model.init_args.interpolator": "thin_plate",
-                       "model.init_args.interpolator_smoothing": 3.0,
-                       "model.init_args.interpolator_tangential_weight": 0.03,
-                       "model.init_args.interpolator_centres": 200,
-                       "model.init_args.interpolator_inverse_consistent": True},
+    "ours_pose": {POSE + "mode": "affine"},
+    "ours_pose_part": {POSE + "mode": "affine", LOSS + "lambda_part": 3.0, M + "reference_landmarks": "image",
+                       M + "phi": {"kind": "thin_plate", "smoothing": 3.0, "tangential_weight": 0.03, "centres": 200,
+                                   "inverse_consistent": True}},
 }
 
 
@@ -63,11 +62,13 @@ def resolved(configs: list[Path]) -> dict:
 
 
 def flatten(d: dict, prefix: str = "") -> dict:
-    """Dotted keys; the values under ``init_args`` are leaves (a schedule dict is one value)."""
+    """Dotted keys; the values under ``init_args`` are leaves (a schedule dict, a Phi, is one value),
+    except a part's own ``class_path`` / ``init_args``."""
     flat = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        nested = isinstance(v, dict) and v and not prefix.endswith("init_args.")
+        part = isinstance(v, dict) and "class_path" in v
+        nested = isinstance(v, dict) and v and (part or not prefix.endswith("init_args."))
         flat |= flatten(v, key + ".") if nested else {key: v}
     return flat
 
@@ -96,14 +97,11 @@ def test_each_ablation_changes_exactly_its_keys(profile):
     profile_cfg = flatten(resolved(spec.base_configs()))
     # "ours" is the profile itself with the paper's method (no pose stage, no part-aware Chamfer,
     # whatever the default)
-    assert base["model.init_args.pose_init"] == "none" and base["model.init_args.lambda_part"] == 0.0
-    assert base["model.init_args.reference_landmarks"] == "mesh"
-    assert base["model.init_args.interpolator"] == "piecewise_linear"
+    assert base[POSE + "mode"] == "none" and base[LOSS + "lambda_part"] == 0.0
+    assert base[M + "reference_landmarks"] == "mesh"
+    assert base[M + "phi"] is None  # Phi's defaults: the paper's piecewise linear interpolator
     changed = {k for k in set(base) | set(profile_cfg) if base.get(k) != profile_cfg.get(k)}
-    assert changed <= {"model.init_args.pose_init", "model.init_args.lambda_part",
-                       "model.init_args.reference_landmarks", "model.init_args.interpolator",
-                       "model.init_args.interpolator_smoothing", "model.init_args.interpolator_tangential_weight",
-                       "model.init_args.interpolator_centres", "model.init_args.interpolator_inverse_consistent"}
+    assert changed <= {POSE + "mode", LOSS + "lambda_part", M + "reference_landmarks", M + "phi"}
     for exp in registry.ABLATIONS:
         cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
         assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}
@@ -168,7 +166,7 @@ def test_sweep_agent_command_runs_one_experiment(phantom_root, tmp_path):
     assert done["experiment"] == "no_normal_features" and done["label"] == "w/o norm. feat." and done["seed"] == 1
     assert json.loads((folder / "run_info.json").read_text())["seed"] == 1
     ckpt = torch.load(folder / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
-    assert ckpt["global_step"] == 4 and list(ckpt["hyper_parameters"]["alphas"]) == [0.0]
+    assert ckpt["global_step"] == 4 and ckpt["hyper_parameters"]["network"]["init_args"]["alphas"] == [0.0]
     assert set(pd.read_csv(folder / "metrics" / "tre_reference.csv")["method"]) == {"w/o norm. feat."}
     assert list((folder / "wandb").glob("offline-run-*")), "the fit logged no offline wandb run"
 
@@ -387,14 +385,14 @@ def test_aggregate_draws_each_learning_baselines_validation_curve(tmp_path):
 
 
 def test_an_experiments_own_budget_is_merged_last_in_its_profile_only(tmp_path):
-    """Issue 15: a learning baseline's step budget (configs/experiments/cpu/<name>.yaml) overrides the
+    """A learning baseline's step budget (gnnreg/experiments/budgets/cpu/<name>.yaml) overrides the
     profile's shared budget after the experiment's own config, and the smoke profile does not see it."""
     import yaml
 
     from gnnreg.experiments.runs import RunSettings, fit_args
 
     exp = registry.get("voxelmorph_dice")
-    budget = registry.ROOT / "configs" / "experiments" / "cpu" / "voxelmorph_dice.yaml"
+    budget = registry.BUDGETS / "cpu" / "voxelmorph_dice.yaml"
     settings = RunSettings(profile="cpu", data_root=tmp_path, results=tmp_path)
     args = fit_args(exp, settings, 0, tmp_path, False)
     configs = [a for i, a in enumerate(args) if args[i - 1] == "--config"]

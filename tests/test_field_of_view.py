@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-import yaml
 
 from data_modules.cache import case_key
 from data_modules.datasets.folder import read_folder_dataset
@@ -32,7 +31,9 @@ LARGEST_REAL_L3_MM = (94.5, 94.5, 55.5)
 
 def profile(name: str) -> PreprocessConfig:
     """The preprocessing of ``configs/<name>.yaml`` (its data section), read from the file."""
-    data = yaml.safe_load((ROOT / "configs" / f"{name}.yaml").read_text())["data"]["init_args"]
+    from gnnreg.config_files import merged_config
+
+    data = merged_config(ROOT / "configs" / f"{name}.yaml")["data"]["init_args"]
     return PreprocessConfig(spacing=float(data["spacing"]), crop_size=tuple(data["crop_size"]),
                             margin=int(data["margin"]), crop_centre=data.get("crop_centre", "bbox"))
 

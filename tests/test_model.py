@@ -417,7 +417,7 @@ def test_pose_stage_fits_the_reference_to_a_predicted_surface_and_falls_back_on_
     ref_v, _ = surface_from_logits(_vertebra_like_mask(crop).astype(float) * 2 - 1, crop, spacing)
     target_mask = _vertebra_like_mask(crop, scale=(1.15, 1.15, 1.15), shift=(1.0, -0.5, 0.5))
     tgt_v, tgt_n = surface_from_logits(target_mask.astype(float) * 2 - 1, crop, spacing)
-    stage = PoseStage("similarity", crop, spacing)
+    stage = PoseStage("similarity").set_geometry(crop, spacing)
     result = stage(torch.as_tensor(ref_v, dtype=torch.float32), [(tgt_v, tgt_n), None])
     pose = result.affine.double().numpy()
     scale = np.linalg.det(pose[0, :3, :3]) ** (1 / 3)
@@ -449,22 +449,22 @@ def test_training_poses_are_fitted_once_per_vertebra_and_carried_into_every_crop
     first = collate([crop_item(sample, (32, 32, 22), 3.0, offset=np.array([1, -1, 0]))])
     later = collate([crop_item(sample, (32, 32, 22), 3.0, offset=np.array([-1, 1, 1]), augment=rot)])
     ref = module.reference
-    module._gt_poses(ref, first)
-    assert len(module._pose_cache) == 1
-    carried = module._gt_poses(ref, later)
-    assert len(module._pose_cache) == 1  # the same vertebra: no new fit
+    stage = module.pose_stage
+    stage.ground_truth_poses(ref, first)
+    assert len(stage._ground_truth) == 1
+    carried = stage.ground_truth_poses(ref, later)
+    assert len(stage._ground_truth) == 1  # the same vertebra: no new fit
     fresh = module.pose_stage(ref.verts_model, [(later["verts"][0], later["normals"][0])])
     assert fresh.fits[0].stage == "affine" and carried.fits[0].stage == "affine"
 
     def posed(pose):
-        a = pose[0].double().numpy()
-        return ref.verts_model.double().numpy() @ a[:3, :3].T + a[:3, 3]
+        return frames.apply_affine(pose[0].double().numpy(), ref.verts_model.double().numpy())
 
     half = frames.half_extent_mm((32, 32, 22), 3.0)
     gap_mm = np.linalg.norm(posed(carried.affine) - posed(fresh.affine), axis=1) * half
     assert gap_mm.mean() < 0.3 * 3.0 and gap_mm.max() < 3.0  # within a third of a voxel on average
     # and the carried pose is not simply the first crop's model-frame pose (the crops differ)
-    moved_mm = np.linalg.norm(posed(carried.affine) - posed(module._gt_poses(ref, first).affine), axis=1) * half
+    moved_mm = np.linalg.norm(posed(carried.affine) - posed(stage.ground_truth_poses(ref, first).affine), axis=1) * half
     assert moved_mm.mean() > 3.0
 
 
@@ -562,7 +562,8 @@ def test_unet_precision_auto_follows_the_hardware_and_names_are_checked(monkeypa
     assert unet.autocast_dtype("auto", cpu) is torch.bfloat16
     assert unet.autocast_dtype("32", cpu) is None
     module = GNNRegModule(encoder_channels=[4, 8], unet_precision=32)
-    assert module.network.unet.precision == "32" and module.hparams.unet_precision == 32
+    assert module.network.unet.precision == "32"
+    assert module.hparams.network["init_args"]["unet_precision"] == 32
     assert GNNRegModule(encoder_channels=[4, 8], unet_precision="auto").network.unet.precision == "auto"
     with pytest.raises(ValueError, match="unet_precision"):
         GNNRegModule(encoder_channels=[4, 8], unet_precision="fp16")

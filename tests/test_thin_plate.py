@@ -121,7 +121,7 @@ def test_a_model_carries_its_interpolator():
     small = dict(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1)
     assert GNNRegModule(**small).phi == Phi()
     module = GNNRegModule(**small, interpolator="thin_plate", interpolator_smoothing=5.0)
-    assert module.phi == Phi("thin_plate", 5.0) and module.hparams.interpolator == "thin_plate"
+    assert module.phi == Phi("thin_plate", 5.0) and module.hparams.phi["init_args"]["kind"] == "thin_plate"
     with pytest.raises(ValueError, match="interpolator"):
         GNNRegModule(**small, interpolator="nearest")
     ref = _sphere(80, seed=8)

@@ -147,7 +147,7 @@ def test_reference_landmarks_ride_on_the_networks_view_of_the_reference_image(ph
     np.testing.assert_allclose(cached, item["targets"].numpy(), atol=1e-9)
     module.on_validation_epoch_start()
     assert module.evaluate_batch(batch)[0]["tre_reference"] < 1e-6
-    module.hparams.reference_landmarks = "mesh"
+    module.hparams.reference_landmarks = "mesh"  # the module reads its switch from its hyperparameters
     np.testing.assert_array_equal(module.landmark_frame(), module.reference.verts_world)
     assert module.evaluate_batch(batch)[0]["tre_reference"] > 1e-3  # the mesh is not its own vertebra's map
     module.hparams.reference_landmarks, module.reference.image = "image", None
@@ -316,8 +316,9 @@ def test_target_term_is_zero_for_an_affine_match_and_the_squared_shift_for_a_tra
     import numpy as np
     import trimesh
 
-    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.losses.target import TargetTerm
     from gnnreg.model.reference_state import ReferenceState
+    from gnnreg.registration.phi import Phi
 
     sphere = trimesh.creation.icosphere(subdivisions=2)
     verts = sphere.vertices * np.array([0.5, 0.4, 0.3])
@@ -334,8 +335,9 @@ def test_target_term_is_zero_for_an_affine_match_and_the_squared_shift_for_a_tra
     truth = apply(item_m2w, np.stack([apply(a, own[n]) for n in order]))
     batch = {"target_names": [order], "targets": [torch.as_tensor(truth)],
              "model_to_world": torch.as_tensor(item_m2w)[None]}
-    module = GNNRegModule(spacing_mm=2.0, lambda_target=1.0)
+    term = TargetTerm()
+    triangulation = Phi().basis(ref.verts_world)
     pred = torch.as_tensor(apply(a, verts), dtype=torch.float32)[None]
-    assert float(module.target_term(batch, ref, pred)) == pytest.approx(0.0, abs=1e-10)
+    assert float(term(batch, ref, pred, triangulation)) == pytest.approx(0.0, abs=1e-10)
     shift = torch.tensor([0.03, -0.04, 0.0])
-    assert float(module.target_term(batch, ref, pred + shift)) == pytest.approx(0.0025, rel=1e-4)
+    assert float(term(batch, ref, pred + shift, triangulation)) == pytest.approx(0.0025, rel=1e-4)

@@ -2,4 +2,6 @@
 # arctan schedule; 1.0, the schedule's amplitude, as in constant_lambda_vox.yaml (profile-independent).
 model:
   init_args:
-    edge_schedule: 1.0
+    loss:
+      init_args:
+        edge_schedule: 1.0

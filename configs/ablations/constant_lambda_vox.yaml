@@ -4,4 +4,6 @@
 # mean over a run, 1.0 does not depend on the profile's run length, so one file serves every profile.
 model:
   init_args:
-    seg_schedule: 1.0
+    loss:
+      init_args:
+        seg_schedule: 1.0

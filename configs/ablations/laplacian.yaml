@@ -2,4 +2,6 @@
 # regulariser (a Laplacian smoothing of the predicted displacements) instead of inverse edge lengths.
 model:
   init_args:
-    displacement_weighting: uniform
+    loss:
+      init_args:
+        displacement_weighting: uniform

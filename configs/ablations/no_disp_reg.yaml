@@ -1,4 +1,6 @@
 # Table 3 row "w/o disp. reg.": trained without the displacement regularisation loss.
 model:
   init_args:
-    disp_reg: false
+    loss:
+      init_args:
+        disp_reg: false

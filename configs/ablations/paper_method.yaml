@@ -1,13 +1,16 @@
-# The paper's method (Table 3's eight rows start from it): no classical pose stage before the GNN
-# and no part-aware Chamfer, the reference's points carried from the reference mesh and Sec. 2's
-# piecewise linear Phi, whatever the profile's default (configs/cpu.yaml turns all four to ours; issue 11). The runner applies this file before each paper row's own override.
+# The paper's method, whatever the profile's default: its pose stage (none), its loss (no
+# part-aware Chamfer), its Phi (Sec. 2's piecewise linear interpolator) and the reference's points
+# carried from the reference mesh. Table 3's paper rows apply it before their own override.
+# `phi: null` starts Phi afresh from its defaults, the paper's: a profile's thin-plate options
+# would otherwise carry over into it.
 model:
   init_args:
-    pose_init: none
-    lambda_part: 0.0
+    pose_stage:
+      class_path: gnnreg.model.pose_stage.PoseStage
+      init_args:
+        mode: none
+    loss:
+      init_args:
+        lambda_part: 0.0
+    phi: null
     reference_landmarks: mesh
-    interpolator: piecewise_linear
-    interpolator_smoothing: 0.0
-    interpolator_tangential_weight: 1.0
-    interpolator_centres: 0
-    interpolator_inverse_consistent: false

@@ -1,7 +1,7 @@
 """``gnnreg demo``: the main job on embedded data, end to end.
 
 generate phantom CTs -> prepare -> train "Ours" twice: the paper's method (no pose stage) and the
-profile's default with the classical pose stage ("Ours + pose init", issue 11; "Ours + pose + part"
+profile's default with the classical pose stage ("Ours + pose init"; "Ours + pose + part"
 when the profile also turns the part-aware Chamfer on) -> optionally train one learning baseline
 (``--baseline``) -> evaluate them, NiftyReg-SSD and -NMI (when the binaries are installed), Affine
 ICP on the U-Net's masks and on the label masks, and the centre-alignment floor, on the same
@@ -38,12 +38,14 @@ def _fit(config_args: list[str], data: list[str], run_dir: Path, extra: list[str
 
 def _default_label(config: Path) -> str | None:
     """The Table 3 label of the profile's own default, or None when that is the paper's method."""
-    import yaml
+    from gnnreg.config_files import merged_config
 
-    model = yaml.safe_load(config.read_text())["model"]["init_args"]
-    if model.get("pose_init", "none") == "none":
+    model = merged_config(config)["model"]["init_args"]
+    pose = ((model.get("pose_stage") or {}).get("init_args") or {}).get("mode", "none")
+    if pose == "none":
         return None
-    return "Ours + pose + part" if float(model.get("lambda_part", 0.0)) > 0 else "Ours + pose init"
+    part = ((model.get("loss") or {}).get("init_args") or {}).get("lambda_part", 0.0)
+    return "Ours + pose + part" if float(part) > 0 else "Ours + pose init"
 
 
 def cmd_demo(argv: list[str]) -> int:

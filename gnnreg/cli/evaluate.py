@@ -46,17 +46,32 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--n-pairs", type=int, default=100, help="random ordered test pairs for TRE-pair (paper: 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random pairs")
     p.add_argument("--wandb", action="store_true", help="log tables and figures to wandb (offline by default)")
-    p.add_argument("--interpolator", choices=["piecewise_linear", "thin_plate"], default=None,
-                   help="carry Ours' points with this Phi, not the checkpoint's own (the paper's: piecewise_linear)")
-    p.add_argument("--interpolator-smoothing", type=float, default=None,
-                   help="the thin-plate Phi's smoothing per vertex pair (with --interpolator thin_plate)")
-    p.add_argument("--interpolator-tangential-weight", type=float, default=None,
-                   help="the thin-plate Phi's weight of the vertex pairs' tangential misfit (1: isotropic)")
-    p.add_argument("--interpolator-centres", type=int, default=None,
-                   help="the thin-plate Phi's kernel centres (0: every vertex)")
-    p.add_argument("--interpolator-inverse-consistent", choices=["true", "false"], default=None,
-                   help="the thin-plate Phi as the mean of the forward spline and the inverse of the backward one")
+    p.add_argument("--phi", nargs="+", metavar="FIELD=VALUE", default=None,
+                   help="carry Ours' points with this Phi instead of the checkpoint's own: the fields of "
+                        "gnnreg.registration.phi.Phi, e.g. --phi kind=thin_plate smoothing=3 (kind=piecewise_linear: "
+                        "the paper's)")
     return p
+
+
+def phi_from_fields(fields: list[str]):
+    """A :class:`gnnreg.registration.phi.Phi` from ``FIELD=VALUE`` strings (values read as YAML)."""
+    import dataclasses
+
+    import yaml
+
+    from gnnreg.registration.phi import Phi
+
+    known = [f.name for f in dataclasses.fields(Phi)]
+    kwargs = {}
+    for item in fields:
+        name, sep, value = item.partition("=")
+        if not sep or name not in known:
+            parser().error(f"--phi {item}: expected FIELD=VALUE with FIELD one of {known}")
+        kwargs[name] = yaml.safe_load(value)
+    try:
+        return Phi(**kwargs)
+    except (TypeError, ValueError) as err:
+        parser().error(f"--phi: {err}")
 
 
 def cmd_evaluate(argv: list[str]) -> int:
@@ -68,21 +83,7 @@ def cmd_evaluate(argv: list[str]) -> int:
         parser().error("give at least one --checkpoint, --niftyreg, --affine-icp or --centre-alignment")
     if args.name and len(args.name) != len(args.checkpoint):
         parser().error("--name must be given once per --checkpoint")
-    thin_plate = (args.interpolator_smoothing, args.interpolator_tangential_weight, args.interpolator_centres,
-                  args.interpolator_inverse_consistent)
-    if any(v is not None for v in thin_plate) and args.interpolator != "thin_plate":
-        parser().error("--interpolator-smoothing / -tangential-weight / -centres / -inverse-consistent need "
-                       "--interpolator thin_plate")
-    phi = None
-    if args.interpolator is not None:
-        from gnnreg.registration.phi import Phi
-
-        smoothing, weight, centres, inverse = thin_plate
-        try:
-            phi = Phi(args.interpolator, smoothing or 0.0, 1.0 if weight is None else weight, centres or 0,
-                      inverse == "true")
-        except ValueError as err:
-            parser().error(str(err))
+    phi = None if args.phi is None else phi_from_fields(args.phi)
     rep = run_evaluation(args.config, args.out, checkpoints=args.checkpoint, names=args.name,
                          niftyreg=args.niftyreg, niftyreg_threads=args.niftyreg_threads,
                          niftyreg_affine_init=args.niftyreg_affine_init, centre_alignment=args.centre_alignment,

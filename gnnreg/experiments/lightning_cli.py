@@ -73,18 +73,28 @@ class GNNRegCLI(LightningCLI):
                             help=f"the run folder (default: --trainer.default_root_dir, else {DEFAULT_RUN_DIR})")
         parser.add_argument("--wandb", type=bool, default=True, help="also log to wandb (offline by default)")
         parser.add_argument("--wandb_project", type=str, default="gnnreg")
+        parser.add_argument("--base", type=str | list[str] | None, default=None,
+                            help="in a config file: the config(s) it extends, read before it (gnnreg.config_files)")
         parser.add_argument("--checkpoint_every_n_steps", type=int, default=50,
                             help="write checkpoints/last.ckpt every this many training steps (resume point)")
         parser.link_arguments("data.init_args.spacing", "model.init_args.spacing_mm")
 
     def parse_arguments(self, parser, args) -> None:
+        from gnnreg.config_files import expand_config_args
+
         typed = sys.argv[1:] if args is None else args
+        if args is None:  # LightningCLI reads sys.argv (and Lightning's launcher re-runs it)
+            sys.argv = [sys.argv[0], *expand_config_args(sys.argv[1:])]
+        elif isinstance(args, list | tuple):
+            args = expand_config_args([str(a) for a in args])
         self._run_dir_typed = isinstance(typed, list | tuple) and any(
             str(a) == "--run_dir" or str(a).startswith("--run_dir=") for a in typed)
         super().parse_arguments(parser, args)
 
     def before_instantiate_classes(self) -> None:
         self.resolve_run_dir()
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        cfg["base"] = None  # the bases are read; the saved config is complete without them
 
     def resolve_run_dir(self) -> None:
         """One run folder for gnnreg and Lightning. ``--trainer.default_root_dir DIR`` makes DIR the run

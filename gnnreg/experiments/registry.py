@@ -2,9 +2,9 @@
 the profiles they run under.
 
 An experiment is a list of config overrides applied, in order, after the profile's complete config
-(``configs/<profile>.yaml``) and the profile's experiment budget (``configs/experiments/<profile>.yaml``
-when it exists) and before the experiment's own budget in that profile
-(``configs/experiments/<profile>/<name>.yaml`` when it exists), exactly as ``gnnreg fit --config A
+(``configs/<profile>.yaml``) and the profile's experiment budget (``budgets/<profile>.yaml`` beside this
+module, when it exists) and before the experiment's own budget in that profile
+(``budgets/<profile>/<name>.yaml`` when it exists), exactly as ``gnnreg fit --config A
 --config B ...`` merges them; its ``label`` is the
 row name the paper prints. NiftyReg variants have no training: they are evaluated directly
 (``gnnreg evaluate --niftyreg ssd|nmi``) and, being deterministic, run for one seed only.
@@ -17,8 +17,10 @@ from pathlib import Path
 
 #: The repository root (configs/ and sweeps/ live here).
 ROOT = Path(__file__).resolve().parents[2]
+#: The experiment budgets: ``<profile>.yaml`` and ``<profile>/<experiment>.yaml``.
+BUDGETS = Path(__file__).resolve().parent / "budgets"
 
-__all__ = ["ABLATIONS", "BASELINES", "EXPERIMENTS", "PROFILES", "ROOT", "Experiment", "Profile", "get",
+__all__ = ["ABLATIONS", "BASELINES", "BUDGETS", "EXPERIMENTS", "PROFILES", "ROOT", "Experiment", "Profile", "get",
            "get_profile"]
 
 
@@ -68,7 +70,7 @@ ABLATIONS: tuple[Experiment, ...] = (
     _ablation("no_disp_reg", "w/o disp. reg."),
     _ablation("constant_lambda_edge", "Constant λ_edge"),
     _ablation("ours_global", "Ours + global"),
-    _ablation("ours_pose", "Ours + pose init", paper_method=False),
+    _ablation("ours_pose", "Ours + pose init"),
     _ablation("ours_pose_part", "Ours + pose + part", paper_method=False),
 )
 
@@ -116,16 +118,16 @@ class Profile:
 
     @property
     def budget(self) -> Path | None:
-        path = ROOT / "configs" / "experiments" / f"{self.name}.yaml"
+        path = BUDGETS / f"{self.name}.yaml"
         return path if path.is_file() else None
 
     def base_configs(self) -> list[Path]:
         return [self.config] + ([self.budget] if self.budget else [])
 
     def experiment_budget(self, name: str) -> Path | None:
-        """``configs/experiments/<profile>/<name>.yaml``: one experiment's own budget in this profile
+        """``budgets/<profile>/<name>.yaml``: one experiment's own budget in this profile
         (a learning baseline's steps, chosen by its validation curve), merged after its overrides."""
-        path = ROOT / "configs" / "experiments" / self.name / f"{name}.yaml"
+        path = BUDGETS / self.name / f"{name}.yaml"
         return path if path.is_file() else None
 
     def run_configs(self, exp: Experiment) -> list[Path]:

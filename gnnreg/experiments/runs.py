@@ -10,8 +10,8 @@ The run folder is both the LightningCLI run folder (``config.yaml``, ``run_info.
 * ``checkpoints/last.ckpt`` without ``FIT_DONE``: a killed fit, resumed with ``--ckpt_path last``
   at the same step and schedule position.
 
-The fit is ``gnnreg fit --config configs/<profile>.yaml [--config configs/experiments/<profile>.yaml]
---config <experiment overrides> [--config configs/experiments/<profile>/<name>.yaml]
+The fit is ``gnnreg fit --config configs/<profile>.yaml [--config <budgets>/<profile>.yaml]
+--config <experiment overrides> [--config <budgets>/<profile>/<name>.yaml]
 --seed_everything <k> --run_dir <folder> --data.root <root>``, run
 through the LightningCLI class in this process (:func:`run_lightning`); the evaluation is what
 ``gnnreg evaluate --checkpoint <folder>/checkpoints/last.ckpt --config <folder>/config.yaml`` runs

@@ -8,7 +8,7 @@ weights, for meshes in a frame of about [-1, 1] like our model frame): chamfer 1
 (cosine) 0.01, normal consistency 0.001, edge 5.0, Laplacian 0.1 (here the displacement
 regulariser), voxel loss 1.0.
 
-Our addition (issue 11, off by default): ``+ lambda_part L_part`` inside the bracket, the
+Our addition (off by default): ``+ lambda_part L_part`` inside the bracket, the
 part-aware Chamfer of :func:`gnnreg.losses.chamfer.part_chamfer`.
 """
 
@@ -26,6 +26,7 @@ from gnnreg.losses.schedules import PAPER_DELAY, PAPER_EDGE, PAPER_SEG, Schedule
 from gnnreg.losses.segmentation import bce_segmentation
 from gnnreg.mesh.topology import face_pairs as make_face_pairs
 from gnnreg.mesh.topology import unique_edges
+from gnnreg.parts import Part
 
 MESH_TERMS = ("chamfer", "part", "norm_inter", "norm_intra", "edge", "disp")
 STEP_REDUCTIONS = ("sum", "mean")
@@ -47,7 +48,7 @@ def _check_finite(terms: dict[str, torch.Tensor], deformation_step: int | None, 
         raise LossNaNError(name, deformation_step, training_step, float(value))
 
 
-class CompositeLoss(torch.nn.Module):
+class CompositeLoss(Part, torch.nn.Module):
     """The paper's composite loss with its schedules and the ablation switches.
 
     Args:
@@ -68,6 +69,10 @@ class CompositeLoss(torch.nn.Module):
             or ``"mean"``.
         detach_disp_weights: stop gradients through the inverse-length weights (see
             :func:`displacement_regularisation`).
+        kappa_max: the cap of the curvature weights, ``kappa = min(1 + |mean curvature|, kappa_max)``
+            (:func:`gnnreg.mesh.curvature.curvature_weights`), computed by the caller.
+        lambda_target: weight of the landmark term (:class:`gnnreg.losses.target.TargetTerm`, our
+            addition, added by the caller, which holds the reference and its Phi); 0 = the paper's loss.
     """
 
     def __init__(
@@ -87,6 +92,8 @@ class CompositeLoss(torch.nn.Module):
         step_reduction: str = "sum",
         detach_disp_weights: bool = True,
         lambda_part: float = 0.0,
+        kappa_max: float = 5.0,
+        lambda_target: float = 0.0,
     ):
         super().__init__()
         if displacement_weighting not in WEIGHTINGS:
@@ -118,6 +125,8 @@ class CompositeLoss(torch.nn.Module):
         self.disp_reg = disp_reg
         self.step_reduction = step_reduction
         self.detach_disp_weights = detach_disp_weights
+        self.kappa_max = float(kappa_max)
+        self.lambda_target = float(lambda_target)
 
     def weights(self, step: int) -> dict[str, float]:
         """The factors of the total loss at training step t: ``seg`` and ``delay`` multiply L_seg and

@@ -15,6 +15,7 @@ from gnnreg.model.global_pose import MODES as POSE_MODES
 from gnnreg.model.global_pose import GlobalAffine, transform_points
 from gnnreg.model.sampling import alphas_to_model, model_to_norm_for, sample_features
 from gnnreg.model.unet import ResidualUNet3D
+from gnnreg.parts import Part
 
 
 def batched_vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -30,7 +31,7 @@ def batched_vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Te
 RESIDUALS = ("free", "normal")
 
 
-class CNNGNN(nn.Module):
+class CNNGNN(Part, nn.Module):
     """CNN + GNN registration network.
 
     Args:
@@ -44,7 +45,8 @@ class CNNGNN(nn.Module):
             (default 0, +-1, +-2 mm, i.e. 0, +-2, +-4 voxels at the paper's 0.5 mm); converted at
             each call to model-frame units from the image's shape and ``spacing_mm``. ``[0.0]``
             is the "w/o norm. feat." ablation.
-        spacing_mm: the (isotropic) voxel spacing of the prepared crops.
+        spacing_mm: the (isotropic) voxel spacing of the prepared crops; ``None`` until the owner sets
+            it (:class:`gnnreg.lightning_module.GNNRegModule` gives its data's spacing).
         feature_levels: which U-Net feature maps are sampled, indices into its ``features``
             (coarse -> fine; 0 = bottleneck, -1 = full resolution); ``None`` takes all of them.
         global_pose: ``"none"``, ``"affine"`` or ``"similarity"`` -- an optional global transform
@@ -54,7 +56,7 @@ class CNNGNN(nn.Module):
             features" of Eq. 2 are always the vertex coordinates.
         deep_supervision: also return the U-Net's coarser logits (``seg_logits_aux``).
         residual: ``"free"`` (the paper: each step's displacement as the GNN predicts it) or
-            ``"normal"`` (our addition, issue 11: each step's displacement projected onto the
+            ``"normal"`` (our addition: each step's displacement projected onto the
             current vertex normals, so the GNN moves the surface but cannot slide vertices along it;
             the correspondence along the surface is then the pose stage's).
         unet_precision: the U-Net's arithmetic, ``"32"``, ``"bf16"`` or ``"auto"``
@@ -87,7 +89,7 @@ class CNNGNN(nn.Module):
         gnn_layers_per_step: int = 3,
         steps: int = 4,
         alphas: Sequence[float] = (-2.0, -1.0, 0.0, 1.0, 2.0),
-        spacing_mm: float = 0.5,
+        spacing_mm: float | None = None,
         feature_levels: Sequence[int] | None = None,
         global_pose: str = "none",
         propagate_coords: bool = True,
@@ -104,7 +106,7 @@ class CNNGNN(nn.Module):
             raise ValueError(f"steps: need at least one deformation step, got {steps}")
         if len(alphas) == 0:
             raise ValueError("alphas: need at least one distance (use [0.0] for on-surface sampling only)")
-        if spacing_mm <= 0:
+        if spacing_mm is not None and spacing_mm <= 0:
             raise ValueError(f"spacing_mm: must be positive, got {spacing_mm}")
         if global_pose not in ("none", *POSE_MODES):
             raise ValueError(f"global_pose: expected one of {('none', *POSE_MODES)}, got {global_pose!r}")
@@ -124,7 +126,7 @@ class CNNGNN(nn.Module):
         if not self.feature_levels:
             raise ValueError("feature_levels: need at least one level")
         self.alphas = [float(a) for a in alphas]
-        self.spacing_mm = float(spacing_mm)
+        self.spacing_mm = None if spacing_mm is None else float(spacing_mm)
         self.propagate_coords = bool(propagate_coords)
         cnn_channels = len(self.alphas) * sum(channels[level] for level in self.feature_levels)
         self.global_pose = None if global_pose == "none" else GlobalAffine(channels[0], mode=global_pose)
@@ -163,6 +165,8 @@ class CNNGNN(nn.Module):
         logits, features, *aux = self.unet(image)
         maps = [features[level] for level in self.feature_levels]
         model_to_norm = model_to_norm_for(shape, verts)
+        if self.spacing_mm is None:
+            raise RuntimeError("CNNGNN: spacing_mm is not set (the voxel spacing of the crops it is given)")
         alphas = alphas_to_model(self.alphas, shape, self.spacing_mm)
 
         v, meshes, affine = verts, [], None

@@ -1,11 +1,11 @@
-"""The classical pose stage before the GNN steps (our addition, issue 11; ``pose_init`` in the
-configs): the reference mesh is fitted to the target surface by trimmed ICP
+"""The classical pose stage before the GNN steps (our addition; ``pose_stage`` in the configs): the
+reference mesh is fitted to the target surface by trimmed ICP
 (:func:`gnnreg.mesh.icp.fit_pose`, rigid -> similarity -> affine), and the GNN deforms the posed
 reference. The correspondence is the composed map v -> A v + d(v), so everything downstream (Phi,
 transfer, evaluation) carries it unchanged.
 
 The target surface is the U-Net's own mask at inference (the model still needs only the CT) and,
-in training, the ground-truth surface or the prediction (``pose_target``). All of it runs in the
+in training, the ground-truth surface or the prediction (its ``target``). All of it runs in the
 isotropic model frame (:mod:`gnnreg.mesh.frames`); the fit itself is done in millimetres so the
 plausibility checks (:class:`gnnreg.mesh.icp.PoseChecks`) read in mm. ``none`` skips the stage:
 exactly the paper's path.
@@ -21,19 +21,16 @@ import torch
 
 from gnnreg.mesh import frames, icp
 from gnnreg.mesh.surface import mask_to_mesh
+from gnnreg.parts import Part
 
 log = logging.getLogger(__name__)
 
 MODES = icp.MODES
 TARGETS = ("gt", "predicted")
-#: points the ICP iterates on, the polishing iterations on every scored point (2000) after them,
-#: and the points the rotation starts are fitted on (:func:`gnnreg.mesh.icp.fit_pose`). Measured on
-#: validation phantoms (a trained model's U-Net masks, 30 pairs): 300 points for the starts leave
-#: TRE-reference / TRE-pair at 2.08 / 2.00 mm (600: 2.08 / 1.99) and the fit 0.18 -> 0.15 s.
-#: Iterating on 1000 of the 2000 points without polishing cost 0.1 mm of TRE-pair there (2.10 /
-#: 2.12); on 700 points with 3 polishing iterations (10 held-out vertebrae of seed 7, the demo's
-#: 600-step model, 30 pairs) TRE-reference / TRE-pair read 1.98 / 2.02 mm against 1.99 / 2.04 with
-#: every iteration on all 2000, and the fit takes about a third less time (benchmarks/registration_speed.py).
+#: points the ICP iterates on, the polishing iterations on every scored point after them, and the
+#: points the rotation starts are fitted on (:func:`gnnreg.mesh.icp.fit_pose`): chosen on validation
+#: phantoms, where they keep the TRE of iterating on every point at a fraction of the time
+#: (benchmarks/registration_speed.py)
 ICP_POINTS: int | None = 700
 POLISH_ITERATIONS = 3
 START_POINTS = 300
@@ -64,22 +61,36 @@ def surface_from_logits(logits: np.ndarray, crop_size, spacing: float) -> tuple[
     return np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
 
 
-class PoseStage:
+class PoseStage(Part):
     """Fits the reference (model frame) to target surfaces; ``mode`` is ``none`` | ``rigid`` |
-    ``similarity`` | ``affine``; ``trim`` the ICP's outlier fraction."""
+    ``similarity`` | ``affine``; ``target`` the training-time target surface, ``gt`` (the
+    ground-truth mesh) or ``predicted`` (the U-Net's mask, as at inference, which always uses the
+    prediction); ``trim`` the ICP's outlier fraction. The crop geometry (:meth:`set_geometry`)
+    comes from the data, not from the config."""
 
-    def __init__(self, mode: str = "none", crop_size=None, spacing: float = 1.0, trim: float = 0.1,
+    def __init__(self, mode: str = "none", target: str = "gt", trim: float = 0.1,
                  checks: icp.PoseChecks | None = None, icp_points: int | None = ICP_POINTS,
                  polish_iterations: int = POLISH_ITERATIONS, start_points: int = START_POINTS):
         if mode not in MODES:
             raise ValueError(f"pose_init: expected one of {MODES}, got {mode!r}")
-        self.mode = mode
-        self.crop_size = None if crop_size is None else tuple(int(c) for c in crop_size)
-        self.spacing = float(spacing)
+        if target not in TARGETS:
+            raise ValueError(f"pose_target: expected 'gt' or 'predicted', got {target!r}")
+        self.mode, self.target = mode, target
+        self.crop_size: tuple[int, int, int] | None = None
+        self.spacing = 1.0
         self.trim = float(trim)
         self.checks = checks or icp.PoseChecks()
         self.icp_points, self.start_points = icp_points, int(start_points)
         self.polish_iterations = int(polish_iterations)
+        # (case, vertebra, reference) -> (world-frame pose, PoseFit): see ground_truth_poses
+        self._ground_truth: dict[tuple, tuple[np.ndarray, object]] = {}
+
+    def set_geometry(self, crop_size, spacing: float | None = None) -> PoseStage:
+        """The crops' size (voxels) and spacing (mm); ``spacing`` None keeps the current one."""
+        self.crop_size = None if crop_size is None else tuple(int(c) for c in crop_size)
+        if spacing is not None:
+            self.spacing = float(spacing)
+        return self
 
     @property
     def enabled(self) -> bool:
@@ -129,3 +140,32 @@ class PoseStage:
         """The U-Net's surfaces for a batch of logits (B, 1, D, H, W)."""
         logits = seg_logits.detach().float().cpu().numpy()
         return [surface_from_logits(logits[b, 0], self.crop_size, self.spacing) for b in range(len(logits))]
+
+    def ground_truth_poses(self, reference, batch: dict) -> PoseResult:
+        """Training-time poses to the ground-truth surfaces (``target: gt``) of the
+        :class:`gnnreg.model.reference_state.ReferenceState` ``reference``.
+
+        The ground truth of a vertebra does not change between steps, only the crop around it (the
+        random offset and augmentation), so each vertebra is fitted once, the accepted pose kept
+        in world mm, and carried into every later crop's model frame:
+        ``P_model = model_to_world_item^-1 . P_world . model_to_world_ref``. A fit that fell back
+        to centre alignment is not kept (its identity belongs to that one crop)."""
+        ref_m2w = reference.model_to_world()
+        verts = reference.verts_model
+        poses, fits = [], []
+        for b in range(len(batch["verts"])):
+            key = (batch["case"][b], batch["vertebra"][b], id(reference))
+            m2w = batch["model_to_world"][b].detach().double().cpu().numpy()
+            if key not in self._ground_truth:
+                fitted = self(verts, [(batch["verts"][b], batch["normals"][b])])
+                pose_model, fit = fitted.affine[0].detach().double().cpu().numpy(), fitted.fits[0]
+                if fit.stage == "centroid":
+                    poses.append(pose_model)
+                    fits.append(fit)
+                    continue
+                self._ground_truth[key] = (m2w @ pose_model @ np.linalg.inv(ref_m2w), fit)
+            pose_world, fit = self._ground_truth[key]
+            poses.append(np.linalg.inv(m2w) @ pose_world @ ref_m2w)
+            fits.append(fit)
+        affine = torch.as_tensor(np.stack(poses), dtype=verts.dtype, device=verts.device)
+        return PoseResult(affine, fits)

@@ -21,7 +21,7 @@ from gnnreg.registration.thin_plate import InverseConsistentTransfer, ThinPlateB
 
 INTERPOLATORS = ("piecewise_linear", "thin_plate")
 
-__all__ = ["INTERPOLATORS", "Phi"]
+__all__ = ["INTERPOLATORS", "BasisCache", "Phi"]
 
 
 @dataclass(frozen=True)
@@ -97,3 +97,17 @@ class Phi:
                              "tangential weight and centre count")
         return basis
 
+
+class BasisCache:
+    """:meth:`Phi.basis` of fixed source meshes (a model's reference), computed once per
+    (source, Phi): every map out of that source shares it."""
+
+    def __init__(self):
+        self._bases: dict[tuple, object] = {}
+
+    def __call__(self, phi: Phi, key, src, faces=None):
+        """The basis of ``src`` (N, 3) under ``phi``; ``key`` names the source (the same key must
+        mean the same points)."""
+        if (key, phi) not in self._bases:
+            self._bases[key, phi] = phi.basis(src, faces)
+        return self._bases[key, phi]

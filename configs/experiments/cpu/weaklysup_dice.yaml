@@ -1,9 +1,0 @@
-# weaklysup_dice's own budget in the cpu profile (issue 15), merged after configs/baselines/weaklysup_dice.yaml by
-# `gnnreg experiment` / `make ablation-all`. 400 steps with label scales [0, 1, 2] (issue 15, third pass: 200
-# steps with [0, 1, 2, 4, 8] stayed under 85 % Dice; see the baseline's header): validation Dice reaches 85 % at
-# step 203 and is still rising at 356 (test 87.4 % at step 400); 6.4 min alone on a 2-core AMD EPYC (~1 s a step,
-# 2 threads; LocalNet's full-resolution 7^3 kernels: see weaklysup_bce.yaml); validation every 3 epochs
-# (~51 steps) draws the convergence figure (results/cpu/figures/convergence_weaklysup_dice.png).
-trainer:
-  max_steps: 400
-  check_val_every_n_epoch: 3
