@@ -67,7 +67,7 @@ clean:
 # (the cpu profile gives those the first seed only). Measured: the whole default set (31 runs) took 2 h 0 min
 # on a 2-core AMD EPYC (2 threads) at fc30679, partly beside a second job: ~75 s per ablation run (fit +
 # evaluation), ~2.5 min per NiftyReg variant (100 pairs), the learning baselines at their own budgets
-# (configs/experiments/cpu/<name>.yaml, 200-500 steps) 3-26 min each (VoxelMorph ~0.5 s a step alone,
+# (gnnreg/experiments/budgets/cpu/<name>.yaml, 200-500 steps) 3-26 min each (VoxelMorph ~0.5 s a step alone,
 # WeaklySup's LocalNet ~2.5 s a one-thread forward + backward), after the reg_aladin pre-alignment paid
 # once. Re-run at b8a4b4d on a faster 2-core AMD EPYC (all 31 runs, the three WeaklySup variants at 400 steps): fit +
 # evaluation summed over the runs 105 min, 55 of them WeaklySup-BCE's beside other jobs (its two siblings took ~6 min

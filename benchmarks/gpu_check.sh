@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One-shot check of a profile on a GPU machine (issue 13): under 10 minutes for the paper profile,
+# One-shot check of a profile on a GPU machine: a short fit and evaluation of the paper profile,
 # with only what `make install` installs (NiftyReg is not, so it is left out), one table at the end.
 #
 #   benchmarks/gpu_check.sh                                          # cuda, paper profile, 100 steps

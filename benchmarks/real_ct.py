@@ -18,9 +18,9 @@ centre). Per vertebra it prints
 
 The labels are not manual ground truth (TotalSegmentator's are its model's output; see SOURCE.md).
 
-Then the pairs of issue 11 (TotalSegmentator L1 -> L2, ..., L4 -> L5 and TPTBox L3 -> TotalSegmentator
+Then the real pairs (TotalSegmentator L1 -> L2, ..., L4 -> L5 and TPTBox L3 -> TotalSegmentator
 L3): TRE-pair (mm, mean over the 10 sub-region centroids) of Ours (pairwise through the reference,
-Sec. 2), of Affine ICP of the two U-Net masks' surfaces and of the two given masks' (issue 11's
+Sec. 2), of Affine ICP of the two U-Net masks' surfaces and of the two given masks' (the classical
 floor), of aligning the two given masks' centroids, and, where the NiftyReg binaries are installed
 (``make install-baselines``), of NiftyReg ``reg_f3d`` with SSD and with NMI between the two
 network crops (centres aligned, :class:`gnnreg.baselines.methods.NiftyRegMethod`, as in the
@@ -72,7 +72,7 @@ def case_record(case: RealCase):
     return CaseRecord(case.name, case.name, case.image, case.labels, label_names=dict(LABEL_NAMES[case.label_names]))
 
 
-#: the real pairs (source, target) as (case name, vertebra), issue 11
+#: the real pairs (source, target) as (case name, vertebra)
 PAIRS = [(("TotalSegmentator", f"L{i}"), ("TotalSegmentator", f"L{i + 1}")) for i in range(1, 5)] + [
     (("TPTBox", "L3"), ("TotalSegmentator", "L3"))]
 

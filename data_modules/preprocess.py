@@ -9,8 +9,8 @@ therefore land in the same canonical frame. The crop is stored ``margin`` voxels
 side so training can draw the paper's random offset "from the vertebral center" without going
 back to the source.
 
-Crop centre. A lumbar vertebra's posterior elements (spinous process 47-61 mm behind the mask
-centroid on the real CTs) pull its bounding box 9-15 mm posterior of the centroid, so a crop centred
+Crop centre. A lumbar vertebra's posterior elements (the spinous process reaches far behind the
+mask centroid) pull its bounding box posterior of the centroid, so a crop centred
 on the centroid wastes its anterior part and cuts the spinous process; the bounding-box centre
 balances the crop around the anatomy. A vertebra larger than the crop is still prepared: marching
 cubes closes its surface at the crop boundary, sub-region labels are looked up with clamping, and
@@ -77,7 +77,7 @@ class PreprocessConfig:
 
 @dataclass
 class VertebraSample:
-    """A prepared vertebra (the DESIGN's data contract), numpy arrays only."""
+    """A prepared vertebra (the data contract between data and model), numpy arrays only."""
 
     case: str
     subject: str

@@ -4,8 +4,8 @@ count, with its sub-region labels (nearest ground-truth vertex) and target point
 
 The target points are the source vertebra's own (its prepared sample's: sub-region centroids of
 its ground-truth surface), defined exactly as every target vertebra's, not centroids of the
-smoothed, decimated mesh's labelled vertices: those lie 0.4-1.6 mm from them on the phantoms
-(1500 vertices, 30 smoothing steps), an offset every method's TRE-reference would carry."""
+smoothed, decimated mesh's labelled vertices: those lie off them (the smoothing moves the
+surface), an offset every method's TRE-reference would carry."""
 
 from __future__ import annotations
 
@@ -113,9 +113,7 @@ def medoid(surfaces, normals, *, trim: float = 0.1) -> tuple[int, np.ndarray]:
     fitting it onto them by affine ICP (:func:`gnnreg.mesh.icp.fit_pose`, point-to-plane, the pose
     stage's fit): the non-affine shape difference the GNN would have to deform away. The paper
     takes the reference from "one training vertebra" without saying which; the medoid keeps it
-    away from an atypical one (on the demo's phantoms the seed's draw was the least typical of 17:
-    mean residual 2.23 mm against the medoid's 2.02 and the others' 2.03-2.16, on the 800 points
-    per surface the fits are scored on)."""
+    away from an atypical one (a random draw can be the least typical training vertebra)."""
     from gnnreg.mesh import icp
 
     pts = [np.asarray(s, dtype=np.float64) - np.asarray(s, dtype=np.float64).mean(axis=0) for s in surfaces]

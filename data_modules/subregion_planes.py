@@ -58,8 +58,8 @@ CANAL_PERCENTILE = 5.0
 #: close the canal behind the pedicles; lumbar laminae are about 5-7 mm thick)
 LAMINA_HALF_THICKNESS_MM = 3.0
 #: the spinous process starts this far posterior of the canal's posterior edge: the laminae run
-#: posteriorly and medially to their junction (chosen on 8 phantoms, seeds 100-107: 8/10/12 mm
-#: gave overall agreement 0.865/0.870/0.863 there and 0.718/0.729/0.733 on the TPTBox L3)
+#: posteriorly and medially to their junction (chosen by the sub-region agreement with the
+#: phantoms' labels and a real CT's, benchmarks/subregion_agreement.py)
 SP_OFFSET_MM = 10.0
 #: opening radius of the body, as a fraction of the mask's largest inscribed radius
 BODY_OPENING_FRACTION = 0.45

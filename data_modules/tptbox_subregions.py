@@ -3,8 +3,8 @@
 TPTBox (``TPTBox/core/vert_constants.py``) labels: 41 Arcus_Vertebrae (vertebral arch),
 42 Spinosus_Process, 43/44 Costal_Process_Left/Right (the lumbar transverse processes),
 45/46 Superior_Articular_Left/Right, 47/48 Inferior_Articular_Left/Right, 49 Vertebra_Corpus_border,
-50 Vertebra_Corpus. "Left"/"Right" are patient sides (checked on the real file: 43 lies at
-x = -54.7 mm, 44 at x = +7.2 mm in RAS world).
+50 Vertebra_Corpus. "Left"/"Right" are patient sides (checked on a real file: 43 lies at lower
+RAS x, the patient's left, than 44).
 
 Direct mapping (:data:`TPTBOX_TO_PAPER`): 42 -> SP, 43 -> LTP, 44 -> RTP, 45 and 47 -> LAP, 46 and 48
 -> RAP (the paper's articular process joins the superior and inferior facets of one side),

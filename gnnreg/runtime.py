@@ -1,11 +1,11 @@
 """Process-wide settings for CPU throughput, applied by the ``gnnreg`` / ``lightning`` commands.
 
 A 3-D U-Net allocates and frees tensors of hundreds of megabytes on every forward pass (at the
-paper profile a full-resolution 16-channel map of 192 x 192 x 128 voxels is 300 MB in float32).
-glibc's malloc serves every block above 32 MiB with a fresh ``mmap`` and hands it back to the kernel
-on ``free``, so each pass faults in and zeroes those pages again: a paper-size forward on 2 cores
-spent 4-5 s of its 6.6-7.3 s in the kernel (``benchmarks/model_speed.py``). Keeping freed memory in
-the process lets the next pass reuse pages that are already mapped.
+paper profile a full-resolution 16-channel map of 192 x 192 x 128 voxels, in float32).
+glibc's malloc serves every block above its mmap threshold with a fresh ``mmap`` and hands it back
+to the kernel on ``free``, so each pass faults in and zeroes those pages again, and a paper-size
+forward on a small CPU spends most of its time in the kernel (``benchmarks/model_speed.py``).
+Keeping freed memory in the process lets the next pass reuse pages that are already mapped.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def retain_freed_memory() -> bool:
 
     Large blocks come from the heap instead of separate ``mmap`` calls (``M_MMAP_MAX = 0``) and the
     heap is never trimmed (``M_TRIM_THRESHOLD`` at its maximum), so the resident memory stays at
-    the process's high-water mark (paper-size forward: 2.1-2.3 GiB instead of 1.7 GiB) and a
+    the process's high-water mark (somewhat above what glibc's defaults keep) and a
     repeated allocation of the same size costs no page faults. Returns whether the settings were
     applied: ``False`` without glibc (macOS, musl) or when ``GNNREG_MALLOC=system``.
     """

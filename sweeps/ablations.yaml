@@ -1,4 +1,4 @@
-# wandb sweep over Table 3: every ablation row x seeds 0 and 1 (grid, 20 runs).
+# wandb sweep over Table 3: every ablation row x seeds 0 and 1 (a grid).
 #   wandb sweep sweeps/ablations.yaml        # prints the sweep id
 #   wandb agent <entity>/<project>/<id>      # run from the repository root with the venv active
 # Each run is `gnnreg experiment sweep-agent --name=<name> --seed=<seed>` (python -m gnnreg.cli.experiments

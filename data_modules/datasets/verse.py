@@ -18,9 +18,9 @@ axis codes ``direction`` (nibabel axis codes: the direction each axis increases 
 -- X, Y, Z index the mask's axes 0, 1, 2 directly: ``world = mask_affine @ (X, Y, Z, 1)``.
 Otherwise the reoriented affine is built with nibabel's ``ornt_transform``/``inv_ornt_aff``
 (flipped axes map c -> size - 1 - c; VerSe's own ``reorient_centroids_to`` uses size - c, one
-voxel different). The centroids are those of the vertebral BODY: on sub-verse004 they lie 10-14
-mm anterior of the whole-label centroid (which the posterior elements pull backwards) and within
-about 4 mm of it on the other two axes; :func:`label_centroids` gives the whole-label ones.
+voxel different). The centroids are those of the vertebral BODY: they lie well anterior of the
+whole-label centroid (which the posterior elements pull backwards); :func:`label_centroids` gives
+the whole-label ones.
 """
 
 from __future__ import annotations

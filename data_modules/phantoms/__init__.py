@@ -21,8 +21,8 @@ Size. The parts' dimensions come from published lumbar morphometry
 width/depth, transverse-process span, spinous-process length for L1-L5) times a subject scale
 (:data:`SUBJECT_SCALE`, shared by the three vertebrae of a case), with extra spread of the
 transverse and spinous processes (:data:`TP_SCALE`, :data:`SP_SCALE`). Over seeds the L3's
-whole-vertebra extents cover those measured on the real CTs (72-99 mm left-right, 78-93 mm
-anterior-posterior, 42-54 mm superior-inferior), large vertebrae (>= 95 mm span) included; each
+whole-vertebra extents cover those of real lumbar CTs (left-right, anterior-posterior and
+superior-inferior; tests/test_phantoms.py checks the range), large vertebrae included; each
 case's measured size (:func:`vertebra_sizes`) is in its ``params["sizes"]`` and in the dataset's
 ``sizes.csv``.
 

@@ -140,7 +140,7 @@ def _segment_box(q: np.ndarray, p: dict) -> np.ndarray:
 #: transverse-process span (tip to tip) and spinous-process length (Panjabi et al. 1992, "Human
 #: lumbar vertebrae: quantitative three-dimensional anatomy", Spine 17:299). The spinous-process
 #: length here runs from the laminar junction to the tip; with the rest it reproduces the
-#: whole-vertebra extents measured on the real CTs (TotalSegmentator L1-L5, TPTBox L3).
+#: whole-vertebra extents of real lumbar CTs (tests/test_phantoms.py checks the range).
 LUMBAR_MORPHOMETRY: dict[str, dict[str, float]] = {
     "L1": {"body_width": 42.0, "body_depth": 32.5, "body_height": 25.5, "pedicle_width": 8.7,
            "pedicle_height": 15.9, "canal_width": 21.6, "canal_depth": 17.4, "tp_span": 71.0, "sp_length": 30.0},
@@ -168,7 +168,7 @@ SP_SCALE = (0.85, 1.05)
 
 #: how far (mm, before the subject's scale) the superior articular processes rise above the upper
 #: endplate and the inferior ones reach below the lower one: with the body height they give the
-#: 42-54 mm superior-inferior extent of the real vertebrae
+#: superior-inferior extent of real vertebrae
 FACET_REACH_MM = (9.0, 11.0)
 
 

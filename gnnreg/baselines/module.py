@@ -74,7 +74,7 @@ class DenseRegistrationModule(L.LightningModule):
 
     ``smooth_before_warp`` (default off: the multi-scale label term smooths both labels after the
     warp, as DeepReg does) Gaussian-smooths the moving mask at each of ``label_scales`` *before* it
-    is warped, and the fixed mask at the same scale. Issue 15: a warped binary mask is exactly 0 or
+    is warped, and the fixed mask at the same scale. Why: a warped binary mask is exactly 0 or
     1 at the identity, where the clamped BCE has zero derivative, so BCE at scale 0 gives the field
     no gradient at all where training starts, and only the few fractional boundary voxels (weight
     1/p up to 1e6) later; smoothing after the warp leaves scale 0 as it is and gives the field a

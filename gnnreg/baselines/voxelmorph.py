@@ -17,11 +17,10 @@ project's environment does not install, so it is not used; its losses are deprec
 convolution starts near zero (weights ~ N(0, 1e-5), bias 0), so training starts at the identity.
 The other convolutions are initialised as in the original (TensorFlow/Keras) VoxelMorph,
 ``kernel_initializer='he_normal'`` in its ``_conv_block`` (``init="keras"``, the default), or with
-torch's default as MONAI and VoxelMorph's PyTorch port leave them (``init="torch"``). Issue 15,
-measured: torch's default (variance 1/(3 fan_in) per layer, a sixth of what LeakyReLU keeps) leaves
-the first layers' gradients at 1e-9..2e-8 at the start, at Adam's epsilon, so only the output layer
-learns for the first ~100 steps; on one phantom pair (VoxelMorph-BCE-SSD, labels smoothed before
-the warp) 60 steps took Dice 58.6 -> 86.6 % with ``keras`` and to 64.8 % with ``torch``.
+torch's default as MONAI and VoxelMorph's PyTorch port leave them (``init="torch"``). Torch's
+default (variance 1/(3 fan_in) per layer, a sixth of what LeakyReLU keeps) leaves the first layers'
+gradients near Adam's epsilon at the start, so only the output layer learns at first; ``keras``
+trains from the first steps.
 
 The paper's variants (appendix tables) are configs: VoxelMorph-BCE-SSD (the main tables),
 -Dice, -Dice-SSD, -Dice-NCC (``configs/baselines/voxelmorph_*.yaml``).

@@ -13,7 +13,7 @@ import os
 import sys
 
 # scipy.spatial (Delaunay transforms in the interpolator) oversubscribes OpenBLAS threads on small
-# machines: 23 s instead of 0.5 s for 10k points measured here. Set before numpy is imported.
+# machines, many times slower than one thread. Set before numpy is imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from gnnreg.cli.data import TOOLS as DATA_TOOLS  # noqa: E402 -- after the thread setting

@@ -49,8 +49,8 @@ def nearest_index(
     ``method="cdist"``: brute force with ``torch.cdist`` + ``argmin``, chunked over query rows so
     that at most ``max_pairwise`` distances exist at once (the fast path on a GPU).
     ``method="kdtree"``: pykdtree's k-d tree (exact; the pose stage's, :data:`gnnreg.mesh.kdtree.KDTree`;
-    on a CPU, 10k x 40k points take milliseconds instead of about 10 s of brute force; 1.5-2.6x
-    faster than scipy's ``cKDTree`` on the loss's 1500 x 6000 sets, with the same neighbours).
+    on a CPU far faster than brute force, and faster than scipy's ``cKDTree`` with the same
+    neighbours).
     ``"auto"`` picks the k-d tree for finite CPU
     tensors, else ``cdist`` (whose NaN distances then surface as a NaN loss, not an exception).
     No gradient: the arg-min is piecewise constant; losses recompute the distances to the
@@ -138,7 +138,7 @@ def part_chamfer(
     gt_labels: torch.Tensor,
     gt_weights: torch.Tensor,
 ) -> torch.Tensor:
-    """Part-aware Chamfer (our addition, issue 11; not in the paper): the curvature-weighted
+    """Part-aware Chamfer (our addition, not in the paper): the curvature-weighted
     Chamfer of Eq. (loss-chamfer) within each sub-region, averaged over the sub-regions present
     in both meshes,
 

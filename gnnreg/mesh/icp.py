@@ -1,6 +1,6 @@
 """Classical pose of one surface onto another: trimmed, symmetric ICP, rigid -> similarity -> affine.
 
-Not in the paper (our pose stage, issue 11). Chamfer, normal and edge losses cannot see a surface
+Not in the paper (our pose stage). Chamfer, normal and edge losses cannot see a surface
 slide along itself, so a reference vertebra turned by 10-15 degrees or 15 % larger than its target is
 matched by sliding vertices rather than by turning and scaling the mesh. This module finds that
 global map first, by iterated closest points (Besl & McKay 1992) with a closed-form update per
@@ -11,9 +11,8 @@ iteration:
 
 Correspondences are symmetric (every source point to its nearest target point and every target
 point to its nearest moved source point), so the map cannot shrink the source into one part of the
-target. The closest points come from pykdtree's k-d tree (exact, as scipy's ``cKDTree``, which
-gave the same neighbours and distances on the pose stage's surfaces in 3-4x the time: the queries
-were two thirds of a fit). The worst ``trim`` fraction of each direction is
+target. The closest points come from pykdtree's k-d tree (:mod:`gnnreg.mesh.kdtree`: exact, as
+scipy's ``cKDTree``, and faster; the queries are most of a fit). The worst ``trim`` fraction of each direction is
 dropped (outlier blobs, a missing process). Several rotation starts about the centroid are tried
 with a short rigid fit, and the one with the lowest trimmed Chamfer distance is refined (the others
 too, best first, when its fit fails the checks below).
@@ -145,17 +144,11 @@ class PoseChecks:
     ``scale_range``: the cube root of the determinant; ``max_anisotropy``: the ratio of the
     largest to the smallest singular value of the linear part.
 
-    The defaults catch gross failures only (measured, issue 11): a fit that fails a check is
-    replaced by a lower stage, down to centre alignment, and the GNN, trained on posed references,
-    does worse from centre alignment than from an imperfect pose. A 200-step phantom model's U-Net
-    masks (Dice 0.67-0.82) on 6 real lumbar vertebrae: accepting every geometrically plausible fit
-    took the deformed mesh's Dice from 0.667 to 0.718 (TotalSegmentator L1 0.52 -> 0.67, L5
-    0.42 -> 0.58); its fits there read residual 2.4-4.3 mm and overlap 0.32-0.66. On a held-out
-    phantom whose U-Net mask held surplus surface (target coverage 0.47, reference coverage 0.74)
-    the rejected affine fit lay 3.2 mm from the ground-truth surface's pose, the centre alignment
-    it fell back to 10.2 mm (that vertebra's TRE-reference: 10.2 mm). Earlier thresholds, 4 mm and
-    an overlap of 0.6 then 0.5 on the target side alone, rejected both kinds of fit. The rotation,
-    scale and anisotropy bounds are what keep an ICP off a wrong minimum.
+    The defaults catch gross failures only: a fit that fails a check is replaced by a lower stage,
+    down to centre alignment, and the GNN, trained on posed references, does worse from centre
+    alignment than from an imperfect pose. Residual and overlap bounds tight enough to reject
+    imperfect fits on poor masks (a real CT, surplus surface in a U-Net mask) made the pose worse,
+    not better; the rotation, scale and anisotropy bounds are what keep an ICP off a wrong minimum.
     """
 
     max_residual_mm: float = 6.0
@@ -329,8 +322,7 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     with the lowest residual among ties. The report names the start used, and what was rejected
     from the best one. A poor mask's surface (a real CT unlike the training data) can hold a
     wrong minimum that scores best after the short rigid fits. The chain from another start may
-    then reach the right one, which a lower stage of the wrong chain does not: seen on a real
-    L1, 12.7 mm off the given surface's pose, against 3.5 mm from another start.
+    then reach the right one, which a lower stage of the wrong chain does not (seen on a real L1).
     """
     if mode not in MODES:
         raise ValueError(f"pose mode: expected one of {MODES}, got {mode!r}")

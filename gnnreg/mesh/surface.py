@@ -95,7 +95,7 @@ def volume_and_centre(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, n
 
 
 def _signed_tetrahedra(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``v0 . (v1 x v2) / 6`` per face, on coordinate columns (3x faster than on (F, 3) rows)."""
+    """``v0 . (v1 x v2) / 6`` per face, on coordinate columns (faster than on (F, 3) rows)."""
     x, y, z = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).T)
     a, b, c = np.ascontiguousarray(np.asarray(faces).T)
     return (x[a] * (y[b] * z[c] - z[b] * y[c]) + y[a] * (z[b] * x[c] - x[b] * z[c])

@@ -12,7 +12,7 @@ from torch_geometric.utils import degree
 
 class _NeighbourSum(torch.autograd.Function):
     """``A @ x`` for a sparse CSR ``A``, its gradient ``A^T @ g`` from a prebuilt CSR ``A^T``:
-    torch's own backward of a CSR product transposes ``A`` on every call (1.5 of its 1.6 ms
+    torch's own backward of a CSR product transposes ``A`` on every call (most of its time
     here)."""
 
     @staticmethod
@@ -28,8 +28,8 @@ class _NeighbourSum(torch.autograd.Function):
 class NeighbourSum:
     """``sum_{j in N(i)} x_j`` over the edges ``(j -> i)`` of ``edge_index`` (2, E), as a sparse
     matrix product (a repeated edge counts as often as it occurs, as in the scatter sum), and each
-    node's in-degree ``|N(i)|``. On the CPU this is 10x faster than a scatter over the edges
-    forward and 2x backward (``benchmarks/model_speed.py``: the GNN stages). The last operator is kept per
+    node's in-degree ``|N(i)|``. On the CPU this is faster than a scatter over the edges, forward
+    and backward (``benchmarks/model_speed.py`` times the GNN stages). The last operator is kept per
     ``edge_index`` tensor (the reference mesh's, the same object every step)."""
 
     _last: tuple | None = None

@@ -63,16 +63,14 @@ class Conv3d(nn.Conv3d):
 
     For a batch of one float32 volume, torch's CPU heuristic sends a 3-D convolution whose
     ``N * C * D * H`` is at most 20480 (and whose kernel is at most 3 wide) to its unvectorised
-    "slow" im2col kernel instead of oneDNN. At the cpu profile's inner levels (16 or 32 channels
-    on 28 x 28 x 16 or 14 x 14 x 8 voxels) that made forward + backward 3-6x slower than oneDNN
-    (benchmarks/model_speed.py). Here such a volume is split along depth into two halves, each
+    "slow" im2col kernel instead of oneDNN, several times slower at the cpu profile's inner levels
+    (benchmarks/model_speed.py times it). Here such a volume is split along depth into two halves, each
     with the padding's halo of neighbouring slices, and the pair is convolved as a batch of two,
     which torch gives to oneDNN: every output voxel is the same sum over the same inputs and
     weights (equal to float rounding), and autograd carries the backward through the slices.
     A 1 x 1 x 1 convolution of several channels on the CPU (the skips' projections, the head) is
     the matrix product it is, ``W (C_out x C_in) @ x (C_in x voxels)`` on every ``stride``-th
-    voxel: the cpu profile's head (8 -> 1 channels at full resolution) took 16 ms forward +
-    backward in oneDNN, 0.6 ms as a BLAS product; the 16 -> 8 skip 10.8 -> 8.1 ms.
+    voxel, which a BLAS product computes faster than oneDNN's convolution.
     The weights, their names and the checkpoints are those of ``nn.Conv3d``.
     """
 
@@ -157,8 +155,8 @@ def match_spatial(x: torch.Tensor, shape: Sequence[int]) -> torch.Tensor:
 def sampling_layout(feature_map: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
     """``feature_map`` (B, C, D, H, W) in the memory layout the point sampling of Eq. 3 reads
     fastest: on the CPU channels-last (the C values of a voxel side by side, so trilinear
-    interpolation of all channels at a point touches 8 cache lines, not 8 per channel; 3x faster
-    ``grid_sample`` forward on a 16 x 96 x 96 x 64 map), elsewhere unchanged. Same values, cast to
+    interpolation of all channels at a point touches 8 cache lines, not 8 per channel), elsewhere
+    unchanged. Same values, cast to
     ``dtype`` when given (in the same copy)."""
     if feature_map.device.type != "cpu":
         return feature_map if dtype is None else feature_map.to(dtype)
@@ -183,9 +181,9 @@ class ResidualUNet3D(nn.Module):
             round to bfloat16's 8-bit mantissa (accumulated in float32 by oneDNN / cuDNN).
         memory_format: ``"contiguous"`` (N, C, D, H, W) or ``"channels_last"`` (the convolution
             weights and the activations with the channels innermost). Same values to float
-            rounding; which is faster depends on the sizes (benchmarks/model_speed.py): on 2 CPU
-            cores in bfloat16 channels-last took the cpu profile's U-Net forward + backward from
-            ~0.12 to ~0.09 s but the paper-size forward from 4.1 to 5.7 s.
+            rounding; which is faster depends on the sizes (benchmarks/model_speed.py times both): on a
+            CPU in bfloat16, channels-last speeds up the cpu profile's small U-Net and slows the
+            paper-size one.
 
     ``forward(x)`` returns ``(logits, features)``: ``logits`` (B, out_channels, D, H, W) and
     ``features``, the maps the GNN may sample, coarse -> fine: ``features[0]`` is the bottleneck

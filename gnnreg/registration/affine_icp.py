@@ -1,4 +1,4 @@
-"""The classical floor of segmentation-based correspondence, "Affine ICP" (our baseline, issue 11):
+"""The classical floor of segmentation-based correspondence, "Affine ICP" (our baseline):
 the two vertebrae's surfaces fitted by the trimmed ICP of :func:`gnnreg.mesh.icp.fit_pose`
 (rigid -> similarity -> affine), points carried by that affine map alone -- no network, no
 deformation. Whatever the GNN's deformation adds must beat it.

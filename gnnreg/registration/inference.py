@@ -1,5 +1,5 @@
 """A trained model on an arbitrary CT: the crop preprocessing makes, the network, and the results
-in world millimetres of the user's ORIGINAL image (the DESIGN's rule for everything that leaves
+in world millimetres of the user's ORIGINAL image (the rule for everything that leaves
 the project).
 
 Crop. Exactly what :func:`data_modules.preprocess.prepare_case` plus the evaluation crop of

@@ -13,8 +13,8 @@ displacement of a source point if ``p`` coincides with one), and the point is fl
 :attr:`TransferResult.outside_hull`.
 
 Performance: the first query makes scipy compute a barycentric transform for every tetrahedron
-with one small LAPACK call each. With multithreaded OpenBLAS on a busy 2-core machine that took
-23 s for 10k source points (67k tetrahedra), against 0.5 s with ``OPENBLAS_NUM_THREADS=1``; set it
+with one small LAPACK call each. Multithreaded OpenBLAS makes that many times slower on a busy
+machine than ``OPENBLAS_NUM_THREADS=1``; set it
 (or limit threads with threadpoolctl) in evaluation processes. Later queries take milliseconds, so
 maps that share their source points share one :func:`triangulate` (``triangulation=``).
 """
@@ -98,8 +98,8 @@ class PiecewiseLinearInterpolator:
         differentiable in the destination points (the training-time landmark term)."""
         pts = as_points(np.asarray(points, dtype=np.float64).reshape(-1, 3), "points")
         # scipy's per-tetrahedron barycentric transforms (computed on the first query) are tiny
-        # LAPACK solves: multithreaded OpenBLAS made them 25 s instead of 0.05 s for a 1.6k-vertex
-        # mesh on a busy 2-core machine here, so BLAS runs on one thread for the query
+        # LAPACK solves, which multithreaded OpenBLAS slows down many times on a busy machine, so
+        # BLAS runs on one thread for the query
         with threadpool_limits(limits=1, user_api="blas"):
             simplex = self.tri.find_simplex(pts)
             inside = simplex >= 0

@@ -115,7 +115,7 @@ class DirectPairwiseMethod(GNNRegMethod):
 
 class PredictedSurfacePairwiseMethod(GNNRegMethod):
     """Pairwise registration without the fixed reference in between, image-only (our variant,
-    issue 11): the source's own predicted surface -- the reference deformed onto the source image
+    ours): the source's own predicted surface -- the reference deformed onto the source image
     -- is the network's input mesh for the target image (posed onto the target's U-Net mask first
     when the model has the pose stage), so a pair costs one network pass and carries one
     correspondence error instead of the two of the path through the reference."""

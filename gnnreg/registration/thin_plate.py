@@ -26,8 +26,8 @@ pair, so the same value smooths a 1.5k-vertex mesh and a 6k-vertex mesh of the s
 **Trusting the normals** (``tangential_weight`` w_t < 1, with the source's vertex ``normals``; our
 variant). A vertex pair's displacement is reliable across the surface and not along it: the mesh
 losses fit the surface, but a vertex can slide along it unseen (on held-out phantoms, projecting the
-deformed meshes onto the true surfaces removes only 0.13 of their 1.55 mm landmark TRE-pair: the rest is
-sliding). So each pair's misfit is weighted ``r^T W_i r`` with ``W_i = n_i n_i^T + w_t (I - n_i n_i^T)``:
+deformed meshes onto the true surfaces removes only a small part of their landmark TRE-pair: the rest
+is sliding). So each pair's misfit is weighted ``r^T W_i r`` with ``W_i = n_i n_i^T + w_t (I - n_i n_i^T)``:
 the normal part in full, the tangential part by w_t, and where the vertices slide the spline's
 smoothness decides (the sign of ``n_i`` does not matter). The three coordinates then couple, so the
 spline's kernel sits on ``centres`` source points (farthest-point samples; 0: all of them) and is fitted
@@ -217,8 +217,8 @@ class InverseConsistentTransfer:
     """The mean of two estimates of one map A -> B (our addition): ``forward`` (the spline fitted
     from A's points to B's) and the inverse of ``backward`` (the spline from B's points to A's).
     Each is fitted with its own source's normals and smoothing, and each carries part of the
-    vertex pairs' error in its own way; their mean is closer to the true map than either (validation:
-    TRE-pair 1.55 -> 1.51 mm and TRE-reference 1.44 -> 1.38 mm for one model, the landmarks alike).
+    vertex pairs' error in its own way; their mean is closer to the true map than either (on the
+    validation split, for TRE-pair, TRE-reference and the landmarks alike).
     Points whose inverse does not converge keep the forward estimate (``inverse_failed``)."""
 
     def __init__(self, forward: ThinPlateInterpolator, backward: ThinPlateInterpolator):
