@@ -18,15 +18,15 @@ centre). Per vertebra it prints
 
 The labels are not manual ground truth (TotalSegmentator's are its model's output; see SOURCE.md).
 
-Then the pairs of issue 11 (TotalSegmentator L1 -> L2, ..., L4 -> L5 and TPTBox L3 -> TotalSegmentator
+Then the real pairs (TotalSegmentator L1 -> L2, ..., L4 -> L5 and TPTBox L3 -> TotalSegmentator
 L3): TRE-pair (mm, mean over the 10 sub-region centroids) of Ours (pairwise through the reference,
-Sec. 2), of Affine ICP of the two U-Net masks' surfaces and of the two given masks' (issue 11's
+Sec. 2), of Affine ICP of the two U-Net masks' surfaces and of the two given masks' (the classical
 floor), of aligning the two given masks' centroids, and, where the NiftyReg binaries are installed
 (``make install-baselines``), of NiftyReg ``reg_f3d`` with SSD and with NMI between the two
 network crops (centres aligned, :class:`gnnreg.baselines.methods.NiftyRegMethod`, as in the
 evaluation; ``--no-niftyreg`` leaves them out). Each vertebra's 10 target points are the
 centroids of its ground-truth surface's vertices per sub-region, as for the phantoms; the labels come
-from the planes that ``gnnreg subregions propose`` proposes (:func:`data_modules.subregions.propose_labels`,
+from the planes that ``gnnreg subregions propose`` proposes (:func:`data_modules.subregion_planes.propose_labels`,
 unreviewed) on every vertebra alike, so the pairs compare like with like.
 Exits 0 with a note when the real data are absent.
 """
@@ -72,7 +72,7 @@ def case_record(case: RealCase):
     return CaseRecord(case.name, case.name, case.image, case.labels, label_names=dict(LABEL_NAMES[case.label_names]))
 
 
-#: the real pairs (source, target) as (case name, vertebra), issue 11
+#: the real pairs (source, target) as (case name, vertebra)
 PAIRS = [(("TotalSegmentator", f"L{i}"), ("TotalSegmentator", f"L{i + 1}")) for i in range(1, 5)] + [
     (("TPTBox", "L3"), ("TotalSegmentator", "L3"))]
 
@@ -122,7 +122,7 @@ def real_vertebra(model, labels, sample, seg) -> RealVertebra:
     """The ground truth and the model's outputs of one prepared real vertebra."""
     from data_modules.dataset import crop_item
     from data_modules.preprocess import SUBREGIONS, available_targets
-    from data_modules.subregions import propose_labels
+    from data_modules.subregion_planes import propose_labels
     from gnnreg.mesh import frames
     from gnnreg.model.pose_stage import surface_from_logits
 
@@ -151,7 +151,7 @@ def pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> list[dict]
     ``image_methods``: pairwise :class:`gnnreg.registration.methods.RegistrationMethod` s run on
     the two network crops (a column each, under the method's ``name``); ``phi``: Ours' interpolator
     (the model's :class:`gnnreg.registration.phi.Phi`; default the paper's)."""
-    from gnnreg.mesh import icp
+    from gnnreg.mesh import frames, icp
     from gnnreg.registration.correspondence import pairwise_through_reference
     from gnnreg.registration.phi import Phi
 
@@ -169,9 +169,9 @@ def pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> list[dict]
                "Ours": tre((phi or Phi())(src, dst, faces=s.seg.faces)(s.points).points, t.points)}
         if s.unet_surface is not None and t.unet_surface is not None:
             fit = icp.fit_pose(s.unet_surface[0], *t.unet_surface[:1], "affine", target_normals=t.unet_surface[1])
-            row["Affine ICP"] = tre(icp.apply(fit.affine, s.points), t.points)
+            row["Affine ICP"] = tre(frames.apply_affine(fit.affine, s.points), t.points)
         fit = icp.fit_pose(s.verts, t.verts, "affine", target_normals=t.normals)
-        row["Affine ICP (GT masks)"] = tre(icp.apply(fit.affine, s.points), t.points)
+        row["Affine ICP (GT masks)"] = tre(frames.apply_affine(fit.affine, s.points), t.points)
         row["centre alignment"] = tre(s.points + (t.centroid - s.centroid), t.points)
         for method in image_methods:
             row[method.name] = tre(method.pairwise(s.item, t.item)(s.points).points, t.points)

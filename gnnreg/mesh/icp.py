@@ -1,6 +1,6 @@
 """Classical pose of one surface onto another: trimmed, symmetric ICP, rigid -> similarity -> affine.
 
-Not in the paper (our pose stage, issue 11). Chamfer, normal and edge losses cannot see a surface
+Not in the paper (our pose stage). Chamfer, normal and edge losses cannot see a surface
 slide along itself, so a reference vertebra turned by 10-15 degrees or 15 % larger than its target is
 matched by sliding vertices rather than by turning and scaling the mesh. This module finds that
 global map first, by iterated closest points (Besl & McKay 1992) with a closed-form update per
@@ -11,9 +11,8 @@ iteration:
 
 Correspondences are symmetric (every source point to its nearest target point and every target
 point to its nearest moved source point), so the map cannot shrink the source into one part of the
-target. The closest points come from pykdtree's k-d tree (exact, as scipy's ``cKDTree``, which
-gave the same neighbours and distances on the pose stage's surfaces in 3-4x the time: the queries
-were two thirds of a fit). The worst ``trim`` fraction of each direction is
+target. The closest points come from pykdtree's k-d tree (:mod:`gnnreg.mesh.kdtree`: exact, as
+scipy's ``cKDTree``, and faster; the queries are most of a fit). The worst ``trim`` fraction of each direction is
 dropped (outlier blobs, a missing process). Several rotation starts about the centroid are tried
 with a short rigid fit, and the one with the lowest trimmed Chamfer distance is refined (the others
 too, best first, when its fit fails the checks below).
@@ -25,35 +24,14 @@ Units are the caller's (the checks are in millimetres, so give points in mm).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-
-def _load_kdtree():
-    """pykdtree's ``KDTree``. Its queries run in OpenMP. Once torch is loaded, they run in torch's
-    OpenMP runtime (torch loads it globally first) and follow torch's thread count, which a
-    DataLoader worker sets to 1. Loaded before torch, pykdtree uses a libgomp of its own, which
-    reads ``OMP_NUM_THREADS`` once, when it loads; that is set to one thread here. A process
-    forked from one whose OpenMP pool has run hangs in its next parallel region unless it runs one
-    thread (seen here with torch's own convolutions as with the queries)."""
-    saved = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = "1"
-    try:
-        from pykdtree.kdtree import KDTree
-    finally:
-        if saved is None:
-            del os.environ["OMP_NUM_THREADS"]
-        else:
-            os.environ["OMP_NUM_THREADS"] = saved
-    return KDTree
-
-
-KDTree = _load_kdtree()
-
+from gnnreg.mesh.frames import apply_affine
+from gnnreg.mesh.kdtree import KDTree
 
 #: the pose stages in order; ``centroid`` is the translation between the two centroids
 STAGES = ("centroid", "rigid", "similarity", "affine")
@@ -65,10 +43,6 @@ def homogeneous(linear: np.ndarray, translation: np.ndarray) -> np.ndarray:
     m[:3, :3] = linear
     m[:3, 3] = translation
     return m
-
-
-def apply(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ affine[:3, :3].T + affine[:3, 3]
 
 
 def umeyama(x: np.ndarray, y: np.ndarray, weights: np.ndarray | None = None, scaling: bool = True) -> np.ndarray:
@@ -170,17 +144,11 @@ class PoseChecks:
     ``scale_range``: the cube root of the determinant; ``max_anisotropy``: the ratio of the
     largest to the smallest singular value of the linear part.
 
-    The defaults catch gross failures only (measured, issue 11): a fit that fails a check is
-    replaced by a lower stage, down to centre alignment, and the GNN, trained on posed references,
-    does worse from centre alignment than from an imperfect pose. A 200-step phantom model's U-Net
-    masks (Dice 0.67-0.82) on 6 real lumbar vertebrae: accepting every geometrically plausible fit
-    took the deformed mesh's Dice from 0.667 to 0.718 (TotalSegmentator L1 0.52 -> 0.67, L5
-    0.42 -> 0.58); its fits there read residual 2.4-4.3 mm and overlap 0.32-0.66. On a held-out
-    phantom whose U-Net mask held surplus surface (target coverage 0.47, reference coverage 0.74)
-    the rejected affine fit lay 3.2 mm from the ground-truth surface's pose, the centre alignment
-    it fell back to 10.2 mm (that vertebra's TRE-reference: 10.2 mm). Earlier thresholds, 4 mm and
-    an overlap of 0.6 then 0.5 on the target side alone, rejected both kinds of fit. The rotation,
-    scale and anisotropy bounds are what keep an ICP off a wrong minimum.
+    The defaults catch gross failures only: a fit that fails a check is replaced by a lower stage,
+    down to centre alignment, and the GNN, trained on posed references, does worse from centre
+    alignment than from an imperfect pose. Residual and overlap bounds tight enough to reject
+    imperfect fits on poor masks (a real CT, surplus surface in a U-Net mask) made the pose worse,
+    not better; the rotation, scale and anisotropy bounds are what keep an ICP off a wrong minimum.
     """
 
     max_residual_mm: float = 6.0
@@ -279,7 +247,7 @@ def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: KDTree, tr
 def _icp(src, tgt, tgt_normals, tgt_tree, affine, stage, iterations, trim, tol=1e-4):
     prev = np.inf  # stops when the trimmed Chamfer distance changes by less than tol (relative)
     for _ in range(int(iterations)):
-        moved = apply(affine, src)
+        moved = apply_affine(affine, src)
         idx, y, n, cost = _pairs(moved, tgt, tgt_normals, tgt_tree, trim)
         affine = solve_increment(moved[idx], y, n, stage) @ affine
         if stage != "affine":  # keep the composed map exactly in its group
@@ -307,7 +275,7 @@ def surface_overlap(d_fwd: np.ndarray, d_bwd: np.ndarray, overlap_mm: float) -> 
 
 
 def _score(src, tgt, tgt_tree, affine, trim, overlap_mm):
-    moved = apply(affine, src)
+    moved = apply_affine(affine, src)
     d_fwd, _ = tgt_tree.query(moved)
     d_bwd, _ = KDTree(moved).query(tgt)
     residual = 0.5 * (d_fwd[_kept(d_fwd, trim)].mean() + d_bwd[_kept(d_bwd, trim)].mean())
@@ -354,8 +322,7 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     with the lowest residual among ties. The report names the start used, and what was rejected
     from the best one. A poor mask's surface (a real CT unlike the training data) can hold a
     wrong minimum that scores best after the short rigid fits. The chain from another start may
-    then reach the right one, which a lower stage of the wrong chain does not: seen on a real
-    L1, 12.7 mm off the given surface's pose, against 3.5 mm from another start.
+    then reach the right one, which a lower stage of the wrong chain does not (seen on a real L1).
     """
     if mode not in MODES:
         raise ValueError(f"pose mode: expected one of {MODES}, got {mode!r}")

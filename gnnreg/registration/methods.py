@@ -1,7 +1,7 @@
 """The one interface every registration method of the evaluation implements.
 
 A method registers the fixed reference (the reference vertebra's crop and its mesh) to a target
-vertebra, and one target vertebra to another. Evaluation (:mod:`gnnreg.evaluation.runner`) only
+vertebra, and one target vertebra to another. Evaluation (:mod:`gnnreg.evaluation.protocol`) only
 talks to this interface, so "Ours", NiftyReg, VoxelMorph and WeaklySup are measured by the same
 code.
 
@@ -41,7 +41,7 @@ def affine_transfer(affine: np.ndarray) -> PointTransfer:
 
     def transfer(points: np.ndarray) -> TransferResult:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return TransferResult(pts @ affine[:3, :3].T + affine[:3, 3], np.zeros(len(pts), dtype=bool))
+        return TransferResult(frames.apply_affine(affine, pts), np.zeros(len(pts), dtype=bool))
 
     return transfer
 
