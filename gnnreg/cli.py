@@ -35,6 +35,15 @@ def _fail(exc: Exception) -> int:
     return 2
 
 
+def _disk_full(exc: OSError) -> int:
+    """A full disk met by a writer outside :mod:`gnnreg.atomic` (a library's own file): one line too."""
+    import errno
+
+    if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+        raise exc
+    return _fail(f"{exc.filename or 'a file'}: no space left on device")
+
+
 def _usage() -> str:
     lines = ["usage: gnnreg <command> [options]", "", "Lightning commands (LightningCLI):"]
     lines += [f"  {c:<10} see 'gnnreg {c} --help'" for c in LIGHTNING_SUBCOMMANDS]
@@ -59,8 +68,10 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             run_lightning([command, *rest])
-        except DataError as exc:  # bad data found while preparing or loading: one line, no traceback
+        except DataError as exc:  # bad data, an unreadable checkpoint, a full disk: one line, no traceback
             return _fail(exc)
+        except OSError as exc:
+            return _disk_full(exc)
         except RunInterrupted:
             print(f"error: gnnreg {command} interrupted by SIGTERM; resume a fit from its last periodic "
                   "checkpoint with --ckpt_path last", file=sys.stderr)
@@ -87,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         return SIGTERM_STATUS
     except (DataError, FileNotFoundError, ValueError) as exc:
         return _fail(exc)
+    except OSError as exc:
+        return _disk_full(exc)
 
 
 def lightning_main() -> int:

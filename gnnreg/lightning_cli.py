@@ -128,9 +128,48 @@ class GNNRegCLI(LightningCLI):
         configured = trainer_cfg.get("callbacks") or []
         configured = [configured] if isinstance(configured, Callback) else list(configured)
         kwargs["callbacks"] = configured + callbacks
+        kwargs["plugins"] = _with_safe_checkpoint_io(trainer_cfg.get("plugins"))
         trainer = super().instantiate_trainer(**kwargs)
         torch_settings()
         return trainer
+
+
+    def before_fit(self) -> None:
+        self.check_ckpt_path(resume=True)
+
+    def before_validate(self) -> None:
+        self.check_ckpt_path(resume=False)
+
+    before_test = before_predict = before_validate
+
+    def check_ckpt_path(self, resume: bool) -> None:
+        """``--ckpt_path last`` or a file: a fit resumes from the newest readable checkpoint
+        (:func:`gnnreg.checkpoint_io.resume_checkpoint`: an unreadable one is passed over with one
+        warning); validate/test/predict refuse an unreadable one. No readable one: a
+        :class:`~gnnreg.checkpoint_io.CheckpointError` (``gnnreg`` prints it as one line, exit 2)."""
+        from gnnreg.checkpoint_io import read_checkpoint, resume_checkpoint
+
+        cfg = self.config_init[self.subcommand]
+        ckpt = cfg.get("ckpt_path")
+        if ckpt is None or ckpt in ("best", "hpc", "registry") or "://" in str(ckpt):
+            return
+        folder = Path(self.config[self.subcommand]["run_dir"]) / "checkpoints"
+        if resume:
+            found = resume_checkpoint(ckpt, folder)
+            cfg["ckpt_path"] = None if found is None else str(found)
+        else:
+            read_checkpoint(folder / "last.ckpt" if ckpt == "last" else ckpt)
+
+
+def _with_safe_checkpoint_io(plugins) -> list:
+    """The Trainer's plugins with :class:`gnnreg.checkpoint_io.SafeCheckpointIO` unless one of them is a
+    ``CheckpointIO`` already."""
+    from lightning.fabric.plugins import CheckpointIO
+
+    from gnnreg.checkpoint_io import SafeCheckpointIO
+
+    plugins = [] if plugins is None else [plugins] if not isinstance(plugins, list | tuple) else list(plugins)
+    return plugins if any(isinstance(p, CheckpointIO) for p in plugins) else [*plugins, SafeCheckpointIO()]
 
 
 def torch_settings() -> None:

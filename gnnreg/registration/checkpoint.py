@@ -9,16 +9,14 @@ from pathlib import Path
 
 
 def load_module(path: str | Path):
-    """A LightningModule from a checkpoint alone (its class is recorded in the checkpoint)."""
-    import torch
+    """A LightningModule from a checkpoint alone (its class is recorded in the checkpoint); a missing
+    file is a FileNotFoundError, an unreadable one a :class:`gnnreg.checkpoint_io.CheckpointError`."""
+    from gnnreg.checkpoint_io import read_checkpoint
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 -- torch raises many types for a corrupt file
-        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    ckpt = read_checkpoint(path)
     cls_path = ckpt.get("module_class")
     if cls_path is None:
         raise ValueError(f"{path}: checkpoint has no 'module_class' (not written by gnnreg)")
