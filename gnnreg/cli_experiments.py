@@ -1,6 +1,7 @@
 """``gnnreg experiment``: the ablation and baseline runs behind Table 3 and the appendix TRE tables.
 
-    gnnreg experiment run NAME --profile P --seed S     fit + evaluate one run (skips a finished one)
+    gnnreg experiment run NAME --profile P --seed S     fit + evaluate one run (skips a finished one,
+                                                         waits for one another runner holds)
     gnnreg experiment all --profile P [--seeds 0 1] [--only NAME ...]   every ablation and baseline
     gnnreg experiment aggregate --profile P             the tables from every finished run
     gnnreg experiment list                               the experiment names and their row labels
@@ -77,10 +78,11 @@ def _dispatch(args) -> int:
         for name, exp in EXPERIMENTS.items():
             print(f"{name:<22} {exp.label:<22} {exp.group:<9} {' '.join(exp.configs) or '--niftyreg ' + exp.niftyreg}")
         return 0
-    from gnnreg.experiments.runner import SIGTERM_STATUS, RunInterrupted, RunSettings, run_all, run_experiment
+    from gnnreg.experiments.runner import SIGTERM_STATUS, RunInterrupted, RunSettings, run_all, run_or_wait
 
     settings = RunSettings(profile=args.profile, data_root=args.data_root, cache_dir=args.cache_dir,
-                           results=args.results, wandb=not args.no_wandb, n_pairs=getattr(args, "n_pairs", None))
+                           results=args.results, wandb=not args.no_wandb, n_pairs=getattr(args, "n_pairs", None),
+                           claim_stale_after=args.claim_stale_after)
     if args.action == "aggregate":
         from gnnreg.experiments.aggregate import aggregate
 
@@ -88,7 +90,7 @@ def _dispatch(args) -> int:
         return 0
     if args.action == "run":
         try:
-            run_experiment(args.name, args.seed, settings)
+            run_or_wait(args.name, args.seed, settings)  # a run another runner holds: waited for
         except RuntimeError as exc:  # a failed or SIGTERM-stopped fit/evaluate, or NiftyReg not installed
             print(f"error: {exc}", file=sys.stderr)
             return SIGTERM_STATUS if isinstance(exc, RunInterrupted) else 1

@@ -13,8 +13,11 @@ paper's tables, under ``<results>/<profile>/tables/`` as Markdown, LaTeX and CSV
 Dice and TRE-reference against the training step (from its runs' ``metrics.csv``, one line per seed,
 centre alignment on the same validation crops dashed): the evidence its step budget converged.
 
-``runs_used.json`` lists every run folder used (experiment, label, seed, git commits) and every
-planned run that had no ``DONE``. The tables are also logged to a wandb run (``aggregate-<profile>``,
+Only runs marked ``DONE`` are read (a run being fitted or evaluated by a runner, or one a killed runner
+left, has none). ``runs_used.json`` lists every run folder used (experiment, label, seed, git commits),
+and under ``left_out`` every planned run and every run folder without ``DONE``, with why (claimed by a
+runner, fitted but not evaluated, fit not finished, not run); the same list is printed.
+The tables are also logged to a wandb run (``aggregate-<profile>``,
 offline unless ``WANDB_MODE`` says otherwise) as ``wandb.Table``s, formatted and numeric, with one
 bar chart per Table 3 column (TRE-reference, TRE-pair, HD, ASSD, Dice by method) for the dashboard.
 """
@@ -31,10 +34,10 @@ import pandas as pd
 from gnnreg.atomic import atomic_write
 from gnnreg.evaluation.tables import Table, build_table, table_ablation, table_tre, write_table
 from gnnreg.experiments.registry import ABLATIONS, BASELINES, EXPERIMENTS, PROFILES, get_profile
-from gnnreg.experiments.runner import DONE, planned_runs
+from gnnreg.experiments.runner import DONE, FIT_DONE, planned_runs
 
-__all__ = ["FinishedRun", "aggregate", "build_tables", "convergence_figures", "finished_runs", "load_metrics",
-           "validation_curves"]
+__all__ = ["FinishedRun", "aggregate", "build_tables", "convergence_figures", "finished_runs", "left_out",
+           "load_metrics", "validation_curves"]
 
 _TABLE3_KEYS = ("tre_reference", "tre_pair", "HD", "ASSD", "Dice")
 _COLUMNS = {"tre_reference": "TRE-reference", "tre_pair": "TRE-pair", "HD": "HD", "ASSD": "ASSD", "Dice": "Dice"}
@@ -161,12 +164,29 @@ def convergence_figures(runs: list[FinishedRun], out: Path) -> list[Path]:
     return paths
 
 
-def _planned_missing(profile: str, runs: list[FinishedRun]) -> list[str]:
-    """Runs ``all`` plans for the seeds seen that have no ``DONE``."""
+def left_out(profile: str, profile_dir: Path, runs: list[FinishedRun]) -> dict[str, str]:
+    """``{"<name>/seed<k>": why}`` for the runs ``all`` plans for the seeds seen and the run folders on
+    disk that have no ``DONE``."""
     have = {(r.name, r.seed) for r in runs}
     spec = get_profile(profile) if profile in PROFILES else None
     plan = planned_runs(sorted({r.seed for r in runs}), baseline_seeds=spec.baseline_seeds if spec else None)
-    return [f"{name}/seed{seed}" for name, seed in plan if (name, seed) not in have]
+    on_disk = [(name, int(f.name[4:])) for name in EXPERIMENTS for f in sorted((profile_dir / name).glob("seed*"))
+               if f.name[4:].isdigit() and f.is_dir()]
+    keys = dict.fromkeys((n, s) for n, s in [*plan, *on_disk] if (n, s) not in have)
+    return {f"{n}/seed{s}": _why_not_done(profile_dir / n / f"seed{s}") for n, s in keys}
+
+
+def _why_not_done(folder: Path) -> str:
+    from gnnreg.experiments.claim import describe, read_claim
+
+    claim = read_claim(folder)
+    if claim is not None:
+        return f"running: claimed by {describe(claim)}"
+    if (folder / FIT_DONE).is_file():
+        return f"fitted but not evaluated (no {DONE})"
+    if any((folder / "checkpoints").glob("*.ckpt")):
+        return f"fit not finished (no {FIT_DONE})"
+    return "not run" if not folder.is_dir() else f"started, nothing finished (no {DONE})"
 
 
 def aggregate(profile: str, results: str | Path = "results", wandb: bool = True, log=print) -> dict[str, Table]:
@@ -189,16 +209,17 @@ def aggregate(profile: str, results: str | Path = "results", wandb: bool = True,
                   "fit_git_commit": r.done.get("fit_git_commit"), "fit_git_dirty": r.done.get("fit_git_dirty"),
                   "evaluate_git_commit": r.done.get("evaluate_git_commit"),
                   "configs": r.done.get("configs")} for r in runs],
-        "missing": _planned_missing(profile, runs),
+        "left_out": left_out(profile, profile_dir, runs),
         "tables": sorted(tables),
         "figures": [str(p.relative_to(profile_dir)) for p in figures],
     }
+    used["missing"] = list(used["left_out"])
     with atomic_write(profile_dir / "runs_used.json") as tmp:
         tmp.write_text(json.dumps(used, indent=2))
     for stem, table in tables.items():
         log(f"\n## {stem}\n\n{table.caption}\n\n{table.to_markdown()}")
-    if used["missing"]:
-        log(f"missing runs (not in the tables): {', '.join(used['missing'])}")
+    if used["left_out"]:
+        log("left out of the tables (no DONE): " + ", ".join(f"{k} ({why})" for k, why in used["left_out"].items()))
     if wandb:
         _log_wandb(profile, profile_dir, tables, used)
     if figures:

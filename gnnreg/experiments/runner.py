@@ -7,8 +7,12 @@ The run folder is both the LightningCLI run folder (``config.yaml``, ``run_info.
 
 * ``DONE`` (JSON, written atomically and last): the run is finished and is skipped from then on;
 * ``FIT_DONE``: training finished, only the evaluation is (re)done;
-* ``checkpoints/last.ckpt`` without ``FIT_DONE``: a killed fit, resumed with ``--ckpt_path last``
-  at the same step and schedule position.
+* ``checkpoints/*.ckpt`` without ``FIT_DONE``: a killed fit, resumed with ``--ckpt_path last``
+  at the same step and schedule position (from the newest readable checkpoint, see
+  :mod:`gnnreg.checkpoint_io`);
+* ``CLAIM`` (:mod:`gnnreg.experiments.claim`): a runner is working on the run. Another runner skips it
+  and comes back to it after its other runs (``all``), or waits for it (``run``), and takes over a claim
+  whose runner is gone.
 
 The fit is ``gnnreg fit --config configs/<profile>.yaml [--config configs/experiments/<profile>.yaml]
 --config <experiment overrides> [--config configs/experiments/<profile>/<name>.yaml]
@@ -42,10 +46,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from gnnreg.atomic import atomic_dir, atomic_write
+from gnnreg.experiments.claim import DEFAULT_STALE_AFTER_S, Claim, RunClaimed, describe
 from gnnreg.experiments.registry import ABLATIONS, BASELINES, Experiment, Profile, get, get_profile
 
 __all__ = ["SIGTERM_STATUS", "RunInterrupted", "RunSettings", "add_location_arguments", "ensure_data",
-           "evaluate_options", "fit_args", "planned_runs", "run_all", "run_experiment", "run_folder", "run_lightning"]
+           "evaluate_options", "fit_args", "planned_runs", "run_all", "run_experiment", "run_folder", "run_lightning",
+           "run_or_wait"]
 
 DONE, FIT_DONE = "DONE", "FIT_DONE"
 
@@ -61,6 +67,7 @@ class RunSettings:
     results: Path | None = None
     wandb: bool = True
     n_pairs: int | None = None   #: default: the profile's (paper: 100)
+    claim_stale_after: float = DEFAULT_STALE_AFTER_S  #: seconds without heartbeat before a claim is taken over
     log: Callable[[str], None] = field(default=lambda msg: print(msg, flush=True))
 
     def __post_init__(self):
@@ -86,6 +93,9 @@ def add_location_arguments(parser) -> None:
                         help="sample cache (default: $GNNREG_CACHE_DIR or the profile's data.cache_dir)")
     parser.add_argument("--results", type=Path, default=None,
                         help="results root (default: $GNNREG_RESULTS or results)")
+    parser.add_argument("--claim-stale-after", type=float, default=DEFAULT_STALE_AFTER_S, metavar="SECONDS",
+                        help="take over a run folder's claim after this long without its runner's heartbeat "
+                             f"(default: {DEFAULT_STALE_AFTER_S:g})")
 
 
 def run_folder(settings: RunSettings, name: str, seed: int) -> Path:
@@ -177,15 +187,10 @@ def _cli(args: list[str]) -> None:
 
 def _evaluate(options: dict) -> None:
     """:func:`gnnreg.experiments.evaluate.run_evaluation`, printing what ``gnnreg evaluate`` prints;
-    bad input raises a RuntimeError (a failed run, as a failed fit)."""
-    from data_modules.errors import DataError
+    bad input (an unreadable checkpoint included) raises its one-line error."""
     from gnnreg.experiments.evaluate import print_report, run_evaluation
 
-    try:
-        print_report(run_evaluation(**options), options["out"])
-    except (DataError, FileNotFoundError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise RuntimeError(f"evaluation of {options['out']} failed: {exc}") from exc
+    print_report(run_evaluation(**options), options["out"])
 
 
 def _json(path: Path) -> dict:
@@ -202,18 +207,47 @@ def _mark(path: Path, payload: dict) -> None:
 
 def run_experiment(name: str, seed: int, settings: RunSettings) -> str:
     """Fit and evaluate one experiment for one seed; returns ``"skipped"`` (DONE already there) or
-    ``"done"``. Raises on failure (the folder keeps what is needed to resume)."""
-    exp = get(name)
+    ``"done"``. Raises :class:`~gnnreg.experiments.claim.RunClaimed` when another runner holds the
+    folder, and on failure (the folder keeps what is needed to resume)."""
     folder = run_folder(settings, name, seed)
     tag = f"{settings.profile}/{name}/seed{seed}"
     if (folder / DONE).is_file():
         settings.log(f"[skip] {tag} ({DONE} exists)")
         return "skipped"
     ensure_data(settings)
-    folder.mkdir(parents=True, exist_ok=True)
+    with Claim.acquire(folder, settings.claim_stale_after, warn=settings.log):
+        if (folder / DONE).is_file():  # finished by the runner that held it a moment ago
+            settings.log(f"[skip] {tag} ({DONE} exists)")
+            return "skipped"
+        _fit_and_evaluate(name, seed, settings, folder, tag)
+    settings.log(f"[done] {tag}")
+    return "done"
+
+
+def run_or_wait(name: str, seed: int, settings: RunSettings) -> str:
+    """:func:`run_experiment`, waiting while another runner holds the run (said once), then running it
+    or skipping it when that runner finished it."""
+    said = False
+    while True:
+        try:
+            return run_experiment(name, seed, settings)
+        except RunClaimed as exc:
+            if not said:
+                settings.log(f"[claimed] {settings.profile}/{name}/seed{seed} by {describe(exc.holder)}: waiting "
+                             f"for it (taken over after {settings.claim_stale_after:g} s without heartbeat)")
+                said = True
+            time.sleep(min(5.0, max(0.05, settings.claim_stale_after / 10)))
+
+
+def _has_checkpoint(folder: Path) -> bool:
+    return any(not p.name.startswith(".") for p in (folder / "checkpoints").glob("*.ckpt"))
+
+
+def _fit_and_evaluate(name: str, seed: int, settings: RunSettings, folder: Path, tag: str) -> None:
+    exp = get(name)
     timings = {}
     if exp.trains and not (folder / FIT_DONE).is_file():
-        resume = (folder / "checkpoints" / "last.ckpt").is_file()
+        resume = _has_checkpoint(folder)
         settings.log(f"[{'resume' if resume else 'fit'}] {tag}")
         t0 = time.perf_counter()
         _cli(fit_args(exp, settings, seed, folder, resume))
@@ -240,8 +274,6 @@ def run_experiment(name: str, seed: int, settings: RunSettings) -> str:
         "evaluate_seconds": timings["evaluate_seconds"],
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
     })
-    settings.log(f"[done] {tag}")
-    return "done"
 
 
 def planned_runs(seeds: Sequence[int], only: Sequence[str] | None = None,
@@ -260,18 +292,24 @@ def planned_runs(seeds: Sequence[int], only: Sequence[str] | None = None,
 
 def run_all(settings: RunSettings, seeds: Sequence[int] = (0, 1), only: Sequence[str] | None = None) -> dict:
     """Run every planned experiment in order, continuing past failures but stopping at a SIGTERM
-    (that run is ``"interrupted"``, the later ones are not attempted). Returns
+    (that run is ``"interrupted"``, the later ones are not attempted). A run another runner holds is
+    skipped, and come back to after the others (:func:`run_or_wait`). Returns
     ``{"<name>/seed<k>": "done" | "skipped" | "failed" | "unavailable" | "interrupted"}`` ("unavailable": the NiftyReg
     binaries are not installed -- ``make install-baselines``)."""
+    from data_modules.errors import DataError
     from gnnreg.baselines.niftyreg import NiftyRegNotFound
 
     if not seeds:
         raise ValueError("--seeds: give at least one seed")
     status = {}
-    for name, seed in planned_runs(seeds, only, settings.spec.baseline_seeds):
+    queue = [(run, False) for run in planned_runs(seeds, only, settings.spec.baseline_seeds)]
+    for (name, seed), wait in queue:  # a run another runner holds goes to the end, to be waited for there
         key = f"{name}/seed{seed}"
         try:
-            status[key] = run_experiment(name, seed, settings)
+            status[key] = (run_or_wait if wait else run_experiment)(name, seed, settings)
+        except RunClaimed as exc:
+            settings.log(f"[claimed] {settings.profile}/{key} by {describe(exc.holder)}: coming back to it at the end")
+            queue.append(((name, seed), True))
         except NiftyRegNotFound as exc:
             settings.log(f"[unavailable] {key}: {exc}")
             status[key] = "unavailable"
@@ -279,6 +317,9 @@ def run_all(settings: RunSettings, seeds: Sequence[int] = (0, 1), only: Sequence
             settings.log(f"[interrupted] {key}: {exc}; re-run the same command to resume")
             status[key] = "interrupted"
             break
+        except (DataError, FileNotFoundError) as exc:  # bad input: its one line, no traceback
+            settings.log(f"[failed] {key}: error: {exc}")
+            status[key] = "failed"
         except Exception:  # noqa: BLE001 -- one failed run must not stop the others
             settings.log(f"[failed] {key}:\n{traceback.format_exc()}")
             status[key] = "failed"
