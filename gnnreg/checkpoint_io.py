@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -118,16 +119,24 @@ def _candidates(named: Path | None, folder: Path) -> list[Path]:
     return [p for p in first if p.is_file()] + rest
 
 
+def _newest_last(folder: Path) -> Path:
+    """``last.ckpt``, or the newest ``last-v<k>.ckpt`` where Lightning versioned it (as its own
+    ``--ckpt_path last`` picks)."""
+    lasts = [p for p in folder.glob("last*.ckpt") if re.fullmatch(r"last(-v?\d+)?\.ckpt", p.name)]
+    return max(lasts, key=lambda p: p.stat().st_mtime) if lasts else folder / "last.ckpt"
+
+
 def resume_checkpoint(ckpt_path: str | Path, folder: str | Path,
                       warn: Callable[[str], None] | None = None) -> Path | None:
-    """The checkpoint a fit resumes from, for ``--ckpt_path`` ``ckpt_path`` (``"last"``: ``folder/last.ckpt``;
+    """The checkpoint a fit resumes from, for ``--ckpt_path`` ``ckpt_path`` (``"last"``: ``folder/last.ckpt``
+    or its newest version;
     or a file): the first readable one of :func:`_candidates`. Unreadable ones passed over get one
     warning line (``warn``, default: stderr) naming them, why, and which file and global step the fit goes
     on from. None: ``"last"`` and no checkpoint at all (a fresh start). No readable one: a
     :class:`CheckpointError` naming the requested file."""
     warn = warn or (lambda msg: print(msg, file=sys.stderr, flush=True))
     folder = Path(folder)
-    named = folder / "last.ckpt" if str(ckpt_path) == "last" else Path(ckpt_path)
+    named = _newest_last(folder) if str(ckpt_path) == "last" else Path(ckpt_path)
     candidates = _candidates(named, named.parent if str(ckpt_path) != "last" else folder)
     if not candidates:
         if str(ckpt_path) == "last":

@@ -90,7 +90,8 @@ class GNNRegCLI(LightningCLI):
         """One run folder for gnnreg and Lightning. ``--trainer.default_root_dir DIR`` makes DIR the run
         folder (over a config file's ``run_dir``) unless ``--run_dir`` is typed too with another
         folder, which is refused with one line (exit 2); without either, ``runs/default``."""
-        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        sub = self.config.get("subcommand")
+        cfg = self.config[sub] if sub else self.config
         run_dir, root = cfg.get("run_dir"), cfg["trainer"].get("default_root_dir")
         if root is not None and run_dir is not None and self._run_dir_typed and Path(root) != Path(run_dir):
             print(f"error: --trainer.default_root_dir {root} and --run_dir {run_dir} differ: gnnreg writes a run "
@@ -134,31 +135,39 @@ class GNNRegCLI(LightningCLI):
         return trainer
 
 
-    def before_fit(self) -> None:
-        self.check_ckpt_path(resume=True)
+    def _parse_ckpt_path(self) -> None:
+        """Check ``--ckpt_path`` before Lightning reads the checkpoint's hyperparameters from it."""
+        sub = self.config.get("subcommand")
+        if sub:
+            self.resolve_run_dir()
+            self._ckpt_path = self.check_ckpt_path(self.config[sub], resume=sub == "fit")
+        super()._parse_ckpt_path()
 
-    def before_validate(self) -> None:
-        self.check_ckpt_path(resume=False)
+    def _use_checked_ckpt_path(self) -> None:
+        self.config_init[self.subcommand]["ckpt_path"] = self._ckpt_path
 
-    before_test = before_predict = before_validate
+    before_fit = before_validate = before_test = before_predict = _use_checked_ckpt_path
 
-    def check_ckpt_path(self, resume: bool) -> None:
-        """``--ckpt_path last`` or a file: a fit resumes from the newest readable checkpoint
-        (:func:`gnnreg.checkpoint_io.resume_checkpoint`: an unreadable one is passed over with one
-        warning); validate/test/predict refuse an unreadable one. No readable one: a
-        :class:`~gnnreg.checkpoint_io.CheckpointError` (``gnnreg`` prints it as one line, exit 2)."""
+    @staticmethod
+    def check_ckpt_path(cfg, resume: bool) -> str | None:
+        """The ``ckpt_path`` to run with. ``--ckpt_path last`` or a file: a fit resumes from the newest
+        readable checkpoint (:func:`gnnreg.checkpoint_io.resume_checkpoint`: an unreadable one is passed
+        over with one warning; a file passed over is replaced in ``cfg`` too); validate/test/predict refuse
+        an unreadable one. No readable one: a :class:`~gnnreg.checkpoint_io.CheckpointError` (``gnnreg``
+        prints it as one line, exit 2)."""
         from gnnreg.checkpoint_io import read_checkpoint, resume_checkpoint
 
-        cfg = self.config_init[self.subcommand]
         ckpt = cfg.get("ckpt_path")
         if ckpt is None or ckpt in ("best", "hpc", "registry") or "://" in str(ckpt):
-            return
-        folder = Path(self.config[self.subcommand]["run_dir"]) / "checkpoints"
-        if resume:
-            found = resume_checkpoint(ckpt, folder)
-            cfg["ckpt_path"] = None if found is None else str(found)
-        else:
+            return ckpt
+        folder = Path(cfg["run_dir"]) / "checkpoints"
+        if not resume:
             read_checkpoint(folder / "last.ckpt" if ckpt == "last" else ckpt)
+            return ckpt
+        found = resume_checkpoint(ckpt, folder)
+        if ckpt != "last" and found is not None:
+            cfg["ckpt_path"] = str(found)
+        return None if found is None else str(found)
 
 
 def _with_safe_checkpoint_io(plugins) -> list:
