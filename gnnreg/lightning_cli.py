@@ -21,7 +21,7 @@ from pathlib import Path
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import CSVLogger
 
 PACKAGES = ("torch", "lightning", "torch-geometric", "trimesh", "numpy", "scipy", "scikit-image",
@@ -62,6 +62,20 @@ class RunInfo(Callback):
             self.run_dir.mkdir(parents=True, exist_ok=True)
             with atomic_write(self.run_dir / "run_info.json") as tmp:
                 tmp.write_text(json.dumps(run_info(self.seed) | {"stage": stage}, indent=2))
+
+
+class AtomicSaveConfig(SaveConfigCallback):
+    """Lightning's ``config.yaml`` in the run folder, written atomically (:func:`gnnreg.atomic.atomic_write`)
+    as every file gnnreg writes: a full disk leaves the config of the previous run intact."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs | {"save_to_log_dir": False})
+
+    def save_config(self, trainer, pl_module, stage) -> None:  # called on the global-zero process only
+        from gnnreg.atomic import atomic_write
+
+        with atomic_write(Path(trainer.default_root_dir) / self.config_filename) as tmp:
+            self.parser.save(self.config, str(tmp), skip_none=False, overwrite=True, multifile=self.multifile)
 
 
 DEFAULT_RUN_DIR = "runs/default"
@@ -200,5 +214,6 @@ def run_lightning_cli(args: list[str]) -> GNNRegCLI:
         args = None  # LightningCLI reads sys.argv itself (and warns when given both)
     return GNNRegCLI(
         L.LightningModule, L.LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
-        args=args, save_config_kwargs={"overwrite": True}, auto_configure_optimizers=False,
+        args=args, save_config_callback=AtomicSaveConfig, save_config_kwargs={"overwrite": True},
+        auto_configure_optimizers=False,
     )

@@ -160,10 +160,10 @@ DRIVER = textwrap.dedent('''
 
 
 def test_sigkill_during_a_checkpoint_write_leaves_a_loadable_last(phantom_root, fitted, tmp_path):
-    """The fit is killed while writing its step-6 checkpoint (half of its bytes written) over the step-3
-    ``last.ckpt``. Its temporary files go to another file system where there is one (``TMPDIR``), as a
+    """A fit resumed at step 6 is killed while writing its step-9 checkpoint (half of its bytes written) over
+    the step-6 ``last.ckpt``. Its temporary files go to another file system where there is one (``TMPDIR``), as a
     tmpfs ``/tmp`` beside a disk holding the runs would."""
-    run, flag = tmp_path / "run", tmp_path / "paused"
+    run, flag = copy_run(fitted, tmp_path / "run"), tmp_path / "paused"
     (tmp_path / "driver.py").write_text(DRIVER)
     env = os.environ | {"WANDB_MODE": "offline", "PYTHONPATH": str(ROOT)}
     shm = Path("/dev/shm")
@@ -172,7 +172,7 @@ def test_sigkill_during_a_checkpoint_write_leaves_a_loadable_last(phantom_root, 
         tmpdir.mkdir(exist_ok=True)
         env["TMPDIR"] = str(tmpdir)
     cmd = [sys.executable, str(tmp_path / "driver.py"), str(run / "checkpoints"), str(flag),
-           *fit_args(phantom_root, fitted / "cache", run, "--trainer.max_steps", "9")]
+           *fit_args(phantom_root, fitted / "cache", run, "--trainer.max_steps", "9"), "--ckpt_path", "last"]
     with open(tmp_path / "stderr.txt", "w") as stderr:
         proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=stderr)
         deadline = time.time() + 120
@@ -183,7 +183,7 @@ def test_sigkill_during_a_checkpoint_write_leaves_a_loadable_last(phantom_root, 
     if env.get("TMPDIR"):
         shutil.rmtree(env["TMPDIR"], ignore_errors=True)
     assert flag.exists(), "the checkpoint write was never reached: " + (tmp_path / "stderr.txt").read_text()[-3000:]
-    assert step_of(run / "checkpoints" / "last.ckpt") == 3
+    assert step_of(run / "checkpoints" / "last.ckpt") == 6
     from gnnreg.checkpoint_io import resume_checkpoint
 
     assert resume_checkpoint("last", run / "checkpoints", warn=pytest.fail) == run / "checkpoints" / "last.ckpt"

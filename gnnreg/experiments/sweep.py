@@ -4,9 +4,9 @@ LightningCLI has no wandb-sweep integration (a sweep hands its parameters over a
 arguments or through ``wandb.config``, neither of which names a LightningCLI config), so the sweep
 does not parametrise ``gnnreg fit`` directly. Its parameters are the experiment ``name`` and the
 ``seed`` (and optionally the ``profile``); this module resolves them to the same
-:func:`gnnreg.experiments.runner.run_experiment` that ``gnnreg experiment run`` uses, so a sweep run
-and a ``make ablation-all`` run of the same (name, seed) write the same folder and skip each other's
-finished work.
+:func:`gnnreg.experiments.runner.run_or_wait` that ``gnnreg experiment run`` uses, so a sweep run
+and a ``make ablation-all`` run of the same (name, seed) write the same folder, skip each other's
+finished work and wait for each other's claimed run.
 
 Parameters come from the command line (the sweep's ``command`` passes ``${args}``, i.e.
 ``--name=ours --seed=0``) or, when a name is missing and the process was started by ``wandb agent``
@@ -23,7 +23,7 @@ import os
 from pathlib import Path
 
 from gnnreg.experiments.registry import EXPERIMENTS, PROFILES, get
-from gnnreg.experiments.runner import RunSettings, add_location_arguments, run_experiment, run_folder
+from gnnreg.experiments.runner import RunSettings, add_location_arguments, run_folder, run_or_wait
 
 __all__ = ["parser", "sweep_agent"]
 
@@ -69,9 +69,9 @@ def sweep_agent(argv: list[str]) -> int:
     seed = 0 if params["seed"] is None else int(params["seed"])
     profile = params["profile"] or os.environ.get("GNNREG_PROFILE") or "cpu"
     settings = RunSettings(profile=profile, data_root=args.data_root, cache_dir=args.cache_dir,
-                           results=args.results, wandb=True)
+                           results=args.results, wandb=True, claim_stale_after=args.claim_stale_after)
     try:
-        run_experiment(exp.name, seed, settings)
+        run_or_wait(exp.name, seed, settings)  # another agent on the same run: waited for, then skipped
         if run is not None:
             run.config.update({"name": exp.name, "label": exp.label, "seed": seed, "profile": profile},
                               allow_val_change=True)
