@@ -6,6 +6,10 @@ Lightning's ``--trainer.default_root_dir`` names it too, see :meth:`GNNRegCLI.re
 ``--wandb`` (log to wandb too; offline unless the user sets ``WANDB_MODE=online``) and
 ``--wandb_project``. The data spacing is linked into the model (``model.init_args.spacing_mm``),
 so a model can never be built for another resolution than its data.
+
+Checkpoints are written by :class:`gnnreg.checkpoint_io.SafeCheckpointIO` (atomic, fsynced, the replaced one
+kept as ``last.prev.ckpt``), and ``--ckpt_path`` is checked before anything reads it: a fit resumes from
+the newest readable checkpoint, an unreadable one is one warning or one error line.
 """
 
 from __future__ import annotations
@@ -147,7 +151,6 @@ class GNNRegCLI(LightningCLI):
         trainer = super().instantiate_trainer(**kwargs)
         torch_settings()
         return trainer
-
 
     def _parse_ckpt_path(self) -> None:
         """Check ``--ckpt_path`` before Lightning reads the checkpoint's hyperparameters from it."""

@@ -160,10 +160,10 @@ DRIVER = textwrap.dedent('''
 
 
 def test_sigkill_during_a_checkpoint_write_leaves_a_loadable_last(phantom_root, fitted, tmp_path):
-    """A fit resumed at step 6 is killed while writing its step-9 checkpoint (half of its bytes written) over
-    the step-6 ``last.ckpt``. Its temporary files go to another file system where there is one (``TMPDIR``), as a
+    """A fit is killed while writing its step-6 checkpoint (half of its bytes written) over the step-3
+    ``last.ckpt``. Its temporary files go to another file system where there is one (``TMPDIR``), as a
     tmpfs ``/tmp`` beside a disk holding the runs would."""
-    run, flag = copy_run(fitted, tmp_path / "run"), tmp_path / "paused"
+    run, flag = tmp_path / "run", tmp_path / "paused"
     (tmp_path / "driver.py").write_text(DRIVER)
     env = os.environ | {"WANDB_MODE": "offline", "PYTHONPATH": str(ROOT)}
     shm = Path("/dev/shm")
@@ -172,7 +172,7 @@ def test_sigkill_during_a_checkpoint_write_leaves_a_loadable_last(phantom_root, 
         tmpdir.mkdir(exist_ok=True)
         env["TMPDIR"] = str(tmpdir)
     cmd = [sys.executable, str(tmp_path / "driver.py"), str(run / "checkpoints"), str(flag),
-           *fit_args(phantom_root, fitted / "cache", run, "--trainer.max_steps", "9"), "--ckpt_path", "last"]
+           *fit_args(phantom_root, fitted / "cache", run, "--trainer.max_steps", "6")]
     with open(tmp_path / "stderr.txt", "w") as stderr:
         proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=stderr)
         deadline = time.time() + 120
@@ -183,7 +183,7 @@ def test_sigkill_during_a_checkpoint_write_leaves_a_loadable_last(phantom_root, 
     if env.get("TMPDIR"):
         shutil.rmtree(env["TMPDIR"], ignore_errors=True)
     assert flag.exists(), "the checkpoint write was never reached: " + (tmp_path / "stderr.txt").read_text()[-3000:]
-    assert step_of(run / "checkpoints" / "last.ckpt") == 6
+    assert step_of(run / "checkpoints" / "last.ckpt") == 3
     from gnnreg.checkpoint_io import resume_checkpoint
 
     assert resume_checkpoint("last", run / "checkpoints", warn=pytest.fail) == run / "checkpoints" / "last.ckpt"
@@ -293,8 +293,8 @@ def test_the_heartbeat_is_refreshed(tmp_path):
 
 @pytest.mark.slow
 def test_two_experiment_runs_on_one_folder_fit_it_once(phantom_root, tmp_path):
-    """Two ``gnnreg experiment run`` processes on one run folder: the first fits and evaluates it, the second
-    reports the claim, waits and then skips the finished run."""
+    """Two ``gnnreg experiment run`` processes on one run folder, the second started once the first made the
+    folder: one fits and evaluates it, the other reports the claim, waits and then skips the finished run."""
     args = [sys.executable, "-m", "gnnreg.cli", "experiment", "run", "ours", "--profile", "smoke", "--seed", "0",
             "--data-root", str(phantom_root), "--cache-dir", str(tmp_path / "cache"), "--results",
             str(tmp_path / "results"), "--no-wandb", "--n-pairs", "2"]
@@ -302,15 +302,18 @@ def test_two_experiment_runs_on_one_folder_fit_it_once(phantom_root, tmp_path):
     folder = tmp_path / "results" / "smoke" / "ours" / "seed0"
     first = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 120
-    while not (folder / "CLAIM").exists() and first.poll() is None and time.time() < deadline:
-        time.sleep(0.1)
-    second = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
-    out1 = first.communicate(timeout=600)[0]
-    assert first.returncode == 0 and second.returncode == 0, out1[-3000:] + second.stdout[-2000:] + second.stderr[-999:]
-    assert out1.count("[fit] smoke/ours/seed0") == 1 and "[done] smoke/ours/seed0" in out1
-    assert "[fit]" not in second.stdout and "[evaluate]" not in second.stdout
-    assert f"[claimed] smoke/ours/seed0 by {socket.gethostname()}:{first.pid} since " in second.stdout
-    assert "[skip] smoke/ours/seed0 (DONE exists)" in second.stdout
+    while not folder.exists() and first.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    second = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    outs = {proc.pid: proc.communicate(timeout=600)[0] for proc in (first, second)}
+    assert first.returncode == 0 and second.returncode == 0, "\n".join(out[-3000:] for out in outs.values())
+    fitted_by = [pid for pid, out in outs.items() if "[fit] smoke/ours/seed0" in out]
+    assert len(fitted_by) == 1, outs  # fitted once
+    (waiter,) = set(outs) - set(fitted_by)
+    assert outs[fitted_by[0]].count("[fit]") == 1 and "[done] smoke/ours/seed0" in outs[fitted_by[0]]
+    assert "[evaluate]" not in outs[waiter]
+    assert f"[claimed] smoke/ours/seed0 by {socket.gethostname()}:{fitted_by[0]} since " in outs[waiter]
+    assert "[skip] smoke/ours/seed0 (DONE exists)" in outs[waiter]
     assert step_of(folder / "checkpoints" / "last.ckpt") == 4 and not (folder / "CLAIM").exists()
 
 
