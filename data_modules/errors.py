@@ -12,3 +12,7 @@ class DataError(ValueError):
         self.path = None if path is None else Path(path)
         self.problem = problem
         super().__init__(f"{path}: {problem}" if path is not None else problem)
+
+
+class DiskFull(DataError):
+    """A write that found no space left on the device (:mod:`gnnreg.atomic`): ``<path>: <problem>``."""

@@ -3,7 +3,8 @@
 Nothing half-written is ever left under the final name, a failed write leaves no temp file, and the file
 that was there before stays as it was until the new one is complete and on the disk (the temp file and
 the folder are fsynced, so a power cut cannot leave an empty or truncated file under the final name).
-A full disk (ENOSPC) ends in :class:`DiskFull`, a one-line ``<path>: no space left on device``.
+A full disk (ENOSPC) ends in :class:`data_modules.errors.DiskFull`, a one-line
+``<path>: no space left on device``.
 """
 
 from __future__ import annotations
@@ -15,12 +16,6 @@ import shutil
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
-
-from data_modules.errors import DataError
-
-
-class DiskFull(DataError):
-    """A write that found no space left on the device; ``str()`` is ``<path>: <problem>``."""
 
 
 def _suffixes(path: Path) -> str:
@@ -50,10 +45,14 @@ def fsync_dir(path: str | Path) -> None:
 
 
 def _is_disk_full(exc: BaseException) -> bool:
+    from data_modules.errors import DiskFull  # here: data_modules imports this module
+
     return isinstance(exc, DiskFull) or (isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT))
 
 
-def _disk_full(path: Path) -> DiskFull:
+def _disk_full(path: Path) -> Exception:
+    from data_modules.errors import DiskFull
+
     return DiskFull(path, "no space left on device (nothing was written; free some space and run again)")
 
 
@@ -74,8 +73,8 @@ def atomic_write(path: str | Path, before_replace: Callable[[], None] | None = N
             before_replace()
         os.replace(tmp, path)
         fsync_dir(path.parent)
-    except (OSError, DiskFull) as exc:
-        if _is_disk_full(exc) and not isinstance(exc, DiskFull):
+    except Exception as exc:
+        if isinstance(exc, OSError) and _is_disk_full(exc):
             raise _disk_full(path) from None
         raise
     finally:
@@ -88,7 +87,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     """Yield a temporary sibling folder and rename it to ``path`` on success.
 
     ``path`` must not exist or be an empty folder (it is then replaced). A full disk while the folder is
-    being filled is a :class:`DiskFull` naming ``path`` (the temporary folder is removed)."""
+    being filled is a ``DiskFull`` naming ``path`` (the temporary folder is removed)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
@@ -99,7 +98,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             path.rmdir()
         os.replace(tmp, path)
         fsync_dir(path.parent)
-    except (OSError, DiskFull) as exc:
+    except Exception as exc:
         if _is_disk_full(exc):  # also a file inside: the folder is what the user asked for
             raise _disk_full(path) from None
         raise

@@ -46,7 +46,7 @@ def previous_path(path: str | Path) -> Path:
 
 class SafeCheckpointIO(TorchCheckpointIO):
     """Lightning's ``TorchCheckpointIO`` with an atomic, fsynced write that keeps the replaced checkpoint
-    (module docstring). A full disk ends the run with a :class:`gnnreg.atomic.DiskFull` naming the
+    (module docstring). A full disk ends the run with a :class:`data_modules.errors.DiskFull` naming the
     checkpoint; the checkpoints written before stay as they were."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options=None) -> None:

@@ -247,7 +247,7 @@ def test_a_live_claim_is_skipped_and_come_back_to_at_the_end(tmp_path, stub_runs
     from gnnreg.experiments.runner import run_all, run_folder
 
     log = []
-    settings = settings_for(tmp_path, log=log.append, claim_stale_after=60)
+    settings = settings_for(tmp_path, log=log.append, claim_stale_after=10)  # polled every second
     held = run_folder(settings, "ours", 0)
     write_claim(held)  # this process's pid: alive; another token: not this runner's claim
 
