@@ -119,6 +119,13 @@ def _candidates(named: Path | None, folder: Path) -> list[Path]:
     return [p for p in first if p.is_file()] + rest
 
 
+def _remove_partial_writes(folder: Path) -> None:
+    """Delete the temporary files of checkpoint writes a kill interrupted (they never became a checkpoint)."""
+    for tmp in folder.glob(".*.tmp.ckpt") if folder.is_dir() else []:
+        if re.fullmatch(r"\..+\.[0-9a-f]{8}\.tmp\.ckpt", tmp.name):
+            tmp.unlink(missing_ok=True)
+
+
 def _newest_last(folder: Path) -> Path:
     """``last.ckpt``, or the newest ``last-v<k>.ckpt`` where Lightning versioned it (as its own
     ``--ckpt_path last`` picks)."""
@@ -129,13 +136,14 @@ def _newest_last(folder: Path) -> Path:
 def resume_checkpoint(ckpt_path: str | Path, folder: str | Path,
                       warn: Callable[[str], None] | None = None) -> Path | None:
     """The checkpoint a fit resumes from, for ``--ckpt_path`` ``ckpt_path`` (``"last"``: ``folder/last.ckpt``
-    or its newest version;
-    or a file): the first readable one of :func:`_candidates`. Unreadable ones passed over get one
+    or its newest version; or a file): the first readable one of :func:`_candidates`, once the partial
+    files of writes a kill interrupted are removed. Unreadable ones passed over get one
     warning line (``warn``, default: stderr) naming them, why, and which file and global step the fit goes
     on from. None: ``"last"`` and no checkpoint at all (a fresh start). No readable one: a
     :class:`CheckpointError` naming the requested file."""
     warn = warn or (lambda msg: print(msg, file=sys.stderr, flush=True))
     folder = Path(folder)
+    _remove_partial_writes(folder)
     named = _newest_last(folder) if str(ckpt_path) == "last" else Path(ckpt_path)
     candidates = _candidates(named, named.parent if str(ckpt_path) != "last" else folder)
     if not candidates:

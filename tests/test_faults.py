@@ -187,6 +187,7 @@ def test_sigkill_during_a_checkpoint_write_leaves_a_loadable_last(phantom_root, 
     from gnnreg.checkpoint_io import resume_checkpoint
 
     assert resume_checkpoint("last", run / "checkpoints", warn=pytest.fail) == run / "checkpoints" / "last.ckpt"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["last.ckpt"]  # the partial write removed
 
 
 # -------------------------------------------------------------------------------------- run claims
