@@ -6,6 +6,10 @@ Lightning's ``--trainer.default_root_dir`` names it too, see :meth:`GNNRegCLI.re
 ``--wandb`` (log to wandb too; offline unless the user sets ``WANDB_MODE=online``) and
 ``--wandb_project``. The data spacing is linked into the model (``model.init_args.spacing_mm``),
 so a model can never be built for another resolution than its data.
+
+Checkpoints are written by :class:`gnnreg.checkpoint_io.SafeCheckpointIO` (atomic, fsynced, the replaced one
+kept as ``last.prev.ckpt``), and ``--ckpt_path`` is checked before anything reads it: a fit resumes from
+the newest readable checkpoint, an unreadable one is one warning or one error line.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from pathlib import Path
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import CSVLogger
 
 from gnnreg.machine import command_line, machine, now
@@ -68,6 +72,20 @@ class RunInfo(Callback):
                 tmp.write_text(json.dumps(run_info(self.seed) | {"stage": stage}, indent=2))
 
 
+class AtomicSaveConfig(SaveConfigCallback):
+    """Lightning's ``config.yaml`` in the run folder, written atomically (:func:`gnnreg.atomic.atomic_write`)
+    as every file gnnreg writes: a full disk leaves the config of the previous run intact."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs | {"save_to_log_dir": False})
+
+    def save_config(self, trainer, pl_module, stage) -> None:  # called on the global-zero process only
+        from gnnreg.atomic import atomic_write
+
+        with atomic_write(Path(trainer.default_root_dir) / self.config_filename) as tmp:
+            self.parser.save(self.config, str(tmp), skip_none=False, overwrite=True, multifile=self.multifile)
+
+
 DEFAULT_RUN_DIR = "runs/default"
 
 
@@ -104,7 +122,8 @@ class GNNRegCLI(LightningCLI):
         """One run folder for gnnreg and Lightning. ``--trainer.default_root_dir DIR`` makes DIR the run
         folder (over a config file's ``run_dir``) unless ``--run_dir`` is typed too with another
         folder, which is refused with one line (exit 2); without either, ``runs/default``."""
-        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        sub = self.config.get("subcommand")
+        cfg = self.config[sub] if sub else self.config
         run_dir, root = cfg.get("run_dir"), cfg["trainer"].get("default_root_dir")
         if root is not None and run_dir is not None and self._run_dir_typed and Path(root) != Path(run_dir):
             print(f"error: --trainer.default_root_dir {root} and --run_dir {run_dir} differ: gnnreg writes a run "
@@ -142,9 +161,55 @@ class GNNRegCLI(LightningCLI):
         configured = trainer_cfg.get("callbacks") or []
         configured = [configured] if isinstance(configured, Callback) else list(configured)
         kwargs["callbacks"] = configured + callbacks
+        kwargs["plugins"] = _with_safe_checkpoint_io(trainer_cfg.get("plugins"))
         trainer = super().instantiate_trainer(**kwargs)
         torch_settings()
         return trainer
+
+    def _parse_ckpt_path(self) -> None:
+        """Check ``--ckpt_path`` before Lightning reads the checkpoint's hyperparameters from it."""
+        sub = self.config.get("subcommand")
+        if sub:
+            self.resolve_run_dir()
+            self._ckpt_path = self.check_ckpt_path(self.config[sub], resume=sub == "fit")
+        super()._parse_ckpt_path()
+
+    def _use_checked_ckpt_path(self) -> None:
+        self.config_init[self.subcommand]["ckpt_path"] = self._ckpt_path
+
+    before_fit = before_validate = before_test = before_predict = _use_checked_ckpt_path
+
+    @staticmethod
+    def check_ckpt_path(cfg, resume: bool) -> str | None:
+        """The ``ckpt_path`` to run with. ``--ckpt_path last`` or a file: a fit resumes from the newest
+        readable checkpoint (:func:`gnnreg.checkpoint_io.resume_checkpoint`: an unreadable one is passed
+        over with one warning; a file passed over is replaced in ``cfg`` too); validate/test/predict refuse
+        an unreadable one. No readable one: a :class:`~gnnreg.checkpoint_io.CheckpointError` (``gnnreg``
+        prints it as one line, exit 2)."""
+        from gnnreg.checkpoint_io import read_checkpoint, resume_checkpoint
+
+        ckpt = cfg.get("ckpt_path")
+        if ckpt is None or ckpt in ("best", "hpc", "registry") or "://" in str(ckpt):
+            return ckpt
+        folder = Path(cfg["run_dir"]) / "checkpoints"
+        if not resume:
+            read_checkpoint(folder / "last.ckpt" if ckpt == "last" else ckpt)
+            return ckpt
+        found = resume_checkpoint(ckpt, folder)
+        if ckpt != "last" and found is not None:
+            cfg["ckpt_path"] = str(found)
+        return None if found is None else str(found)
+
+
+def _with_safe_checkpoint_io(plugins) -> list:
+    """The Trainer's plugins with :class:`gnnreg.checkpoint_io.SafeCheckpointIO` unless one of them is a
+    ``CheckpointIO`` already."""
+    from lightning.fabric.plugins import CheckpointIO
+
+    from gnnreg.checkpoint_io import SafeCheckpointIO
+
+    plugins = [] if plugins is None else [plugins] if not isinstance(plugins, list | tuple) else list(plugins)
+    return plugins if any(isinstance(p, CheckpointIO) for p in plugins) else [*plugins, SafeCheckpointIO()]
 
 
 def torch_settings() -> None:
@@ -166,5 +231,6 @@ def run_lightning_cli(args: list[str]) -> GNNRegCLI:
         args = None  # LightningCLI reads sys.argv itself (and warns when given both)
     return GNNRegCLI(
         L.LightningModule, L.LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
-        args=args, save_config_kwargs={"overwrite": True}, auto_configure_optimizers=False,
+        args=args, save_config_callback=AtomicSaveConfig, save_config_kwargs={"overwrite": True},
+        auto_configure_optimizers=False,
     )
