@@ -14,7 +14,7 @@ JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 export WANDB_MODE ?= offline
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install install-baselines demo test test-slow lint clean
+.PHONY: install install-baselines demo test test-slow lint clean model
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (Python 3.11 is required; set PYTHON=...)"; exit 2; }
@@ -45,8 +45,15 @@ demo: $(BASELINES_STAMP)
 	$(BIN)/gnnreg demo --profile $(PROFILE) --data $(DEMO_DATA) --cases $(DEMO_CASES) --out $(DEMO_DIR) \
 	  --baseline $(DEMO_BASELINE)
 
+# the shipped model (gnnreg/models: checkpoint, card, figures) rebuilt from nothing with the profile
+# MODEL_CONFIG at fixed seeds; the card is written by the command from its own results
+MODEL_CONFIG ?= configs/$(PROFILE).yaml
+model: $(STAMP)
+	$(BIN)/gnnreg model build --config $(MODEL_CONFIG) --work runs/model
+
 # the real NiftyReg baseline is built (once, cached in .venv) so that none of its tests is skipped
 test: $(BASELINES_STAMP)
+	@command -v chromium >/dev/null 2>&1 || (apt-get update && apt-get install -y chromium)
 	GNNREG_REQUIRE_NIFTYREG=1 $(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)

@@ -27,6 +27,8 @@ TOOLS = {
     "demo": "the main job on embedded data: phantoms -> prepare -> train -> evaluate -> tables",
     "experiment": "run the ablations/baselines of Table 3 (run, all, aggregate, sweep-agent)",
     "subregions": "propose the 9 cutting planes (sub-region labels) of a vertebra mask, or re-label from planes",
+    "correspond": "carry each CT's points to every other CT of a list (all ordered pairs), one inference per CT",
+    "model": "model build: rebuild the shipped model (phantoms -> fit -> strip -> evaluate) and write its card",
 }
 
 
@@ -72,10 +74,13 @@ def main(argv: list[str] | None = None) -> int:
     from gnnreg.cli_experiments import cmd_experiment
     from gnnreg.cli_subregions import cmd_subregions
     from gnnreg.cli_tools import cmd_segment, cmd_transfer
+    from gnnreg.models.build import cmd_model
+    from gnnreg.registration.batch import cmd_correspond
 
     handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare, "evaluate": cmd_evaluate,
                 "subregions": cmd_subregions, "demo": cmd_demo,
-                "segment": cmd_segment, "transfer": cmd_transfer, "experiment": cmd_experiment}
+                "segment": cmd_segment, "transfer": cmd_transfer, "experiment": cmd_experiment,
+                "correspond": cmd_correspond, "model": cmd_model}
     if command not in handlers:
         print(_usage(), file=sys.stderr)
         print(f"\nerror: unknown command {command!r}", file=sys.stderr)

@@ -1,0 +1,2 @@
+def cmd_correspond(argv):
+    raise NotImplementedError
