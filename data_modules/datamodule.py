@@ -12,7 +12,6 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from data_modules.cache import SampleCache, case_key, digest, load_sample
 from data_modules.dataset import VertebraDataset, collate, crop_item
@@ -22,6 +21,7 @@ from data_modules.records import CaseRecord
 from data_modules.reference import ReferenceMesh, build_reference
 from data_modules.splits import split_subjects
 from gnnreg.atomic import atomic_write
+from gnnreg.progress import bar as tqdm
 
 log = logging.getLogger(__name__)
 

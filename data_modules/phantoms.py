@@ -828,7 +828,7 @@ def write_phantom_dataset(out: str | Path, cases: int, seed: int, spacing: float
         else:
             results = map(_write_case, jobs)
         if progress:
-            from tqdm import tqdm
+            from gnnreg.progress import bar as tqdm
 
             results = tqdm(results, total=cases, desc="phantoms", unit="case")
         all_params, sizes = {}, []

@@ -26,7 +26,6 @@ Outputs are written atomically (temporary file, then rename).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -63,7 +62,8 @@ def _centre(text: str, option: str) -> np.ndarray:
 
 
 def _model_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, type=Path, help="a trained gnnreg model (.ckpt)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="a trained gnnreg model (.ckpt); default: the shipped model (gnnreg/models/MODEL_CARD.md)")
     p.add_argument("--label-names", default="verse", choices=["verse", "totalseg", "totalseg-v1"],
                    help="vertebra numbering of the label maps (default: verse = VerSe/TPTBox, L3 = 22)")
     p.add_argument("--hu-window", nargs=2, type=float, metavar=("LO", "HI"), default=None,
@@ -74,7 +74,12 @@ def _model_options(p: argparse.ArgumentParser) -> None:
 
 
 def _load_model(args):
+    from gnnreg.models import resolve_checkpoint
     from gnnreg.registration.inference import load_model
+
+    args.checkpoint = resolve_checkpoint(args.checkpoint)
+    if not args.checkpoint.is_file():
+        raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
 
     return load_model(args.checkpoint, hu_window=args.hu_window, image_order=args.image_order,
                       hu_offset=args.hu_offset, device=args.device)
@@ -146,8 +151,6 @@ def cmd_segment(argv: list[str]) -> int:
     from gnnreg.registration.inference import segment
 
     args = segment_parser().parse_args(_glue(argv))
-    if not args.checkpoint.is_file():
-        raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
     model = _load_model(args)
     volume, centre, how = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "",
                                   model.config.crop_centre)
@@ -183,7 +186,10 @@ def transfer_parser() -> argparse.ArgumentParser:
     p.add_argument("--source-labels", type=Path)
     p.add_argument("--source-vertebra")
     p.add_argument("--source-center", help="x,y,z world mm RAS")
-    p.add_argument("--target", required=True, type=Path, help="the target CT")
+    p.add_argument("--target", required=True,
+                   help="the target CT, or a list of them: a folder, a glob or a CSV (image,labels,vertebra[,center]); "
+                        "with a list, --out is a folder (one points file per target, summary.csv) and the exit "
+                        "status is the number of failed targets (at most 100)")
     p.add_argument("--target-labels", type=Path)
     p.add_argument("--target-vertebra")
     p.add_argument("--target-center", help="x,y,z world mm RAS")
@@ -191,21 +197,37 @@ def transfer_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="output points file; its suffix picks the format")
     p.add_argument("--image-margin-mm", type=float, default=0.0,
                    help="transferred points farther than this outside the target image are flagged (default 0)")
+    p.add_argument("--qc", type=Path, default=None,
+                   help="write a QC folder: per point the source's and target's slices through it, and index.html")
+    from gnnreg.registration.batch import _cache_options
+
+    _cache_options(p)
     return p
 
 
 def cmd_transfer(argv: list[str]) -> int:
     """Carry the points of ``--points`` into ``--target`` and write ``--out`` with per-point flags."""
-    from gnnreg.registration.inference import carry_points, inside_image, segment
+    from gnnreg.registration import batch
+    from gnnreg.registration.inference import inside_image, segment
     from gnnreg.registration.points_io import PointsFileError, points_format, read_points, write_points
 
     args = transfer_parser().parse_args(_glue(argv))
     from_reference = args.source == "reference"
-    points_format(args.out)  # a bad output name fails before any work
-    if not args.checkpoint.is_file():
-        raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
+    targets = batch.read_list(args.target, args.target_labels, args.target_vertebra, args.target_center) \
+        if batch.is_list(args.target) else None
+    if targets is None:
+        args.target = Path(args.target)
+        points_format(args.out)  # a bad output name fails before any work
     points = read_points(args.points)
     model = _load_model(args)
+    if targets is not None:
+        given = [o for o in ("source_labels", "source_vertebra", "source_center") if getattr(args, o) is not None]
+        if from_reference and given:
+            raise ValueError(f"--{given[0].replace('_', '-')}: not used with --source reference")
+        source = None if from_reference else batch.CTSpec(Path(args.source), args.source_labels,
+                                                          args.source_vertebra, args.source_center,
+                                                          name=_stem(Path(args.source)))
+        return batch.transfer_many(args, model, source, targets)
     source = None
     if from_reference:
         given = [o for o in ("source_labels", "source_vertebra", "source_center") if getattr(args, o) is not None]
@@ -223,20 +245,20 @@ def cmd_transfer(argv: list[str]) -> int:
     tgt_volume, tgt_centre, tgt_how = _locate(args.target, args.target_labels, args.target_vertebra,
                                               args.target_center, args.label_names, "target-",
                                               model.config.crop_centre)
-    reference_world = model.landmark_frame()  # the reference mesh, or the network's view of its image
     target = segment(model, tgt_volume, tgt_centre)
     if not from_reference:
         source = segment(model, src_volume, src_centre)
-    moved = carry_points(points.points, reference_world, target, source, model.phi)
-    flags = {"outside_hull": moved.outside_hull,
-             "outside_image": ~inside_image(moved.points, tgt_volume, args.image_margin_mm)}
-    summary = {"source": str(args.source), "target": str(args.target), "checkpoint": str(args.checkpoint),
-               "method": "reference -> target" if from_reference else "source -> reference -> target (Sec. 2)",
-               "interpolator": dataclasses.asdict(model.phi)}
-    poses = {"target": target.pose} | ({} if from_reference else {"source": source.pose})
-    if any(poses.values()):
-        summary["pose_stage"] = poses
+    moved, flags = batch.carry(points.points, model, tgt_volume, target, source, args.image_margin_mm)
+    summary = batch.transfer_summary(str(args.source), str(args.target), args.checkpoint, model, source, target)
+    poses = summary.get("pose_stage", {})
     write_points(args.out, points.moved(moved.points), flags, summary)
+    if args.qc is not None:
+        from gnnreg.qc import write_qc
+
+        write_qc(args.qc, points, moved.points, flags, tgt_volume, target,
+                 None if from_reference else src_volume, source, vertebra=args.target_vertebra or "",
+                 source_frame=model.landmark_frame() if from_reference else None,
+                 title=f"{'reference' if from_reference else _stem(Path(args.source))} -> {_stem(args.target)}")
     shift = np.linalg.norm(moved.points - points.points, axis=1)
     where = "the reference frame" if from_reference else f"{Path(args.source).name} ({src_how})"
     print(f"transferred {len(points)} point(s) from {where} to {args.target.name} ({tgt_how}); "
@@ -248,5 +270,5 @@ def cmd_transfer(argv: list[str]) -> int:
         if flag.any():
             names = ", ".join(points.names[i] for i in np.flatnonzero(flag))
             print(f"warning: {int(flag.sum())} point(s) flagged {key}: {names}", file=sys.stderr)
-    print(f"  wrote {args.out}")
+    print(f"  wrote {args.out}" + ("" if args.qc is None else f"; QC page {args.qc / 'index.html'}"))
     return 0

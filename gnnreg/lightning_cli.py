@@ -121,6 +121,12 @@ class GNNRegCLI(LightningCLI):
             os.environ.setdefault("WANDB_SILENT", "true")
             loggers.append(WandbLogger(save_dir=str(run_dir), project=cfg["wandb_project"],
                                        name=run_dir.name, config=_plain(cfg)))
+        from gnnreg.progress import LineProgress, interactive, quiet_lightning
+
+        quiet_lightning()
+        if not interactive():  # a log file: lines, not carriage-return updates
+            kwargs["enable_progress_bar"] = False
+            callbacks.append(LineProgress())
         trainer_cfg = self._get(self.config_init, "trainer", default={})
         kwargs["default_root_dir"] = str(run_dir)
         if trainer_cfg.get("logger") in (None, True):

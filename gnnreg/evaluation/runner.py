@@ -17,11 +17,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
-from tqdm.auto import tqdm
 
 from gnnreg import SUBREGIONS
 from gnnreg.evaluation.metrics import dice, point_set_assd, point_set_hausdorff, subregion_hausdorff
 from gnnreg.mesh import frames
+from gnnreg.progress import bar as tqdm
 from gnnreg.registration.methods import RegistrationMethod
 
 log = logging.getLogger(__name__)
