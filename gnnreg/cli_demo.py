@@ -114,5 +114,11 @@ def cmd_demo(argv: list[str]) -> int:
                          data_overrides=data)
     print_report(rep, args.out / "evaluation")
     print(f"    {time.perf_counter() - t:.0f} s")
+    from gnnreg.qc.example import write_example
+
+    t = _step("a QC page of one transfer (gnnreg transfer --qc)")
+    page = write_example(checkpoints[names.index(default)] if default in names else checkpoints[0], args.data,
+                         args.out / "transfer")
+    print(f"    {page} ({time.perf_counter() - t:.0f} s)")
     print(f"\ndemo finished in {(time.perf_counter() - t0) / 60:.1f} min; results in {args.out}/evaluation/")
     return 0

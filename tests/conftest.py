@@ -61,3 +61,17 @@ def box_case(tmp_path: Path, affine: np.ndarray | None = None, shape=(40, 40, 30
     for folder, arr in (("images", image), ("labels", labels), ("subregions", sub)):
         save_nifti(arr, affine, tmp_path / folder / f"{name}.nii.gz")
     return tmp_path
+
+
+@pytest.fixture(scope="session")
+def smoke_checkpoint(phantom_root, tmp_path_factory) -> Path:
+    """A smoke model trained for 4 steps on ``phantom_root`` (no validation): a real checkpoint."""
+    from gnnreg.cli import main
+
+    tmp = tmp_path_factory.mktemp("smoke_fit")
+    config = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
+    assert main(["fit", "--config", str(config), "--data.root", str(phantom_root), "--data.cache_dir",
+                 str(tmp / "cache"), "--run_dir", str(tmp / "run"), "--wandb", "false",
+                 "--trainer.enable_progress_bar", "false", "--trainer.max_steps", "4",
+                 "--trainer.limit_val_batches", "0"]) == 0
+    return tmp / "run" / "checkpoints" / "last.ckpt"

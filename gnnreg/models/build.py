@@ -47,6 +47,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="the training seed (seed_everything)")
     p.add_argument("--max-steps", type=int, default=None, help="override the profile's trainer.max_steps")
     p.add_argument("--n-pairs", type=int, default=100, help="random ordered test pairs for TRE-pair")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads of the training (default 1: the same arithmetic on every machine)")
     p.add_argument("--no-real", action="store_true", help="leave out the real-CT validation even when present")
     return p
 
@@ -56,6 +58,16 @@ def _git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return ""
+
+
+def _phantoms_of(folder: Path) -> tuple[dict, int] | None:
+    """(generator version/seed/spacing, case count) of a finished phantom data set, else None."""
+    try:
+        meta = json.loads((folder / "dataset.json").read_text())
+        gen = meta["generator"]
+        return {"version": gen["version"], "seed": gen["seed"], "spacing": gen["spacing"]}, len(meta["cases"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _step(msg: str) -> float:
@@ -87,15 +99,20 @@ def build(args) -> int:
     phantoms, cache, run = work / "phantoms", work / "cache", work / "run"
     data = ["--data.root", str(phantoms), "--data.cache_dir", str(cache)]
     t0 = time.perf_counter()
-    if phantoms.exists():  # a rebuild starts from nothing: same seed, same files, same model
-        shutil.rmtree(phantoms)
-    for stale in (cache, run, work / "evaluation"):
+    import torch
+
+    torch.set_num_threads(args.threads)  # the same arithmetic on any machine
+    wanted = {"version": GENERATOR_VERSION, "seed": args.data_seed, "spacing": args.spacing}
+    if _phantoms_of(phantoms) != (wanted, args.cases):  # the same seed writes the same files: reuse them
+        if phantoms.exists():
+            shutil.rmtree(phantoms)
+        t = _step(f"generating {args.cases} phantom CTs (generator v{GENERATOR_VERSION}, seed {args.data_seed}, "
+                  f"{args.spacing} mm) in {phantoms}")
+        write_phantom_dataset(phantoms, args.cases, seed=args.data_seed, spacing=args.spacing, progress=True)
+        print(f"    {time.perf_counter() - t:.0f} s")
+    for stale in (run, work / "evaluation"):  # the cache is keyed by content: kept
         if stale.exists():
             shutil.rmtree(stale)
-    t = _step(f"generating {args.cases} phantom CTs (generator v{GENERATOR_VERSION}, seed {args.data_seed}, "
-              f"{args.spacing} mm) in {phantoms}")
-    write_phantom_dataset(phantoms, args.cases, seed=args.data_seed, spacing=args.spacing, progress=True)
-    print(f"    {time.perf_counter() - t:.0f} s")
     t = _step("preparing")
     cmd_prepare(["--config", str(config), *data])
     print(f"    {time.perf_counter() - t:.0f} s")
@@ -148,7 +165,7 @@ def build(args) -> int:
         "training": {"seed": args.seed, "max_steps": int((run_config.get("trainer") or {}).get("max_steps") or 0),
                      "commit": run_info.get("git_commit") or _git("rev-parse", "HEAD"),
                      "dirty": bool(run_info.get("git_dirty", _git("status", "--porcelain", "--untracked-files=no"))),
-                     "seconds": round(train_s)},
+                     "seconds": round(train_s), "torch_threads": args.threads},
         "phantom_test": {"n_pairs": args.n_pairs, **phantom},
         "real_validation": real_text,
         "reference_case": {"seeds": list(REFERENCE_SEEDS), "spacing_mm": REFERENCE_SPACING, "vertebra": "L3",
@@ -190,7 +207,8 @@ def card_markdown(card: dict, n_test: int | None = None) -> str:
         f"{data['generator_version']}, seed {data['seed']}, {data['spacing_mm']} mm (`gnnreg phantom --cases "
         f"{data['cases']} --seed {data['seed']} --spacing {data['spacing_mm']}`); the configuration's split.",
         f"- Profile: `configs/{card['profile']}` (sha256 `{card['profile_sha256'][:16]}...`), "
-        f"{train['max_steps']} steps, seed {train['seed']}, trained in {train['seconds']} s.",
+        f"{train['max_steps']} steps, seed {train['seed']}, {train.get('torch_threads', '?')} torch thread(s), "
+        f"trained in {train['seconds']} s.",
         f"- Commit: `{commit}`" + (" (with uncommitted changes)" if train["dirty"] else ""),
         "",
         "## Figures on the phantom test split",
