@@ -28,7 +28,8 @@ def split_data_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gnnreg evaluate", description=DESCRIPTION,
                                 epilog="--data.KEY VALUE overrides the config's data section (as in gnnreg prepare)")
-    p.add_argument("--checkpoint", action="append", default=[], help="a trained model (repeatable)")
+    p.add_argument("--checkpoint", action="append", default=[],
+                   help="a trained model (repeatable); with no method named at all: the shipped model")
     p.add_argument("--name", action="append", default=[],
                    help="row name of each --checkpoint (default: Ours, or the baseline's variant name)")
     p.add_argument("--config", required=True, help="the config whose data (and test split) to evaluate on")
@@ -65,7 +66,9 @@ def cmd_evaluate(argv: list[str]) -> int:
     data_overrides, rest = split_data_overrides(argv)
     args = parser().parse_args(rest)
     if not args.checkpoint and not args.niftyreg and not args.centre_alignment and not args.affine_icp:
-        parser().error("give at least one --checkpoint, --niftyreg, --affine-icp or --centre-alignment")
+        from gnnreg.models import resolve_checkpoint
+
+        args.checkpoint = [str(resolve_checkpoint(None))]  # no method named: the shipped model
     if args.name and len(args.name) != len(args.checkpoint):
         parser().error("--name must be given once per --checkpoint")
     thin_plate = (args.interpolator_smoothing, args.interpolator_tangential_weight, args.interpolator_centres,
