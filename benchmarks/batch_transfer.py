@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
 
     checkpoint = resolve_checkpoint(args.checkpoint).resolve()
     n = max(args.targets + 1, args.pairs, args.niftyreg + 1)
-    root = args.work / f"phantoms_{n}"
+    root = (args.work / f"phantoms_{n}").resolve()
     if not (root / "dataset.json").is_file():
         t0 = time.perf_counter()
         write_phantom_dataset(root, n, seed=7, spacing=2.0, progress=True)

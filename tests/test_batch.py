@@ -120,3 +120,18 @@ def test_correspond_runs_every_ordered_pair_with_one_inference_per_ct(smoke_chec
         for b in names:
             if a != b:
                 assert len(read_points(tmp_path / "out" / f"{a}__{b}.csv")) == 10
+
+
+def test_a_bad_source_is_one_error_before_any_target(smoke_checkpoint, phantom_root, tmp_path, capsys):
+    from gnnreg.cli import main
+
+    far = tmp_path / "far.csv"
+    write_points(far, PointSet(["far"], np.array([[1e4, 0.0, 0.0]])))
+    status = main(["transfer", "--checkpoint", str(smoke_checkpoint), "--source",
+                   str(phantom_root / "images" / "phantom_000.nii.gz"), "--source-labels",
+                   str(phantom_root / "labels" / "phantom_000.nii.gz"), "--source-vertebra", "L3",
+                   "--target", str(phantom_root), "--target-vertebra", "L3", "--points", str(far),
+                   "--out", str(tmp_path / "out"), "--no-cache"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and err[-1].startswith(f"error: {far}: 1 point(s) lie outside the source image")
+    assert not (tmp_path / "out").exists()

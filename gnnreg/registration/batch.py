@@ -382,6 +382,10 @@ def transfer_many(args, model, source: CTSpec | None, targets: list[CTSpec]) -> 
     if out.suffix.lower() in (".csv", ".json"):
         raise ValueError(f"--out {out}: with a list of targets, --out names a folder")
     cache = InferenceCache(model, args.label_names, None if args.no_cache else args.cache_dir)
+    if source is not None:  # a bad source is bad input for every target: one error, status 2
+        from gnnreg.registration.points_io import read_points
+
+        _check_inside(read_points(args.points), cache.get(source).volume, args.points, source.image)
     suffix = _suffix(args.points)
     jobs = [Job(source, t, args.points, out / f"{t.name}{suffix}", None if args.qc is None else args.qc / t.name)
             for t in targets]
