@@ -3,10 +3,14 @@ the card's reference case, and is what segment/transfer use without --checkpoint
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from gnnreg.models import MODEL_CARD, card_data, default_checkpoint, file_digest, reference_tre
+from gnnreg.models import DEFAULT_CHECKPOINT, MODEL_CARD, card_data, default_checkpoint, file_digest, reference_tre
 from gnnreg.registration.inference import load_model
+
+pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(),
+                                reason=f"no shipped model in this checkout ({DEFAULT_CHECKPOINT}; `make model`)")
 
 
 def test_the_shipped_model_loads_and_reproduces_its_card(tmp_path):
