@@ -28,6 +28,8 @@ TOOLS = {
     "experiment": "run the ablations/baselines of Table 3 (run, all, aggregate, sweep-agent)",
     "subregions": "propose the 9 cutting planes (sub-region labels) of a vertebra mask, or re-label from planes",
     "report": "write a results document with its provenance from a run folder (and the README's results block)",
+    "correspond": "carry each CT's points to every other CT of a list (all ordered pairs), one inference per CT",
+    "model": "model build: rebuild the shipped model (phantoms -> fit -> strip -> evaluate) and write its card",
 }
 
 
@@ -78,10 +80,12 @@ def main(argv: list[str] | None = None) -> int:
                   "checkpoint with --ckpt_path last", file=sys.stderr)
             return SIGTERM_STATUS
         return 0
+    from gnnreg.cli.batch import cmd_correspond
     from gnnreg.cli.data import cmd_phantom, cmd_prepare
     from gnnreg.cli.demo import cmd_demo
     from gnnreg.cli.evaluate import cmd_evaluate
     from gnnreg.cli.experiments import cmd_experiment
+    from gnnreg.cli.model import cmd_model
     from gnnreg.cli.subregions import cmd_subregions
     from gnnreg.cli.transfer import cmd_segment, cmd_transfer
     from gnnreg.evaluation.results_doc import cmd_report
@@ -89,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {"phantom": cmd_phantom, "prepare": cmd_prepare, "evaluate": cmd_evaluate,
                 "subregions": cmd_subregions, "demo": cmd_demo,
                 "segment": cmd_segment, "transfer": cmd_transfer, "experiment": cmd_experiment,
-                "report": cmd_report}
+                "report": cmd_report, "correspond": cmd_correspond, "model": cmd_model}
     if command not in handlers:
         print(_usage(), file=sys.stderr)
         print(f"\nerror: unknown command {command!r}", file=sys.stderr)

@@ -26,107 +26,19 @@ Outputs are written atomically (temporary file, then rename).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from gnnreg.cli.options import _centre, _fmt, _glue, _load_model, _locate, _model_options, _stem  # noqa: F401
+
 TOOLS = {
     "segment": "segment one vertebra of a CT with a trained model: mask on the CT's grid and labelled mesh",
     "transfer": "carry points (CSV or Slicer markups) from one CT (or the reference) to another through the reference",
 }
-_VALUE_OPTIONS = ("--center", "--source-center", "--target-center")
 
 
-def _glue(argv: list[str]) -> list[str]:
-    """``--center -1,2,3`` -> ``--center=-1,2,3``: argparse would take a value starting with '-'
-    (that is no plain negative number) for an option."""
-    out, it = [], iter(argv)
-    for arg in it:
-        if arg in _VALUE_OPTIONS:
-            value = next(it, None)
-            out.append(arg if value is None else f"{arg}={value}")
-        else:
-            out.append(arg)
-    return out
-
-
-def _centre(text: str, option: str) -> np.ndarray:
-    try:
-        xyz = np.asarray([float(v) for v in text.replace(" ", "").split(",")], dtype=np.float64)
-    except ValueError:
-        xyz = np.empty(0)
-    if xyz.shape != (3,) or not np.all(np.isfinite(xyz)):
-        raise ValueError(f"{option}: expected three numbers x,y,z (world mm RAS), got {text!r}")
-    return xyz
-
-
-def _model_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, type=Path, help="a trained gnnreg model (.ckpt)")
-    p.add_argument("--label-names", default="verse", choices=["verse", "totalseg", "totalseg-v1"],
-                   help="vertebra numbering of the label maps (default: verse = VerSe/TPTBox, L3 = 22)")
-    p.add_argument("--hu-window", nargs=2, type=float, metavar=("LO", "HI"), default=None,
-                   help="HU window of the model's data (default: from the run's config.yaml, else -1000 2000)")
-    p.add_argument("--image-order", type=int, default=None, help="image interpolation order of the model's data")
-    p.add_argument("--hu-offset", type=float, default=0.0, help="added to stored intensities to get HU (default 0)")
-    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-
-
-def _load_model(args):
-    from gnnreg.registration.inference import load_model
-
-    return load_model(args.checkpoint, hu_window=args.hu_window, image_order=args.image_order,
-                      hu_offset=args.hu_offset, device=args.device)
-
-
-def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str | None, label_names: str,
-            prefix: str, crop_centre: str):
-    """(image volume, vertebra centre world mm, how it was found) for one image's arguments;
-    ``prefix`` names the options ('' or 'source-'/'target-'); a labelled vertebra is centred as the
-    model's crops were (``crop_centre``: bbox or centroid)."""
-    from data_modules.io import load_volume
-    from data_modules.preprocess import check_pair
-    from gnnreg.registration.inference import inside_image, vertebra_centre, vertebra_label
-
-    by_label = labels is not None or vertebra is not None
-    if by_label == (centre is not None):
-        raise ValueError(f"--{prefix}labels/--{prefix}vertebra: give a label map and a vertebra name, "
-                         f"or --{prefix}center x,y,z (exactly one of the two)")
-    if by_label and (labels is None or vertebra is None):
-        missing = f"--{prefix}labels" if labels is None else f"--{prefix}vertebra"
-        raise ValueError(f"{missing}: needed with --{prefix}{'vertebra' if labels is None else 'labels'}")
-    if by_label:
-        try:
-            vertebra_label(vertebra, label_names)  # an unknown name fails before any volume is read
-        except ValueError as exc:
-            raise ValueError(f"--{prefix}vertebra: {exc}") from None
-    volume = load_volume(image)
-    if not by_label:
-        xyz = _centre(centre, f"--{prefix}center")
-        if not inside_image(xyz, volume)[0]:
-            raise ValueError(f"--{prefix}center: {centre} lies outside the image {image} (world mm RAS expected)")
-        return volume, xyz, "given centre"
-    label_map = load_volume(labels, labels=True)
-    check_pair(volume, label_map)
-    return volume, vertebra_centre(label_map, vertebra, label_names, crop_centre), f"{vertebra} of {labels.name}"
-
-
-def _stem(path: Path) -> str:
-    from data_modules.io import ITK_SUFFIXES, NIFTI_SUFFIXES
-
-    name = path.name
-    for suffix in NIFTI_SUFFIXES[::-1] + ITK_SUFFIXES:
-        if name.lower().endswith(suffix):
-            return name[: -len(suffix)]
-    return path.stem
-
-
-def _fmt(xyz) -> str:
-    return "(" + ", ".join(f"{v:.1f}" for v in xyz) + ") mm"
-
-
-# ------------------------------------------------------------------------------------- segment
 def segment_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gnnreg segment", description=TOOLS["segment"])
     _model_options(p)
@@ -146,8 +58,6 @@ def cmd_segment(argv: list[str]) -> int:
     from gnnreg.registration.inference import segment
 
     args = segment_parser().parse_args(_glue(argv))
-    if not args.checkpoint.is_file():
-        raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
     model = _load_model(args)
     volume, centre, how = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "",
                                   model.config.crop_centre)
@@ -183,7 +93,10 @@ def transfer_parser() -> argparse.ArgumentParser:
     p.add_argument("--source-labels", type=Path)
     p.add_argument("--source-vertebra")
     p.add_argument("--source-center", help="x,y,z world mm RAS")
-    p.add_argument("--target", required=True, type=Path, help="the target CT")
+    p.add_argument("--target", required=True,
+                   help="the target CT, or a list of them: a folder, a glob or a CSV (image,labels,vertebra[,center]); "
+                        "with a list, --out is a folder (one points file per target, summary.csv) and the exit "
+                        "status is the number of failed targets (at most 100)")
     p.add_argument("--target-labels", type=Path)
     p.add_argument("--target-vertebra")
     p.add_argument("--target-center", help="x,y,z world mm RAS")
@@ -191,21 +104,37 @@ def transfer_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="output points file; its suffix picks the format")
     p.add_argument("--image-margin-mm", type=float, default=0.0,
                    help="transferred points farther than this outside the target image are flagged (default 0)")
+    p.add_argument("--qc", type=Path, default=None,
+                   help="write a QC folder: per point the source's and target's slices through it, and index.html")
+    from gnnreg.cli.options import _cache_options
+
+    _cache_options(p)
     return p
 
 
 def cmd_transfer(argv: list[str]) -> int:
     """Carry the points of ``--points`` into ``--target`` and write ``--out`` with per-point flags."""
-    from gnnreg.registration.inference import carry_points, inside_image, segment
+    from gnnreg.cli import batch
+    from gnnreg.registration.inference import inside_image, segment
     from gnnreg.registration.points_io import PointsFileError, points_format, read_points, write_points
 
     args = transfer_parser().parse_args(_glue(argv))
     from_reference = args.source == "reference"
-    points_format(args.out)  # a bad output name fails before any work
-    if not args.checkpoint.is_file():
-        raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
+    targets = batch.read_list(args.target, args.target_labels, args.target_vertebra, args.target_center) \
+        if batch.is_list(args.target) else None
+    if targets is None:
+        args.target = Path(args.target)
+        points_format(args.out)  # a bad output name fails before any work
     points = read_points(args.points)
     model = _load_model(args)
+    if targets is not None:
+        given = [o for o in ("source_labels", "source_vertebra", "source_center") if getattr(args, o) is not None]
+        if from_reference and given:
+            raise ValueError(f"--{given[0].replace('_', '-')}: not used with --source reference")
+        source = None if from_reference else batch.CTSpec(Path(args.source), args.source_labels,
+                                                          args.source_vertebra, args.source_center,
+                                                          name=_stem(Path(args.source)))
+        return batch.transfer_many(args, model, source, targets)
     source = None
     if from_reference:
         given = [o for o in ("source_labels", "source_vertebra", "source_center") if getattr(args, o) is not None]
@@ -223,20 +152,20 @@ def cmd_transfer(argv: list[str]) -> int:
     tgt_volume, tgt_centre, tgt_how = _locate(args.target, args.target_labels, args.target_vertebra,
                                               args.target_center, args.label_names, "target-",
                                               model.config.crop_centre)
-    reference_world = model.landmark_frame()  # the reference mesh, or the network's view of its image
     target = segment(model, tgt_volume, tgt_centre)
     if not from_reference:
         source = segment(model, src_volume, src_centre)
-    moved = carry_points(points.points, reference_world, target, source, model.phi)
-    flags = {"outside_hull": moved.outside_hull,
-             "outside_image": ~inside_image(moved.points, tgt_volume, args.image_margin_mm)}
-    summary = {"source": str(args.source), "target": str(args.target), "checkpoint": str(args.checkpoint),
-               "method": "reference -> target" if from_reference else "source -> reference -> target (Sec. 2)",
-               "interpolator": dataclasses.asdict(model.phi)}
-    poses = {"target": target.pose} | ({} if from_reference else {"source": source.pose})
-    if any(poses.values()):
-        summary["pose_stage"] = poses
+    moved, flags = batch.carry(points.points, model, tgt_volume, target, source, args.image_margin_mm)
+    summary = batch.transfer_summary(str(args.source), str(args.target), args.checkpoint, model, source, target)
+    poses = summary.get("pose_stage", {})
     write_points(args.out, points.moved(moved.points), flags, summary)
+    if args.qc is not None:
+        from gnnreg.qc import write_qc
+
+        write_qc(args.qc, points, moved.points, flags, tgt_volume, target,
+                 None if from_reference else src_volume, source, vertebra=args.target_vertebra or "",
+                 source_frame=model.landmark_frame() if from_reference else None,
+                 title=f"{'reference' if from_reference else _stem(Path(args.source))} -> {_stem(args.target)}")
     shift = np.linalg.norm(moved.points - points.points, axis=1)
     where = "the reference frame" if from_reference else f"{Path(args.source).name} ({src_how})"
     print(f"transferred {len(points)} point(s) from {where} to {args.target.name} ({tgt_how}); "
@@ -248,5 +177,5 @@ def cmd_transfer(argv: list[str]) -> int:
         if flag.any():
             names = ", ".join(points.names[i] for i in np.flatnonzero(flag))
             print(f"warning: {int(flag.sum())} point(s) flagged {key}: {names}", file=sys.stderr)
-    print(f"  wrote {args.out}")
+    print(f"  wrote {args.out}" + ("" if args.qc is None else f"; QC page {args.qc / 'index.html'}"))
     return 0
