@@ -58,7 +58,8 @@ class SampleCache:
 
     def index(self, record: CaseRecord, key: str) -> dict | None:
         """A case's index entry: ``samples`` (file names), ``skipped`` (the problem of every
-        vertebra that could not be prepared) and ``cut`` (vertebra -> fraction outside the crop)."""
+        vertebra that could not be prepared), ``cut`` (vertebra -> fraction outside the crop) and
+        ``outside_scan`` (the vertebrae the image border cuts)."""
         index = self._index_path(record, key)
         return json.loads(index.read_text()) if index.is_file() else None
 
@@ -82,7 +83,8 @@ class SampleCache:
             tmp.write_text(json.dumps({
                 "case": record.case, "samples": [p.name for p in paths],
                 "skipped": [str(err) for err in getattr(samples, "skipped", [])],
-                "cut": {s.vertebra: s.cut_fraction for s in samples if s.cut_fraction > 0}}))
+                "cut": {s.vertebra: s.cut_fraction for s in samples if s.cut_fraction > 0},
+                "outside_scan": sorted(s.vertebra for s in samples if s.scan is not None)}))
         return paths
 
 

@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 from data_modules.cache import SampleCache, case_key, digest, load_sample
 from data_modules.dataset import VertebraDataset, collate, crop_item
 from data_modules.errors import DataError
+from data_modules.mask_corruption import MaskInput
 from data_modules.preprocess import SKIP_WARNING, PreprocessConfig, cut_warning, prepare_case
 from data_modules.records import CaseRecord
 from data_modules.reference import ReferenceMesh, build_reference
@@ -60,6 +61,10 @@ class VertebraDataModule(L.LightningDataModule):
             (relative) of training crops.
         reference_pool: also build a reference-like mesh for every training vertebra (the
             "variable reference" ablation draws from it).
+        mask_input: how training crops give a mask-conditioned model (``input_mode: image+mask``)
+            its mask: the probabilities of :class:`data_modules.mask_corruption.MaskInput` (dropout,
+            the corruptions of real segmenters, field-of-view cuts); ``None`` gives the ground
+            truth unchanged (and an image-only model ignores it).
     """
 
     def __init__(
@@ -89,6 +94,7 @@ class VertebraDataModule(L.LightningDataModule):
         augment_rotation_deg: float = 0.0,
         augment_scale: float = 0.0,
         reference_pool: bool = False,
+        mask_input: dict | None = None,
     ):
         super().__init__()
         self.root = Path(root)
@@ -115,6 +121,7 @@ class VertebraDataModule(L.LightningDataModule):
         self.augment_rotation_deg = float(augment_rotation_deg)
         self.augment_scale = float(augment_scale)
         self.reference_pool_enabled = bool(reference_pool)
+        self.mask_input = None if mask_input is None else MaskInput(**mask_input)
         self.samples: dict[str, list[Path]] = {}
         self.splits: dict[str, list[str]] = {}
         self.reference_mesh: ReferenceMesh | None = None
@@ -169,14 +176,22 @@ class VertebraDataModule(L.LightningDataModule):
         self.splits = split_subjects(sorted(subjects), self.split, self.seed)
         for name, subs in self.splits.items():
             keep = set(subs)
+            # a vertebra the image border cuts trains (its losses ignore the unknown part) but is not
+            # evaluated: its ground-truth targets would be those of the visible part
             self.samples[name] = [p for c, ps in sorted(prepared.items())
-                                  if self._records[c].subject in keep for p in ps]
+                                  if self._records[c].subject in keep for p in ps
+                                  if name == "train" or not self._outside_scan(c, p)]
         if not self.samples.get("train"):
             raise DataError(self.root, f"no training vertebrae after the split {self.split}")
         self.reference_source = self._reference_source()
         self.reference_mesh = self._reference(self.reference_source)
         if self.reference_pool_enabled:
             self.reference_pool = [self._reference(path) for path in self.samples["train"]]
+
+    def _outside_scan(self, case: str, path: Path) -> bool:
+        rec = self._records[case]
+        index = self.cache.index(rec, case_key(rec, self.preprocess, self.vertebrae)) or {}
+        return path.name.split(".")[0].partition("__")[2] in index.get("outside_scan", [])
 
     def landmarks(self, case: str, vertebra: str) -> dict[str, np.ndarray]:
         """Landmark name -> world point (mm) of one prepared vertebra, from its case's landmarks
@@ -248,7 +263,7 @@ class VertebraDataModule(L.LightningDataModule):
         return VertebraDataset(
             self.samples.get(split, []), self.preprocess.crop_size, self.preprocess.spacing, train=train,
             seed=self.seed, rotation_deg=self.augment_rotation_deg if train else 0.0,
-            scale=self.augment_scale if train else 0.0)
+            scale=self.augment_scale if train else 0.0, mask_input=self.mask_input if train else None)
 
     def _loader(self, split: str, train: bool) -> torch.utils.data.DataLoader:
         return torch.utils.data.DataLoader(

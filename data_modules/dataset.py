@@ -12,6 +12,7 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from data_modules.cache import load_sample
+from data_modules.mask_corruption import MaskInput
 from data_modules.preprocess import VertebraSample
 from gnnreg.mesh import frames
 
@@ -28,7 +29,12 @@ def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: 
 
     ``offset`` (voxels, each within ±margin) moves the crop away from the vertebral centre;
     ``augment`` is a 3x3 matrix (rotation x scale) applied about the crop centre to the image,
-    mask and ground-truth mesh (training only)."""
+    mask and ground-truth mesh (training only).
+
+    Besides the image and the ground truth, an item holds ``scan`` (1 where the source scan holds
+    the voxel) and the inputs of a mask-conditioned model as evaluation gives them: the
+    ground-truth mask as ``given_mask``, known (``mask_known``) and imaged (``fov``) wherever the
+    scan is (:mod:`gnnreg.model.inputs`)."""
     m = sample.margin
     start = np.full(3, m) + (np.zeros(3, int) if offset is None else np.asarray(offset, int))
     sl = tuple(slice(int(s), int(s) + c) for s, c in zip(start, crop_size, strict=True))
@@ -45,6 +51,8 @@ def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: 
                                          order=1, mode="nearest")
         mask = ndimage.affine_transform(sample.mask.astype(np.float32), inv, offset=offset_src,
                                         output_shape=crop_size, order=1) > 0.5
+        scan = None if sample.scan is None else ndimage.affine_transform(
+            sample.scan.astype(np.float32), inv, offset=offset_src, output_shape=crop_size, order=1) > 0.5
         verts_vox = (verts_vox - c) @ augment.T + c
         normals = normals @ np.linalg.inv(augment)  # normals transform with A^-T
         normals /= np.linalg.norm(normals, axis=1, keepdims=True)
@@ -54,6 +62,8 @@ def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: 
     else:
         image = sample.image[sl]
         mask = sample.mask[sl]
+        scan = None if sample.scan is None else sample.scan[sl] > 0
+    scan = torch.ones((1, *crop_size)) if scan is None else torch.from_numpy(np.ascontiguousarray(scan, np.float32))[None]
     to_model = frames.model_frame(crop_size, spacing)
     half = frames.half_extent_mm(crop_size, spacing)
     item = {
@@ -66,7 +76,9 @@ def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: 
         "curvature": torch.from_numpy((np.asarray(sample.curvature) * half).astype(np.float32)),
         "model_to_world": torch.from_numpy(crop_to_world @ np.linalg.inv(to_model)),
         "case": sample.case, "subject": sample.subject, "vertebra": sample.vertebra,
+        "scan": scan,
     }
+    item["fov"], item["given_mask"], item["mask_known"] = scan, item["mask"] * scan, scan
     if sample.subregion is not None:
         item["subregion"] = torch.from_numpy(np.asarray(sample.subregion, dtype=np.int64))
     if sample.targets:
@@ -77,7 +89,8 @@ def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: 
 
 class VertebraDataset(torch.utils.data.Dataset):
     def __init__(self, paths: list[Path], crop_size, spacing: float, train: bool = False, seed: int = 0,
-                 rotation_deg: float = 0.0, scale: float = 0.0, in_memory: bool = True):
+                 rotation_deg: float = 0.0, scale: float = 0.0, in_memory: bool = True,
+                 mask_input: MaskInput | None = None):
         self.paths = list(paths)
         self.crop_size = tuple(int(c) for c in crop_size)
         self.spacing = float(spacing)
@@ -88,6 +101,8 @@ class VertebraDataset(torch.utils.data.Dataset):
         self._cache: dict[int, VertebraSample] = {}
         self.in_memory = in_memory
         self._epoch_draws = 0
+        #: training crops' mask inputs (corrupted, dropped; None: the ground truth as given)
+        self.mask_input = mask_input
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -111,7 +126,12 @@ class VertebraDataset(torch.utils.data.Dataset):
         if self.rotation_deg > 0 or self.scale > 0:
             rot = Rotation.from_rotvec(np.deg2rad(rng.uniform(-self.rotation_deg, self.rotation_deg, 3)))
             augment = rot.as_matrix() * rng.uniform(1 - self.scale, 1 + self.scale)
-        return crop_item(s, self.crop_size, self.spacing, offset=offset, augment=augment)
+        item = crop_item(s, self.crop_size, self.spacing, offset=offset, augment=augment)
+        if self.mask_input is not None:
+            drawn = self.mask_input.draw(item["image"][0].numpy(), item["mask"][0].numpy() > 0.5,
+                                         item["scan"][0].numpy() > 0.5, self.spacing, rng)
+            item.update({key: torch.from_numpy(value)[None] for key, value in drawn.items()})
+        return item
 
 
 def collate(items: list[dict]) -> dict:
@@ -119,7 +139,7 @@ def collate(items: list[dict]) -> dict:
     out: dict = {}
     for key in items[0]:
         values = [it[key] for it in items]
-        if key in ("image", "mask", "model_to_world"):
+        if key in ("image", "mask", "model_to_world", "scan", "fov", "given_mask", "mask_known"):
             out[key] = torch.stack(values)
         else:
             out[key] = values

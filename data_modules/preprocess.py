@@ -46,7 +46,7 @@ from gnnreg.mesh.surface import mask_to_mesh
 log = logging.getLogger(__name__)
 
 #: bump when the output of this module changes, so cached entries are rebuilt
-PREPROCESS_VERSION = 2
+PREPROCESS_VERSION = 3
 #: where a crop is centred: the vertebra's world bounding-box centre or its voxel centroid
 CROP_CENTRES = ("bbox", "centroid")
 #: the warning of a vertebra that cannot be prepared (its DataError, then this)
@@ -62,6 +62,12 @@ class PreprocessConfig:
     image_order: int = 1
     mesh_smoothing: int = 10
     crop_centre: str = "bbox"
+    #: the expected whole-vertebra extent (R, A, S mm) that places the crop of a vertebra cut by
+    #: the image border (:func:`completed_centre`); typical adult lumbar vertebrae
+    vertebra_extent_mm: tuple[float, float, float] = (86.0, 86.0, 48.0)
+    #: a vertebra the image border cuts is kept up to this estimated fraction of its bounding box
+    #: outside the image (more: a neighbour's edge, skipped with a warning)
+    max_outside_fraction: float = 0.35
     version: int = PREPROCESS_VERSION
 
     def __post_init__(self):
@@ -72,6 +78,7 @@ class PreprocessConfig:
         d = asdict(self)
         d["crop_size"] = list(self.crop_size)
         d["hu_window"] = list(self.hu_window)
+        d["vertebra_extent_mm"] = list(self.vertebra_extent_mm)
         return d
 
 
@@ -97,6 +104,8 @@ class VertebraSample:
     source_shape: tuple[int, int, int] | None = None
     #: fraction of the vertebra's source voxels outside the (centred) network crop
     cut_fraction: float = 0.0
+    #: (X+2m, Y+2m, Z+2m) uint8, 1 where the source scan holds the voxel; ``None``: everywhere
+    scan: np.ndarray | None = None
 
     @property
     def crop_centre(self) -> np.ndarray:
@@ -125,6 +134,7 @@ class VertebraSample:
         kw["cut_fraction"] = float(kw.get("cut_fraction", 0.0))
         kw["source_shape"] = tuple(int(x) for x in kw["source_shape"])
         kw.setdefault("subregion", None)
+        kw.setdefault("scan", None)
         return cls(targets=targets, **kw)
 
 
@@ -158,8 +168,90 @@ def resample_to_grid(volume: Volume, grid_to_world: np.ndarray, shape: tuple[int
 
 
 def touches_border(mask: np.ndarray) -> bool:
-    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
-                or mask[:, :, 0].any() or mask[:, :, -1].any())
+    return bool(cut_sides(mask))
+
+
+def cut_sides(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The image borders a mask touches, as (voxel axis, -1 for its first slice or +1 for its last)."""
+    mask = np.asarray(mask)
+    sides = []
+    for axis in range(3):
+        first = np.take(mask, 0, axis=axis).any()
+        last = np.take(mask, mask.shape[axis] - 1, axis=axis).any()
+        sides += [(axis, -1)] * bool(first) + [(axis, 1)] * bool(last)
+    return sides
+
+
+#: names of the world (RAS) directions, for messages
+_DIRECTIONS = {(0, -1): "right", (0, 1): "left", (1, -1): "posterior", (1, 1): "anterior",
+               (2, -1): "inferior", (2, 1): "superior"}
+
+
+@dataclass(frozen=True)
+class FieldOfViewCut:
+    """A vertebra the image border cuts: which world sides, the crop centre completed from the
+    visible part and the expected extent (:func:`completed_centre`), and the estimated fraction of
+    its bounding box outside the image."""
+
+    sides: tuple[tuple[int, int], ...]   # (world RAS axis, -1 low / +1 high)
+    centre: np.ndarray
+    outside_fraction: float
+
+    def describe(self, path, vertebra: str) -> str:
+        names = sorted({_DIRECTIONS[(a, s)] if (a, s) in _DIRECTIONS else f"axis {a}" for a, s in self.sides})
+        names = [n if n not in ("left", "right") else f"patient {'left' if n == 'left' else 'right'}"
+                 for n in names]
+        return (f"{path}: vertebra {vertebra} is cut by the image border on the {', '.join(names)} side"
+                f"{'s' if len(names) > 1 else ''} (about {self.outside_fraction:.0%} of its bounding box lies "
+                "outside the image); the missing part counts as unknown and the crop is centred on the visible "
+                "part plus the expected vertebra extent")
+
+
+def completed_centre(affine: np.ndarray, mask: np.ndarray, extent_mm, how: str = "bbox") -> FieldOfViewCut | None:
+    """Where to centre the crop of a vertebra cut by the image border, or ``None`` when no border
+    cuts it.
+
+    Along each world axis on which the visible part is cut on one side, the centre is the uncut
+    edge plus half of ``extent_mm`` (the expected whole-vertebra extent along that axis, e.g. the
+    model's reference vertebra), but never nearer the uncut edge than the visible part's own
+    centre; along other axes it is the visible part's (``how``: bounding-box centre or centroid,
+    :func:`crop_centre_world`). The outside fraction compares the visible bounding box with the
+    completed one."""
+    sides_vox = cut_sides(mask)
+    if not sides_vox:
+        return None
+    ijk = np.argwhere(mask)
+    world = frames.apply_affine(affine, ijk.astype(np.float64))
+    lo, hi = world.min(axis=0), world.max(axis=0)
+    centre = crop_centre_world(affine, ijk, how)
+    extent = np.asarray(extent_mm, dtype=np.float64)
+    sides = set()
+    for axis, side in sides_vox:  # the voxel axis' direction in world: its dominant RAS axis and sign
+        column = affine[:3, axis] * side
+        world_axis = int(np.argmax(np.abs(column)))
+        sides.add((world_axis, int(np.sign(column[world_axis]))))
+    full_lo, full_hi = lo.copy(), hi.copy()
+    for a in range(3):
+        cut = {s for w, s in sides if w == a}
+        if cut == {1}:
+            centre[a] = max(lo[a] + extent[a] / 2.0, (lo[a] + hi[a]) / 2.0)
+            full_hi[a] = max(hi[a], lo[a] + extent[a])
+        elif cut == {-1}:
+            centre[a] = min(hi[a] - extent[a] / 2.0, (lo[a] + hi[a]) / 2.0)
+            full_lo[a] = min(lo[a], hi[a] - extent[a])
+    visible = np.prod(np.maximum(hi - lo, 1e-6))
+    full = np.prod(np.maximum(full_hi - full_lo, 1e-6))
+    return FieldOfViewCut(tuple(sorted(sides)), centre, float(max(0.0, 1.0 - visible / full)))
+
+
+def scan_coverage(source_affine: np.ndarray, source_shape, grid_to_world: np.ndarray, shape) -> np.ndarray:
+    """(shape) uint8: 1 where a voxel centre of the grid lies inside the source image (the union of
+    its voxel boxes), 0 outside the scan."""
+    grid_to_src = np.linalg.inv(source_affine) @ grid_to_world
+    ijk = np.indices(tuple(int(s) for s in shape), dtype=np.float64).reshape(3, -1).T
+    src = frames.apply_affine(grid_to_src, ijk)
+    inside = np.all((src >= -0.5) & (src <= np.asarray(source_shape) - 0.5), axis=1)
+    return inside.reshape(tuple(int(s) for s in shape)).astype(np.uint8)
 
 
 def check_pair(image: Volume, labels: Volume) -> None:
@@ -174,11 +266,12 @@ def select_vertebrae(record: CaseRecord, labels: Volume,
                      requested: list[str] | None) -> tuple[list[tuple[str, int]], list[DataError]]:
     """The vertebrae of a case to prepare and the problems of those that cannot be.
 
-    With ``requested`` names, each must be present and not cut off by the image border; an absent
-    or cut-off one is returned as a :class:`DataError` naming the file and the vertebra (an
-    unknown name is a configuration error and raises at once). Without, every labelled vertebra
-    not cut off by the image border is chosen (the others are logged by name: partial neighbours
-    at an image's edge are normal)."""
+    With ``requested`` names, each must be present; an absent one is returned as a
+    :class:`DataError` naming the file and the vertebra (an unknown name is a configuration error
+    and raises at once). A vertebra the image border cuts is kept (its preparation warns once,
+    naming the sides): what lies outside the scan is unknown, and the losses ignore it. Without
+    names, every labelled vertebra is chosen (those mostly outside the image are skipped when
+    they are prepared, :func:`prepare_case`)."""
     present = {int(v) for v in np.unique(labels.array) if v != 0}
     if not present:
         raise DataError(labels.path, "empty mask: the label map has no labelled voxel")
@@ -191,8 +284,6 @@ def select_vertebrae(record: CaseRecord, labels: Volume,
                 raise DataError(labels.path, f"unknown vertebra name {name!r} for this dataset's labels") from None
             if value not in present:
                 problems.append(DataError(labels.path, f"vertebra {name} (label {value}) is absent"))
-            elif touches_border(labels.array == value):
-                problems.append(DataError(labels.path, f"vertebra {name} is cut off by the image border"))
             else:
                 chosen.append((name, value))
         return chosen, problems
@@ -200,9 +291,6 @@ def select_vertebrae(record: CaseRecord, labels: Volume,
         name = record.label_names.get(value)
         if name is None:
             log.warning("%s: label %d has no vertebra name; skipped", labels.path, value)
-            continue
-        if touches_border(labels.array == value):
-            log.warning("%s: vertebra %s is cut off by the image border; skipped", labels.path, name)
             continue
         chosen.append((name, value))
     return chosen, problems
@@ -319,6 +407,14 @@ def prepare_case(record: CaseRecord, cfg: PreprocessConfig, vertebrae: list[str]
 def _prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value) -> VertebraSample:
     ijk = np.argwhere(binary.array > 0)
     center = crop_centre_world(binary.affine, ijk, cfg.crop_centre)
+    fov_cut = completed_centre(binary.affine, binary.array > 0, cfg.vertebra_extent_mm, cfg.crop_centre)
+    if fov_cut is not None:
+        if fov_cut.outside_fraction > cfg.max_outside_fraction:
+            raise DataError(binary.path, f"vertebra {name} is cut off by the image border (about "
+                                         f"{fov_cut.outside_fraction:.0%} of its bounding box outside the image, "
+                                         f"more than {cfg.max_outside_fraction:.0%})")
+        log.warning(fov_cut.describe(binary.path, name))
+        center = fov_cut.centre
     cut = outside_fraction(frames.apply_affine(binary.affine, ijk), center, cfg.crop_size, cfg.spacing)
     if cut > 0:
         log.warning(cut_warning(binary.path, name, cut, cfg))
@@ -326,6 +422,7 @@ def _prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value) -
     crop_to_world = crop_grid(center, shape, cfg.spacing)
     img = resample_to_grid(image, crop_to_world, shape, cfg.image_order, cval=cfg.hu_window[0])
     mask = resample_to_grid(binary, crop_to_world, shape, order=1) > 0.5
+    scan = None if fov_cut is None else scan_coverage(image.affine, image.array.shape, crop_to_world, shape)
     if not mask.any():
         raise DataError(binary.path, f"vertebra {name}: empty mask after resampling to {cfg.spacing} mm")
     # marching cubes on the one-voxel-padded mask closes a surface cut by the crop at its boundary
@@ -352,5 +449,5 @@ def _prepare_vertebra(record, cfg, image, binary, subreg, planes, name, value) -
         faces=np.asarray(mesh.faces, dtype=np.int64),
         normals=np.asarray(mesh.vertex_normals, dtype=np.float32),
         curvature=mean_curvature(mesh).astype(np.float32), subregion=labels, targets=targets,
-        source_affine=image.affine, source_shape=tuple(image.array.shape), cut_fraction=cut,
+        source_affine=image.affine, source_shape=tuple(image.array.shape), cut_fraction=cut, scan=scan,
     )

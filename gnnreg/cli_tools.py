@@ -71,6 +71,8 @@ def _model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-order", type=int, default=None, help="image interpolation order of the model's data")
     p.add_argument("--hu-offset", type=float, default=0.0, help="added to stored intensities to get HU (default 0)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--no-mask", action="store_true",
+                   help="image only: do not give a mask-conditioned model the label map's vertebra mask")
 
 
 def _load_model(args):
@@ -81,13 +83,14 @@ def _load_model(args):
 
 
 def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str | None, label_names: str,
-            prefix: str, crop_centre: str):
-    """(image volume, vertebra centre world mm, how it was found) for one image's arguments;
-    ``prefix`` names the options ('' or 'source-'/'target-'); a labelled vertebra is centred as the
-    model's crops were (``crop_centre``: bbox or centroid)."""
+            prefix: str, model):
+    """(image volume, vertebra centre world mm, how it was found, the vertebra's mask or None) for
+    one image's arguments; ``prefix`` names the options ('' or 'source-'/'target-'); a labelled
+    vertebra is centred as the model's crops were (its ``crop_centre``), one the image border cuts
+    with the model's reference vertebra as the prior of its extent."""
     from data_modules.io import load_volume
     from data_modules.preprocess import check_pair
-    from gnnreg.registration.inference import inside_image, vertebra_centre, vertebra_label
+    from gnnreg.registration.inference import inside_image, locate_vertebra, vertebra_label
 
     by_label = labels is not None or vertebra is not None
     if by_label == (centre is not None):
@@ -106,10 +109,20 @@ def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str 
         xyz = _centre(centre, f"--{prefix}center")
         if not inside_image(xyz, volume)[0]:
             raise ValueError(f"--{prefix}center: {centre} lies outside the image {image} (world mm RAS expected)")
-        return volume, xyz, "given centre"
+        return volume, xyz, "given centre", None
     label_map = load_volume(labels, labels=True)
     check_pair(volume, label_map)
-    return volume, vertebra_centre(label_map, vertebra, label_names, crop_centre), f"{vertebra} of {labels.name}"
+    found = locate_vertebra(label_map, vertebra, label_names, model.config.crop_centre, model.vertebra_extent())
+    return volume, found.centre, f"{vertebra} of {labels.name}", found.mask
+
+
+def _mode_line(seg, mask, args) -> str:
+    """What the network was given, said once per image."""
+    if seg.mode != "image":
+        return f"mode {seg.mode}: the given label map's vertebra mask was used"
+    if mask is not None and not args.no_mask:
+        return "mode image only: this checkpoint is not mask-conditioned, the label map only located the vertebra"
+    return "mode image only"
 
 
 def _stem(path: Path) -> str:
@@ -149,9 +162,9 @@ def cmd_segment(argv: list[str]) -> int:
     if not args.checkpoint.is_file():
         raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
     model = _load_model(args)
-    volume, centre, how = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "",
-                                  model.config.crop_centre)
-    seg = segment(model, volume, centre)
+    volume, centre, how, given = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "",
+                                         model)
+    seg = segment(model, volume, centre, None if args.no_mask else given)
     mask = seg.mask(volume)
     stem = _stem(args.image)
     mask_path, mesh_path = args.out / f"{stem}_mask.nii.gz", args.out / f"{stem}_mesh.ply"
@@ -166,6 +179,7 @@ def cmd_segment(argv: list[str]) -> int:
         raise
     voxel_ml = abs(np.linalg.det(volume.affine[:3, :3])) / 1000.0
     print(f"segmented {args.image.name} around {_fmt(centre)} ({how}); preprocessing from {model.config.source}")
+    print(f"  {_mode_line(seg, given, args)}")
     print(f"  mesh: {len(seg.verts_world)} vertices, centroid {_fmt(seg.verts_world.mean(axis=0))}")
     if seg.pose:
         print(f"  {seg.pose}")
@@ -212,27 +226,29 @@ def cmd_transfer(argv: list[str]) -> int:
         if given:
             raise ValueError(f"--{given[0].replace('_', '-')}: not used with --source reference")
     else:
-        src_volume, src_centre, src_how = _locate(Path(args.source), args.source_labels, args.source_vertebra,
-                                                  args.source_center, args.label_names, "source-",
-                                                  model.config.crop_centre)
+        src_volume, src_centre, src_how, src_mask = _locate(Path(args.source), args.source_labels,
+                                                            args.source_vertebra, args.source_center,
+                                                            args.label_names, "source-", model)
         outside = ~inside_image(points.points, src_volume)
         if outside.any():
             names = [points.names[i] for i in np.flatnonzero(outside)]
             raise PointsFileError(args.points, f"{len(names)} point(s) lie outside the source image {args.source} "
                                                f"({', '.join(names[:10])}); are they in world mm RAS of that image?")
-    tgt_volume, tgt_centre, tgt_how = _locate(args.target, args.target_labels, args.target_vertebra,
-                                              args.target_center, args.label_names, "target-",
-                                              model.config.crop_centre)
+    tgt_volume, tgt_centre, tgt_how, tgt_mask = _locate(args.target, args.target_labels, args.target_vertebra,
+                                                        args.target_center, args.label_names, "target-", model)
     reference_world = model.landmark_frame()  # the reference mesh, or the network's view of its image
-    target = segment(model, tgt_volume, tgt_centre)
+    target = segment(model, tgt_volume, tgt_centre, None if args.no_mask else tgt_mask)
+    modes = {"target": _mode_line(target, tgt_mask, args)}
     if not from_reference:
-        source = segment(model, src_volume, src_centre)
+        source = segment(model, src_volume, src_centre, None if args.no_mask else src_mask)
+        modes["source"] = _mode_line(source, src_mask, args)
     moved = carry_points(points.points, reference_world, target, source, model.phi)
     flags = {"outside_hull": moved.outside_hull,
              "outside_image": ~inside_image(moved.points, tgt_volume, args.image_margin_mm)}
     summary = {"source": str(args.source), "target": str(args.target), "checkpoint": str(args.checkpoint),
                "method": "reference -> target" if from_reference else "source -> reference -> target (Sec. 2)",
                "interpolator": dataclasses.asdict(model.phi)}
+    summary["mode"] = {side: (target if side == "target" else source).mode for side in modes}
     poses = {"target": target.pose} | ({} if from_reference else {"source": source.pose})
     if any(poses.values()):
         summary["pose_stage"] = poses
@@ -241,6 +257,8 @@ def cmd_transfer(argv: list[str]) -> int:
     where = "the reference frame" if from_reference else f"{Path(args.source).name} ({src_how})"
     print(f"transferred {len(points)} point(s) from {where} to {args.target.name} ({tgt_how}); "
           f"mean shift {shift.mean():.1f} mm")
+    for side, text in modes.items():
+        print(f"  {side} {text}")
     for side, text in poses.items():
         if text:
             print(f"  {side} {text}")

@@ -17,6 +17,7 @@ import torch
 from gnnreg.evaluation.metrics import dice, point_set_assd
 from gnnreg.losses import CompositeLoss
 from gnnreg.model import CNNGNN
+from gnnreg.model.inputs import assemble, given_mask, uses_mask
 from gnnreg.model.pose_stage import PoseResult, PoseStage
 from gnnreg.model.reference import ReferenceState
 from gnnreg.registration.interpolator import PiecewiseLinearInterpolator
@@ -35,6 +36,37 @@ def to_world(model_to_world: torch.Tensor, verts: torch.Tensor) -> np.ndarray:
     m = model_to_world.detach().double().cpu().numpy()
     v = verts.detach().double().cpu().numpy()
     return v @ m[:3, :3].T + m[:3, 3]
+
+
+def _inside_scan(batch: dict) -> dict:
+    """The batch with the ground-truth surface vertices outside the scan removed (with their
+    normals, curvature and labels): where a vertebra was cut by the field of view its surface there
+    is the crop's closing cap, not bone, so the mesh terms ignore it as L_seg ignores the voxels
+    (``scan``). A batch without ``scan`` or fully inside it is returned unchanged."""
+    scan = batch.get("scan")
+    if scan is None or bool(scan.all()):
+        return batch
+    out = dict(batch)
+    for key in ("verts", "normals", "curvature", "subregion"):
+        if key in batch:
+            out[key] = list(batch[key])
+    for b, verts in enumerate(batch["verts"]):
+        keep = _scan_at(scan[b, 0], verts)
+        for key in ("verts", "normals", "curvature", "subregion"):
+            if key in batch:
+                out[key][b] = batch[key][b][keep]
+    return out
+
+
+def _scan_at(scan: torch.Tensor, verts_model: torch.Tensor) -> torch.Tensor:
+    """(V,) True where model-frame points fall in a voxel of ``scan`` (D, H, W) that the scan
+    holds, and whose neighbours it holds too (the cap closing a cut lies on the scan's edge)."""
+    shape = torch.tensor(scan.shape, dtype=verts_model.dtype, device=verts_model.device)
+    # the model frame is isotropic, scaled by the crop's longest side (gnnreg.mesh.frames.model_frame)
+    vox = torch.round(verts_model * (shape.max() - 1) / 2 + (shape - 1) / 2).long()
+    vox = torch.minimum(torch.maximum(vox, torch.zeros_like(vox)), (shape - 1).long())
+    inner = -torch.nn.functional.max_pool3d(-scan[None, None].float(), 3, stride=1, padding=1)[0, 0]
+    return inner[vox[:, 0], vox[:, 1], vox[:, 2]] > 0.5
 
 
 class GNNRegModule(L.LightningModule):
@@ -82,6 +114,11 @@ class GNNRegModule(L.LightningModule):
     training and inference alike (:class:`gnnreg.model.unet.ResidualUNet3D`); ``unet_memory_format``
     its weights' and activations' layout, ``"contiguous"`` or ``"channels_last"`` (which is faster
     depends on the sizes).
+
+    ``input_mode``: what the network sees (:mod:`gnnreg.model.inputs`): ``"image"`` (the paper) or
+    ``"image+mask"`` (the CT crop, its field of view and a given vertebra mask; the pose stage then
+    fits the given mask's surface where one is given, and the data module's ``mask_input`` trains
+    it with corrupted and dropped masks so that the same checkpoint also runs image-only).
 
     ``variable_reference``: train with a random training vertebra's mesh as input each step
     (the "Variable ref." ablation; needs ``data.reference_pool: true``).
@@ -132,6 +169,7 @@ class GNNRegModule(L.LightningModule):
         interpolator_tangential_weight: float = 1.0,
         interpolator_centres: int = 0,
         interpolator_inverse_consistent: bool = False,
+        input_mode: str = "image",
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -211,18 +249,21 @@ class GNNRegModule(L.LightningModule):
             self.train(was_training)
         return to_world(ref.image_to_world, out["meshes"][-1][0])
 
-    def registration_method(self, datamodule, name: str | None = None):
+    def registration_method(self, datamodule, name: str | None = None, use_masks: bool = False):
         """This model as an evaluation method (:mod:`gnnreg.registration.ours`). A model trained
         with a variable reference is tested without the fixed reference in pairwise registration
-        (the paper's protocol for that ablation)."""
+        (the paper's protocol for that ablation). ``use_masks``: the given-masks track (a
+        mask-conditioned model; its name gains " (given masks)")."""
         from gnnreg.registration.ours import DirectPairwiseMethod, GNNRegMethod
 
         crop, spacing = datamodule.preprocess.crop_size, datamodule.preprocess.spacing
-        name = name or "Ours"
+        name = (name or "Ours") + (" (given masks)" if use_masks else "")
         if self.hparams.variable_reference:
+            if use_masks:
+                raise ValueError("the given-masks track is not defined for a variable-reference model")
             return DirectPairwiseMethod(self, crop, spacing, datamodule.reference_vertices,
                                         datamodule.reference_smoothing, name=name)
-        return GNNRegMethod(self, crop, spacing, name=name)
+        return GNNRegMethod(self, crop, spacing, name=name, use_masks=use_masks)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["module_class"] = f"{type(self).__module__}.{type(self).__qualname__}"
@@ -238,26 +279,55 @@ class GNNRegModule(L.LightningModule):
         self.pose_stage.crop_size = self.crop_size
 
     # ----------------------------------------------------------------- forward / loss
-    def forward(self, image: torch.Tensor, reference: ReferenceState | None = None, batch: dict | None = None) -> dict:
+    @property
+    def uses_mask(self) -> bool:
+        """Whether this model takes a given vertebra mask (its ``input_mode``)."""
+        return uses_mask(self.network.input_mode)
+
+    def network_input(self, image: torch.Tensor | None, mask: torch.Tensor | None = None,
+                      fov: torch.Tensor | None = None, mask_known: torch.Tensor | None = None) -> torch.Tensor:
+        """The network's input of this model's ``input_mode`` (:func:`gnnreg.model.inputs.assemble`);
+        an image-only model ignores ``mask``, ``fov`` and ``mask_known``."""
+        return assemble(self.network.input_mode, image, fov, mask, mask_known)
+
+    def forward(self, image: torch.Tensor | None, reference: ReferenceState | None = None, batch: dict | None = None,
+                mask: torch.Tensor | None = None, fov: torch.Tensor | None = None,
+                mask_known: torch.Tensor | None = None) -> dict:
         """The network's output; with the pose stage on, ``out["pose_fits"]`` says per item which
-        stage was accepted (or why it fell back). ``batch`` gives the ground-truth surfaces for a
-        training step with ``pose_target: gt``; otherwise the pose is fitted to the U-Net's mask."""
+        stage was accepted (or why it fell back). ``image`` is the CT crop (B, 1, D, H, W) or
+        ``None`` (mask only); ``mask`` a given vertebra mask on the same grid, ``fov`` where the
+        scan holds the crop, ``mask_known`` where the mask is known (see :mod:`gnnreg.model.inputs`).
+        ``batch`` gives the ground-truth surfaces for a training step with ``pose_target: gt``;
+        otherwise the pose is fitted to the given mask's surface where a mask is given, and to
+        the U-Net's mask elsewhere."""
+        x = self.network_input(image, mask, fov, mask_known)
         ref = reference or self.reference
-        verts = ref.verts_model.to(image.device)
+        verts = ref.verts_model.to(x.device)
         result: list[PoseResult] = []
         pose = None
         if self.pose_stage.enabled:
+            given = given_mask(self.network.input_mode, x)
+
             def pose(logits):
                 if batch is not None and self.training and self.hparams.pose_target == "gt":
                     result.append(self._gt_poses(ref, batch))
                 else:
-                    result.append(self.pose_stage(verts, self.pose_stage.predicted_targets(logits)))
+                    targets = self.pose_stage.predicted_targets(logits)
+                    if given is not None:
+                        targets = self.pose_stage.given_targets(*given, fallback=targets)
+                    result.append(self.pose_stage(verts, targets))
                 return result[-1].affine
 
-        out = self.network(image, verts, ref.faces.to(image.device), ref.edge_index.to(image.device), pose=pose)
+        out = self.network(x, verts, ref.faces.to(x.device), ref.edge_index.to(x.device), pose=pose)
         if result:
             out["pose_fits"] = result[-1].fits
         return out
+
+    @staticmethod
+    def batch_inputs(batch: dict) -> dict:
+        """The given-mask parts of a batch (``forward``'s keyword arguments): the data module's
+        ``given_mask``, ``fov`` and ``mask_known`` where it made them."""
+        return {"mask": batch.get("given_mask"), "fov": batch.get("fov"), "mask_known": batch.get("mask_known")}
 
     def _gt_poses(self, ref: ReferenceState, batch: dict) -> PoseResult:
         """Training-time poses to the ground-truth surfaces (``pose_target: gt``).
@@ -300,6 +370,7 @@ class GNNRegModule(L.LightningModule):
         return self.reference
 
     def compute_loss(self, batch: dict, ref: ReferenceState, out: dict):
+        batch = _inside_scan(batch)
         # kappa(u | kappa_max) = min(1 + |mean curvature|, kappa_max), as gnnreg.mesh.curvature.curvature_weights
         gt_weights = [torch.clamp(1.0 + k.abs(), max=self.hparams.kappa_max) for k in batch["curvature"]]
         meshes = out["meshes"]
@@ -310,7 +381,8 @@ class GNNRegModule(L.LightningModule):
         pred_labels = None if ref.subregion is None else torch.as_tensor(ref.subregion, dtype=torch.long)
         total, terms, weights = self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
                                           ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"],
-                                          gt_weights, pred_labels=pred_labels, gt_labels=batch.get("subregion"))
+                                          gt_weights, pred_labels=pred_labels, gt_labels=batch.get("subregion"),
+                                          seg_known=batch.get("scan"))
         if self.hparams.lambda_target > 0:
             terms["target"] = self.target_term(batch, ref, meshes[-1])
             weights["target"] = float(self.hparams.lambda_target)
@@ -353,7 +425,7 @@ class GNNRegModule(L.LightningModule):
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         ref = self._input_reference()
-        out = self(batch["image"], ref, batch=batch)
+        out = self(batch.get("image"), ref, batch=batch, **self.batch_inputs(batch))
         total, terms, weights = self.compute_loss(batch, ref, out)
         bs = batch["image"].shape[0]
         self.log("train/loss", total, prog_bar=True, batch_size=bs)

@@ -309,6 +309,29 @@ def test_transfer_from_the_reference_frame(ckpt, two_grids, tmp_path, capsys):
     np.testing.assert_array_equal(inside_image(moved, tgt_vol), [r["outside_image"] == "0" for r in rows])
 
 
+def test_vertebra_cut_by_the_image_border_is_segmented_with_one_warning(ckpt, two_grids, tmp_path, caplog):
+    """The phantom's L4 is a neighbour the image border cuts: it is accepted, with one warning that
+    names the label file, the vertebra and the side, and its crop centre lies beyond the visible
+    part's towards the cut."""
+    import logging
+
+    from data_modules.preprocess import crop_centre_world
+    from gnnreg.registration.inference import locate_vertebra
+
+    case = two_grids["ras"]
+    labels = load_volume(case["labels"], labels=True)
+    with caplog.at_level(logging.WARNING):
+        assert cmd_segment(["--checkpoint", ckpt, "--image", str(case["image"]), "--labels", str(case["labels"]),
+                            "--vertebra", "L4", "--out", str(tmp_path / "seg")]) == 0
+    cut = [r.getMessage() for r in caplog.records if "cut by the image border" in r.getMessage()]
+    assert len(cut) == 1 and "vertebra L4" in cut[0] and case["labels"].name in cut[0] and "inferior" in cut[0]
+    assert (tmp_path / "seg" / "ras2_mask.nii.gz").is_file()
+    found = locate_vertebra(labels, "L4", extent_mm=(86.0, 86.0, 48.0))
+    visible = crop_centre_world(labels.affine, np.argwhere(labels.array == 23), "bbox")
+    assert found.cut is not None and found.centre[2] < visible[2] - 1.0  # completed downwards (inferior)
+    np.testing.assert_allclose(found.centre[:2], visible[:2])
+
+
 # ------------------------------------------------------------------------------------- bad input
 def test_bad_input_is_refused_before_anything_is_written(ckpt, two_grids, tmp_path):
     case = two_grids["ras"]
@@ -333,7 +356,6 @@ def test_bad_input_is_refused_before_anything_is_written(ckpt, two_grids, tmp_pa
            str(tmp_path / "seg")]
     refuse(ValueError, "--vertebra: vertebra 'L9'", [*seg, "--vertebra", "L9"], cmd_segment)
     refuse(DataError, "L1 \\(label 20\\) is absent", [*seg, "--vertebra", "L1"], cmd_segment)
-    refuse(DataError, "L4 is cut off", [*seg, "--vertebra", "L4"], cmd_segment)
     refuse(ValueError, "exactly one", [*seg, "--vertebra", "L3", "--center", "1,2,3"], cmd_segment)
     refuse(ValueError, "--center: expected three numbers",
            ["--checkpoint", ckpt, "--image", str(case["image"]), "--center", "1,2", "--out", str(tmp_path / "seg")],

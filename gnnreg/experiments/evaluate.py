@@ -59,6 +59,8 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
         check_compatible(module, dm, ckpt)
         _check_same_reference(module, dm, ckpt)
         methods.append(module.registration_method(dm, name=names[k] if names else None))
+        if getattr(module, "uses_mask", False):  # the same checkpoint on the given-masks track too
+            methods.append(module.registration_method(dm, name=names[k] if names else None, use_masks=True))
         if hasattr(module, "pose_stage"):  # a CNN-GNN: its U-Net segments for Affine ICP
             segmenters.append(module)
     if niftyreg:

@@ -191,6 +191,7 @@ class CompositeLoss(torch.nn.Module):
         gt_weights: torch.Tensor | Sequence[torch.Tensor] | None = None,
         pred_labels: torch.Tensor | None = None,
         gt_labels: torch.Tensor | Sequence[torch.Tensor] | None = None,
+        seg_known: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, float]]:
         """Total loss at training step ``step``.
 
@@ -213,6 +214,8 @@ class CompositeLoss(torch.nn.Module):
                 averaged over the samples). ``gt_weights`` may be None only if ``use_curvature=False``.
             pred_labels, gt_labels: sub-region ids of the reference's vertices (V,) and of the
                 ground truth's (like ``gt_weights``); only read when ``lambda_part > 0``.
+            seg_known: optional (like ``seg_target``) 1 where the ground-truth mask is known
+                (inside the scan); L_seg then averages over those voxels only.
 
         Returns:
             ``(total, terms, weights)``: the scalar loss; the unweighted terms (``seg`` and the
@@ -242,7 +245,7 @@ class CompositeLoss(torch.nn.Module):
         edges = unique_edges(faces) if edges is None else edges
         face_pairs = make_face_pairs(faces) if face_pairs is None else face_pairs
 
-        seg = {"seg": bce_segmentation(seg_logits, seg_target)}
+        seg = {"seg": bce_segmentation(seg_logits, seg_target, seg_known)}
         _check_finite(seg, None, step)
         per_step: dict[str, list[torch.Tensor]] = {}
         for s, verts in enumerate(meshes):

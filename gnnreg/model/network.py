@@ -13,6 +13,7 @@ from gnnreg.mesh import topology
 from gnnreg.model.deformation import DeformationStep
 from gnnreg.model.global_pose import MODES as POSE_MODES
 from gnnreg.model.global_pose import GlobalAffine, transform_points
+from gnnreg.model.inputs import input_channels
 from gnnreg.model.sampling import alphas_to_model, model_to_norm_for, sample_features
 from gnnreg.model.unet import ResidualUNet3D
 
@@ -60,8 +61,12 @@ class CNNGNN(nn.Module):
         unet_precision: the U-Net's arithmetic, ``"32"``, ``"bf16"`` or ``"auto"``
             (:class:`gnnreg.model.unet.ResidualUNet3D`'s ``precision``); the GNN is float32.
         unet_memory_format: ``"contiguous"`` or ``"channels_last"`` (its ``memory_format``).
+        input_mode: ``"image"`` (the paper: the CT crop alone) or ``"image+mask"`` (the CT crop,
+            its field of view, a given vertebra mask and where that mask is known;
+            :mod:`gnnreg.model.inputs`).
 
-    ``forward(image, verts, faces, edge_index=None, pose=None)`` takes the image (B, 1, D, H, W),
+    ``forward(image, verts, faces, edge_index=None, pose=None)`` takes the input (B, C, D, H, W) of
+    its ``input_mode`` (C = 1 for the CT alone, :func:`gnnreg.model.inputs.assemble` otherwise),
     the reference mesh in the model frame -- ``verts`` (V, 3) or (B, V, 3) -- and its ``faces`` (F, 3); any
     topology works (``edge_index`` (2, E) is built from ``faces`` when not given). ``pose`` is the
     classical pose stage (:mod:`gnnreg.model.pose_stage`): a (B, 4, 4) model-frame transform, or a
@@ -95,8 +100,11 @@ class CNNGNN(nn.Module):
         residual: str = "free",
         unet_precision: str = "32",
         unet_memory_format: str = "contiguous",
+        input_mode: str = "image",
     ):
         super().__init__()
+        self.input_mode = input_mode
+        self.in_channels = input_channels(input_mode)
         if residual not in RESIDUALS:
             raise ValueError(f"residual: expected one of {RESIDUALS}, got {residual!r}")
         self.residual = residual
@@ -109,7 +117,7 @@ class CNNGNN(nn.Module):
         if global_pose not in ("none", *POSE_MODES):
             raise ValueError(f"global_pose: expected one of {('none', *POSE_MODES)}, got {global_pose!r}")
         self.unet = ResidualUNet3D(
-            1, 1, encoder_channels, decoder_channels, norm=norm, deep_supervision=deep_supervision,
+            self.in_channels, 1, encoder_channels, decoder_channels, norm=norm, deep_supervision=deep_supervision,
             precision=unet_precision, memory_format=unet_memory_format,
         )
         channels = self.unet.feature_channels
@@ -142,8 +150,9 @@ class CNNGNN(nn.Module):
         edge_index: torch.Tensor | None = None,
         pose=None,
     ) -> dict:
-        if image.dim() != 5 or image.shape[1] != 1:
-            raise ValueError(f"image: expected (B, 1, D, H, W), got shape {tuple(image.shape)}")
+        if image.dim() != 5 or image.shape[1] != self.in_channels:
+            raise ValueError(f"image: expected (B, {self.in_channels}, D, H, W) for input_mode "
+                             f"{self.input_mode!r}, got shape {tuple(image.shape)}")
         batch, shape = image.shape[0], tuple(image.shape[2:])
         if verts.dim() == 2:
             verts = verts[None]

@@ -125,6 +125,36 @@ class PoseStage:
         affine = torch.as_tensor(np.stack(poses), dtype=reference_model.dtype, device=reference_model.device)
         return PoseResult(affine, fits)
 
+    def given_targets(self, mask: torch.Tensor, known: torch.Tensor, fallback: list | None = None) -> list:
+        """The given masks' surfaces for a batch (B, 1, D, H, W each): per item the surface of
+        ``mask`` where the mask is known, or ``fallback[b]`` (the U-Net's) where no mask is
+        given. Vertices outside the known region or on its edge (the cap that closes a mask cut
+        by the field of view) are left out: they are not the vertebra's surface."""
+        from scipy import ndimage
+
+        masks = mask.detach().float().cpu().numpy()
+        knowns = known.detach().float().cpu().numpy() > 0.5
+        out = []
+        for b in range(len(masks)):
+            inside = knowns[b, 0]
+            if inside.sum() < 8 or (masks[b, 0] * inside).sum() < 8:
+                out.append(None if fallback is None else fallback[b])
+                continue
+            found = surface_from_logits(np.where(inside, masks[b, 0], 0.0) - 0.5, self.crop_size, self.spacing)
+            if found is None:
+                out.append(None if fallback is None else fallback[b])
+                continue
+            verts, normals = found
+            if not inside.all():
+                inner = ndimage.binary_erosion(inside, iterations=1, border_value=1)
+                shape = np.asarray(inside.shape)
+                vox = np.rint(verts * (shape.max() - 1) / 2 + (shape - 1) / 2).astype(int)
+                vox = np.clip(vox, 0, shape - 1)
+                keep = inner[vox[:, 0], vox[:, 1], vox[:, 2]]
+                verts, normals = verts[keep], normals[keep]
+            out.append((verts, normals) if len(verts) >= 8 else (None if fallback is None else fallback[b]))
+        return out
+
     def predicted_targets(self, seg_logits: torch.Tensor) -> list:
         """The U-Net's surfaces for a batch of logits (B, 1, D, H, W)."""
         logits = seg_logits.detach().float().cpu().numpy()

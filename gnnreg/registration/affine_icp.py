@@ -49,6 +49,7 @@ class AffineICPMethod(RegistrationMethod):
         self.spacing = float(spacing)
         self.surface, self.module, self.mode, self.trim = surface, module, mode, float(trim)
         self.name = name or LABELS[surface]
+        self.track = "given masks" if surface == "gt" else "image only"
         self._surfaces: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self.fits: dict[str, icp.PoseFit] = {}
 

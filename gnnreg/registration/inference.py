@@ -40,12 +40,14 @@ from data_modules.datasets.totalseg import TOTALSEG_V1_SPINE, TOTALSEG_V2_SPINE
 from data_modules.errors import DataError
 from data_modules.io import Volume
 from data_modules.preprocess import (
+    FieldOfViewCut,
     PreprocessConfig,
+    completed_centre,
     crop_centre_world,
     crop_grid,
     normalise_hu,
     resample_to_grid,
-    touches_border,
+    scan_coverage,
 )
 from data_modules.records import VERSE_LABELS
 from gnnreg.mesh import frames
@@ -55,10 +57,9 @@ from gnnreg.registration.correspondence import pairwise_through_reference, refer
 from gnnreg.registration.interpolator import TransferResult
 from gnnreg.registration.phi import Phi
 
-__all__ = ["LABEL_NAMES", "InferenceConfig", "Segmentation", "TrainedModel", "carry_points", "inside_image",
-           "load_model", "mesh_mask", "prepare_crop", "segment",
-           "vertebra_centre",
-           "vertebra_label"]
+__all__ = ["LABEL_NAMES", "InferenceConfig", "LocatedVertebra", "Segmentation", "TrainedModel", "carry_points",
+           "inside_image", "load_model", "locate_vertebra", "mesh_mask", "prepare_crop", "segment",
+           "vertebra_centre", "vertebra_label"]
 
 #: vertebra numbering schemes of label maps: VerSe/TPTBox (the project's default) and
 #: TotalSegmentator's "total" class map (v2; v1)
@@ -107,6 +108,17 @@ class TrainedModel:
         """World vertices that carry the reference's own points (the module's ``reference_landmarks``)."""
         frame = getattr(self.module, "landmark_frame", None)
         return self.module.reference.verts_world if frame is None else frame()
+
+    @property
+    def uses_mask(self) -> bool:
+        """Whether the model takes a given vertebra mask (its ``input_mode``)."""
+        return bool(getattr(self.module, "uses_mask", False))
+
+    def vertebra_extent(self) -> np.ndarray:
+        """The reference vertebra's world extent (R, A, S mm): the prior that places the crop of a
+        vertebra the image border cuts."""
+        verts = np.asarray(self.module.reference.verts_world, dtype=np.float64)
+        return verts.max(axis=0) - verts.min(axis=0)
 
     @property
     def phi(self) -> Phi:
@@ -181,18 +193,54 @@ def vertebra_label(vertebra: str, label_names: str = "verse") -> int:
                      f"(known: {', '.join(names.values())})")
 
 
-def vertebra_centre(labels: Volume, vertebra: str, label_names: str = "verse", crop_centre: str = "bbox") -> np.ndarray:
-    """World centre (mm RAS) of ``vertebra`` in a label map, as preprocessing centres its crops
+@dataclass
+class LocatedVertebra:
+    """A vertebra found in a label map: its crop centre (world mm), its binary mask on the label
+    map's grid, and how the image border cuts it (``None``: it does not)."""
+
+    centre: np.ndarray
+    mask: Volume
+    cut: FieldOfViewCut | None = None
+
+
+#: a vertebra the image border cuts is refused beyond this estimated fraction of its bounding box
+#: outside the image: too little of it is there to place the reference
+MAX_OUTSIDE_FRACTION = 0.5
+
+
+def locate_vertebra(labels: Volume, vertebra: str, label_names: str = "verse", crop_centre: str = "bbox",
+                    extent_mm=None, max_outside: float = MAX_OUTSIDE_FRACTION) -> LocatedVertebra:
+    """Find ``vertebra`` in a label map, centred as preprocessing centres its crops
     (``crop_centre``: its voxels' bounding-box centre or centroid,
-    :func:`data_modules.preprocess.crop_centre_world`). Raises ``ValueError`` for an unknown name
-    and :class:`DataError` (naming the label file) for an absent or cut-off vertebra."""
+    :func:`data_modules.preprocess.crop_centre_world`). A vertebra the image border cuts is
+    accepted with one warning naming the file, the vertebra, the sides and the fraction of its
+    bounding box outside the image; its centre is completed from the visible part and
+    ``extent_mm`` (the model's reference vertebra, :func:`data_modules.preprocess.completed_centre`).
+    Raises ``ValueError`` for an unknown name and :class:`DataError` (naming the label file) for
+    an absent vertebra or one more than ``max_outside`` outside the image."""
+    import logging
+
     value = vertebra_label(vertebra, label_names)
     mask = labels.array == value
     if not mask.any():
         raise DataError(labels.path, f"vertebra {vertebra} (label {value}) is absent from the label map")
-    if touches_border(mask):
-        raise DataError(labels.path, f"vertebra {vertebra} is cut off by the image border (its centre is unknown)")
-    return crop_centre_world(labels.affine, np.argwhere(mask), crop_centre)
+    binary = Volume(mask.astype(np.uint8), labels.affine, labels.path)
+    cut = completed_centre(labels.affine, mask, _DEFAULTS.vertebra_extent_mm if extent_mm is None else extent_mm,
+                           crop_centre)
+    if cut is None:
+        return LocatedVertebra(crop_centre_world(labels.affine, np.argwhere(mask), crop_centre), binary)
+    if cut.outside_fraction > max_outside:
+        raise DataError(labels.path, f"vertebra {vertebra} is cut off by the image border (about "
+                                     f"{cut.outside_fraction:.0%} of its bounding box lies outside the image, "
+                                     f"more than {max_outside:.0%})")
+    logging.getLogger(__name__).warning(cut.describe(labels.path, vertebra))
+    return LocatedVertebra(cut.centre, binary, cut)
+
+
+def vertebra_centre(labels: Volume, vertebra: str, label_names: str = "verse", crop_centre: str = "bbox",
+                    extent_mm=None) -> np.ndarray:
+    """World centre (mm RAS) of ``vertebra`` in a label map (:func:`locate_vertebra`'s)."""
+    return locate_vertebra(labels, vertebra, label_names, crop_centre, extent_mm).centre
 
 
 def inside_image(points: np.ndarray, volume: Volume, margin_mm: float = 0.0) -> np.ndarray:
@@ -219,6 +267,27 @@ def prepare_crop(image: Volume, centre: np.ndarray, config: InferenceConfig) -> 
     return np.ascontiguousarray(crop), padded_to_world @ shift
 
 
+def crop_inputs(image: Volume | None, centre: np.ndarray, config: InferenceConfig,
+                mask: Volume | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The network's input parts on the crop centred on ``centre`` (:mod:`gnnreg.model.inputs`):
+    ``image`` (:func:`prepare_crop`; ``None`` without a CT), ``fov`` (1 where the CT holds the
+    crop), and with a given ``mask`` (a binary vertebra mask on its label map's grid) ``mask`` and
+    ``mask_known`` (1 where the label map holds the crop); and the crop's voxel -> world affine."""
+    if image is None and mask is None:
+        raise ValueError("crop_inputs: need an image, a mask, or both")
+    shape = tuple(int(c) for c in config.crop_size)
+    crop_to_world = crop_grid(np.asarray(centre, np.float64), shape, config.spacing)
+    parts: dict[str, np.ndarray] = {}
+    if image is not None:
+        parts["image"], crop_to_world = prepare_crop(image, centre, config)
+        parts["fov"] = scan_coverage(image.affine, image.array.shape, crop_to_world, shape).astype(np.float32)
+    if mask is not None:
+        parts["mask"] = (resample_to_grid(Volume(np.asarray(mask.array, np.float32), mask.affine, mask.path),
+                                          crop_to_world, shape, order=1) > 0.5).astype(np.float32)
+        parts["mask_known"] = scan_coverage(mask.affine, mask.array.shape, crop_to_world, shape).astype(np.float32)
+    return parts, crop_to_world
+
+
 # ------------------------------------------------------------------------------ segmentation
 @dataclass
 class Segmentation:
@@ -232,6 +301,8 @@ class Segmentation:
     seg_logits: np.ndarray = field(repr=False)  # the U-Net's vertebra logits on the crop grid
     #: the pose stage's account (accepted stage, residual, any fall-back); "" without one
     pose: str = ""
+    #: what the network was given: "image", "image+mask" or "mask"
+    mode: str = "image"
 
     def mask(self, volume: Volume) -> np.ndarray:
         """The predicted vertebra mask (uint8) on ``volume``'s grid: see :func:`mesh_mask`."""
@@ -239,21 +310,33 @@ class Segmentation:
 
 
 @torch.inference_mode()
-def segment(model: TrainedModel, image: Volume, centre: np.ndarray) -> Segmentation:
-    """Deform the reference onto ``image`` around ``centre`` (world mm RAS)."""
+def segment(model: TrainedModel, image: Volume | None, centre: np.ndarray, mask: Volume | None = None) -> Segmentation:
+    """Deform the reference onto ``image`` around ``centre`` (world mm RAS). With ``mask`` (the
+    vertebra's binary mask on the image's grid) a mask-conditioned model is given it too, and with
+    no ``image`` the mask alone; an image-only model ignores the mask (``mode`` says what was used)."""
     cfg = model.config
-    if not inside_image(centre, image)[0]:
-        raise DataError(image.path, f"vertebra centre {np.round(centre, 2).tolist()} mm lies outside the image")
-    crop, crop_to_world = prepare_crop(image, centre, cfg)
+    use_mask = mask is not None and model.uses_mask
+    if image is None and not use_mask:
+        raise ValueError("segment: this model needs the CT (it is not mask-conditioned)" if mask is not None
+                         else "segment: need an image or a mask")
+    grid = image if image is not None else mask
+    if not inside_image(centre, grid)[0]:
+        raise DataError(grid.path, f"vertebra centre {np.round(centre, 2).tolist()} mm lies outside the image")
+    parts, crop_to_world = crop_inputs(image, centre, cfg, mask if use_mask else None)
     device = model.module.device
-    out = model.module(torch.from_numpy(crop)[None, None].to(device))
+
+    def tensor(key):
+        return None if key not in parts else torch.from_numpy(parts[key])[None, None].to(device)
+
+    out = model.module(tensor("image"), mask=tensor("mask"), fov=tensor("fov"), mask_known=tensor("mask_known"))
     model_to_world = crop_to_world @ np.linalg.inv(frames.model_frame(cfg.crop_size, cfg.spacing))
     verts = frames.apply_affine(model_to_world, out["meshes"][-1][0].double().cpu().numpy())
     ref = model.reference
     fits = out.get("pose_fits") or []
     pose = (fits[0].describe() if hasattr(fits[0], "describe") else str(fits[0])) if fits else ""
+    mode = "mask" if image is None else ("image+mask" if use_mask else "image")
     return Segmentation(verts, ref.faces.cpu().numpy(), ref.subregion, np.asarray(centre, np.float64),
-                        crop_to_world, out["seg_logits"][0, 0].float().cpu().numpy(), pose)
+                        crop_to_world, out["seg_logits"][0, 0].float().cpu().numpy(), pose, mode)
 
 
 def mesh_mask(verts_world: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape) -> np.ndarray:

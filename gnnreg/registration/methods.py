@@ -66,6 +66,9 @@ class RegistrationMethod(ABC):
     """A registration method under evaluation; ``name`` is its row label in the tables."""
 
     name: str = "method"
+    #: which input the method registers from: ``"image only"`` (the CTs; the paper's comparison)
+    #: or ``"given masks"`` (the CTs' vertebra masks as well); tables keep the two apart
+    track: str = "image only"
 
     @abstractmethod
     def reference_to_target(self, target: dict) -> ReferenceToTarget:

@@ -26,9 +26,14 @@ def _world(item: dict, verts_model: np.ndarray) -> np.ndarray:
 
 class GNNRegMethod(RegistrationMethod):
     """Wraps a trained :class:`gnnreg.lightning_module.GNNRegModule` (its reference travels in the
-    checkpoint)."""
+    checkpoint). With ``use_masks`` (a mask-conditioned model only) each item's mask is given to
+    the network beside its image: the "given masks" track."""
 
-    def __init__(self, module, crop_size, spacing: float, name: str = "Ours"):
+    def __init__(self, module, crop_size, spacing: float, name: str = "Ours", use_masks: bool = False):
+        if use_masks and not getattr(module, "uses_mask", False):
+            raise ValueError(f"{name}: use_masks needs a mask-conditioned model (input_mode image+mask)")
+        self.use_masks = bool(use_masks)
+        self.track = "given masks" if use_masks else "image only"
         self.module = module.eval()
         self.reference = module.reference
         self.crop_size = tuple(int(c) for c in crop_size)
@@ -45,11 +50,14 @@ class GNNRegMethod(RegistrationMethod):
     @torch.inference_mode()
     def deform(self, item: dict, verts_model=None, faces=None) -> tuple[np.ndarray, np.ndarray]:
         """(deformed vertices in world mm, segmentation logits) for one item."""
-        image = item["image"][None].to(self.module.device)
-        if verts_model is None:
-            out = self.module(image)
-        else:
-            out = self.module(image, ReferenceState(verts_model, faces).to(self.module.device))
+        device = self.module.device
+        image = item["image"][None].to(device)
+        parts = {}
+        if self.use_masks:
+            parts = {k: item[key][None].to(device) for k, key in
+                     (("mask", "given_mask"), ("fov", "fov"), ("mask_known", "mask_known"))}
+        reference = None if verts_model is None else ReferenceState(verts_model, faces).to(device)
+        out = self.module(image, reference, **parts)
         verts = out["meshes"][-1][0].double().cpu().numpy()
         return _world(item, verts), out["seg_logits"][0, 0].cpu().numpy()
 
