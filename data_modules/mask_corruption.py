@@ -103,9 +103,10 @@ def leak(mask: np.ndarray, image: np.ndarray, rng: np.random.Generator, depth: t
 
 
 def punch_holes(mask: np.ndarray, rng: np.random.Generator, count: tuple = (1, 4), radius: tuple = (1.0, 2.0)) -> np.ndarray:
-    """``count`` small balls (``radius`` voxels) removed at random voxels inside the mask."""
+    """``count`` small balls (``radius`` voxels) removed inside the mask, each centred more than
+    its radius plus a voxel from the background (a hole, not a dent in the boundary)."""
     mask = _as_bool(mask)
-    inside = np.argwhere(ndimage.binary_erosion(mask, iterations=2))
+    inside = np.argwhere(ndimage.distance_transform_edt(mask) > radius[1] + 1.0)
     if len(inside) == 0:
         return mask
     out = mask.copy()

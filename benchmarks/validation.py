@@ -1,0 +1,85 @@
+"""Validation on held-out phantoms of another seed: the split every setting is chosen on.
+
+    python benchmarks/validation.py --config configs/cpu.yaml --train-data data/phantoms \\
+        --val-data data/val7 CKPT [CKPT ...] [--names A B ...] [--niftyreg]
+
+The checkpoints were trained on ``--train-data`` (its reference vertebra travels in each
+checkpoint and in that data's cache); every prepared vertebra of ``--val-data`` (phantoms of
+another generator seed, ``gnnreg phantom --seed 7``) is a target. It reports the evaluation's
+TRE-reference, TRE-pair (``--n-pairs`` ordered pairs) and the landmark TREs
+(:func:`gnnreg.evaluation.runner.evaluate`), for each checkpoint on the image-only track and, for
+a mask-conditioned one, on the given-masks track too, beside Affine ICP of the first model's
+U-Net masks and of the label masks, and the centre alignment floor (and NiftyReg with
+``--niftyreg``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoints", nargs="+", type=Path)
+    p.add_argument("--names", nargs="*", default=None)
+    p.add_argument("--config", type=Path, default=Path("configs/cpu.yaml"))
+    p.add_argument("--train-data", type=Path, required=True)
+    p.add_argument("--val-data", type=Path, required=True)
+    p.add_argument("--cache-dir", default=".cache/gnnreg")
+    p.add_argument("--n-pairs", type=int, default=30)
+    p.add_argument("--niftyreg", action="store_true")
+    args = p.parse_args(argv)
+
+    from data_modules.config import build_datamodule
+    from data_modules.dataset import VertebraDataset
+    from gnnreg.evaluation.report import summary
+    from gnnreg.evaluation.runner import Reference, evaluate
+    from gnnreg.registration.affine_icp import AffineICPMethod
+    from gnnreg.registration.checkpoint import load_module
+    from gnnreg.registration.identity import CentreAlignment
+
+    common = ["--config", str(args.config), "--data.cache_dir", args.cache_dir]
+    train = build_datamodule([*common, "--data.root", str(args.train_data)], "validation", "training data")
+    train.prepare_data(progress=False)
+    train.setup()
+    val = build_datamodule([*common, "--data.root", str(args.val_data), "--data.split", "{train: 1.0}"],
+                           "validation", "validation data")
+    val.prepare_data(progress=False)
+    val.setup()
+    paths = [q for q in val.samples["train"] if not val._outside_scan(q.name.split("__")[0], q)]
+    items = [VertebraDataset(paths, train.preprocess.crop_size, train.preprocess.spacing)[i] for i in range(len(paths))]
+    ref = train.reference_mesh
+    methods, segmenter = [], None
+    for k, ckpt in enumerate(args.checkpoints):
+        module = load_module(ckpt)
+        name = args.names[k] if args.names else ckpt.parent.parent.name
+        methods.append(module.registration_method(train, name=name))
+        if getattr(module, "uses_mask", False):
+            methods.append(module.registration_method(train, name=name, use_masks=True))
+        segmenter = segmenter or module
+    crop, spacing = train.preprocess.crop_size, train.preprocess.spacing
+    methods += [AffineICPMethod(ref.verts, ref.faces, crop, spacing, "unet", module=segmenter),
+                AffineICPMethod(ref.verts, ref.faces, crop, spacing, "gt"),
+                CentreAlignment(ref.verts, ref.faces, ref.crop_to_world, crop, spacing)]
+    if args.niftyreg:
+        from gnnreg.baselines.methods import NiftyRegMethod
+
+        methods += [NiftyRegMethod.from_datamodule(train, similarity=s, threads=2) for s in ("nmi", "ssd")]
+    landmarks = {f"{it['case']}:{it['vertebra']}": val.landmarks(it["case"], it["vertebra"]) for it in items}
+    results = evaluate(methods, items, Reference(np.asarray(ref.verts, np.float64), ref.subregion, ref.targets),
+                       n_pairs=args.n_pairs, seed=0, landmarks=landmarks, progress=False,
+                       reference_landmarks=train.landmarks(ref.case, ref.vertebra))
+    table = summary(results)
+    table.insert(1, "track", [getattr(m, "track", "image only") for m in methods])
+    cols = ["method", "track"] + [c for c in table.columns if c.startswith(("tre", "landmark")) or c in ("Dice", "ASSD")]
+    print(f"validation: {len(items)} vertebrae of {args.val_data}, {args.n_pairs} ordered pairs")
+    print(table[[c for c in cols if c in table.columns]].to_markdown(index=False, floatfmt=".2f"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

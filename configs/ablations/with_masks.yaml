@@ -1,0 +1,18 @@
+# The mask-conditioned model: the CT crop beside a given vertebra mask (gnnreg.model.inputs),
+# trained on masks corrupted and withheld as real segmenters and scans give them
+# (data_modules.mask_corruption), so one checkpoint runs with a label map's mask or without one.
+model:
+  init_args:
+    input_mode: image+mask
+data:
+  init_args:
+    mask_input:
+      dropout: 0.3
+      image_dropout: 0.1
+      fov_cut: 0.2
+      coarsen: 0.4
+      jitter: 0.5
+      erode_dilate: 0.3
+      lose_tip: 0.3
+      leak: 0.2
+      holes: 0.2

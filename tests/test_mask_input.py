@@ -1,0 +1,145 @@
+"""The mask-conditioned model's input: the corruptions of real segmenters (each kind, seeded),
+field-of-view cuts, dropout, the assembled channels, and the model's image-only result without a mask."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy import ndimage
+
+from data_modules import mask_corruption as mc
+from gnnreg.model.inputs import assemble, given_mask, input_channels
+
+
+def vertebra_like(shape=(40, 40, 24)) -> tuple[np.ndarray, np.ndarray]:
+    """A body (ellipsoid) with a posterior spinous process and two transverse processes, and a
+    CT-like image: bright bone in the mask and in the neighbours' slabs above and below it."""
+    x, y, z = np.indices(shape, dtype=np.float64)
+    c = (np.asarray(shape) - 1) / 2
+    body = ((x - c[0]) / 8) ** 2 + ((y - c[1] - 6) / 7) ** 2 + ((z - c[2]) / 6) ** 2 <= 1
+    spinous = (np.abs(x - c[0]) <= 1.5) & (y >= c[1] - 16) & (y <= c[1]) & (np.abs(z - c[2]) <= 2)
+    transverse = (np.abs(x - c[0]) <= 16) & (np.abs(y - c[1] + 1) <= 1.5) & (np.abs(z - c[2]) <= 1.5)
+    mask = body | spinous | transverse
+    image = np.where(mask, 0.6, 0.3).astype(np.float32)
+    neighbour = np.where(body[:, :, int(c[2])][:, :, None], 0.6, 0.3)  # the bodies above and below
+    image[:, :, : int(c[2]) - 6] = neighbour
+    image[:, :, int(c[2]) + 7:] = neighbour
+    return mask, image
+
+
+def rng(seed=0):
+    return np.random.default_rng(seed)
+
+
+def test_each_corruption_is_seeded_and_does_what_it_says():
+    mask, image = vertebra_like()
+    n = mask.sum()
+    for name, fn in [("jitter", lambda m, r: mc.jitter_boundary(m, r)),
+                     ("erode_dilate", lambda m, r: mc.erode_or_dilate(m, r)),
+                     ("lose_tip", lambda m, r: mc.lose_tip(m, r, 2.0)),
+                     ("leak", lambda m, r: mc.leak(m, image, r)),
+                     ("holes", lambda m, r: mc.punch_holes(m, r)),
+                     ("coarsen", lambda m, r: mc.coarsen(m, r, 1.0, (2.0, 3.0)))]:
+        a, b, other = fn(mask, rng(3)), fn(mask, rng(3)), fn(mask, rng(4))
+        np.testing.assert_array_equal(a, b, err_msg=name)  # same seed, same mask
+        assert a.dtype == bool and a.shape == mask.shape, name
+        assert (a != mask).any(), f"{name} left the mask unchanged"
+        dice = 2 * (a & mask).sum() / (a.sum() + n)
+        assert dice > 0.6, f"{name}: Dice {dice:.2f} -- a corruption, not a different mask"
+        if name != "erode_dilate":
+            assert not np.array_equal(a, other) or name in ("holes",), f"{name} ignores its seed"
+    # erosion/dilation by exactly one voxel
+    eroded = ndimage.binary_erosion(mask)
+    dilated = ndimage.binary_dilation(mask)
+    outs = {mc.erode_or_dilate(mask, rng(s)).sum() for s in range(8)}
+    assert outs == {eroded.sum(), dilated.sum()}
+    # a lost tip removes only voxels far out along one direction, never the body's centre
+    lost = mc.lose_tip(mask, rng(1), 2.0)
+    removed = np.argwhere(mask & ~lost)
+    assert len(removed) > 0 and not (lost & ~mask).any()
+    centroid = np.argwhere(mask).mean(axis=0)
+    assert np.linalg.norm(removed - centroid, axis=1).min() > 5.0
+    # leakage only adds bright voxels touching the mask's superior or inferior end
+    leaked = mc.leak(mask, image, rng(2))
+    added = leaked & ~mask
+    assert added.any() and not (mask & ~leaked).any() and (image[added] > mc.BONE).all()
+    # holes only remove voxels inside
+    holed = mc.punch_holes(mask, rng(5))
+    assert not (holed & ~mask).any() and (mask & ~holed).any()
+    assert (mask & ~holed).sum() == (ndimage.binary_erosion(mask) & ~holed).sum()  # never the boundary layer
+
+
+def test_field_of_view_cut_blanks_one_side_or_both():
+    spacing = 2.0
+    for seed in range(6):
+        fov = mc.cut_field_of_view((40, 20, 10), rng(seed), spacing, keep_mm=(20.0, 30.0))
+        x = (np.arange(40) - 19.5) * spacing
+        cut = x[fov[:, 0, 0] == 0]
+        assert cut.size > 0 and (np.abs(cut) > 20.0).all()  # only beyond the kept half-width
+        assert (fov.min(axis=(1, 2)) == fov.max(axis=(1, 2))).all()  # planes across left-right
+    with pytest.raises(ValueError, match="probability"):
+        mc.MaskInput(dropout=1.5)
+
+
+def test_draw_drops_masks_and_images_at_their_rates():
+    mask, image = vertebra_like()
+    spec = mc.MaskInput(dropout=0.3, image_dropout=0.2, fov_cut=0.5)
+    scan = np.ones(mask.shape, np.float32)
+    draws = [spec.draw(image, mask, scan, 3.0, rng(s)) for s in range(200)]  # 3 mm: every cut falls inside
+    no_mask = np.mean([d["mask_known"].max() == 0 for d in draws])
+    no_image = np.mean([d["fov"].max() == 0 for d in draws])
+    cut = np.mean([0 < d["fov"].mean() < 1 for d in draws])
+    assert 0.2 < no_mask < 0.4 and 0.08 < no_image < 0.25 and 0.3 < cut < 0.5  # cut: 0.5 of the imaged
+    for d in draws:
+        assert not (d["given_mask"] > d["mask_known"]).any()  # no mask evidence where nothing is known
+        assert not (np.abs(d["image"]) * (1 - d["fov"])).any()  # no CT outside its field of view
+        assert d["mask_known"].max() > 0 or d["fov"].max() > 0  # never both withheld
+    np.testing.assert_array_equal(spec.draw(image, mask, scan, 2.0, rng(9))["given_mask"],
+                                  spec.draw(image, mask, scan, 2.0, rng(9))["given_mask"])
+
+
+def test_assembled_channels_say_what_is_known():
+    image = torch.rand(2, 1, 4, 5, 6)
+    mask = (torch.rand(2, 1, 4, 5, 6) > 0.5).float()
+    assert input_channels("image") == 1 and input_channels("image+mask") == 4
+    assert assemble("image", image, mask=mask) is image  # the paper's network: the mask is ignored
+    only_image = assemble("image+mask", image)
+    np.testing.assert_array_equal(only_image[:, 1], 1)  # the whole crop imaged
+    np.testing.assert_array_equal(only_image[:, 2:], 0)  # no mask: nothing known of it
+    fov = torch.ones_like(image)
+    fov[..., :2] = 0
+    both = assemble("image+mask", image, fov, mask)
+    got_mask, known = given_mask("image+mask", both)
+    torch.testing.assert_close(known, fov)  # a mask is known where the scan is
+    torch.testing.assert_close(got_mask, mask * fov)
+    mask_only = assemble("image+mask", None, mask=mask)
+    np.testing.assert_array_equal(mask_only[:, :2], 0)
+    np.testing.assert_array_equal(mask_only[:, 3], 1)
+    with pytest.raises(ValueError, match="input_mode"):
+        assemble("mask+image", image)
+
+
+def test_one_checkpoint_gives_the_image_only_result_without_a_mask():
+    """Mask dropout's promise: a mask-conditioned model given no mask computes exactly what it
+    computes on the input whose mask channels say "not given"; a given mask changes the result."""
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.mesh import frames
+    from gnnreg.mesh.surface import mask_to_mesh
+    from gnnreg.model.reference import ReferenceState
+
+    torch.manual_seed(0)
+    module = GNNRegModule(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1,
+                          alphas=[0.0], spacing_mm=2.0, input_mode="image+mask").eval()
+    mask, image = vertebra_like((24, 24, 16))
+    mesh = mask_to_mesh(mask, frames.model_frame((24, 24, 16), 2.0), smoothing_iterations=5, name="test")
+    module.reference = ReferenceState(torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32),
+                                      torch.as_tensor(np.asarray(mesh.faces)))
+    x = torch.from_numpy(image)[None, None]
+    with torch.no_grad():
+        alone = module(x)
+        explicit = module(x, mask=torch.zeros_like(x), mask_known=torch.zeros_like(x))
+        given = module(x, mask=torch.from_numpy(mask.astype(np.float32))[None, None])
+    for key in ("seg_logits", "displacements"):
+        torch.testing.assert_close(alone[key], explicit[key])
+    assert (given["seg_logits"] - alone["seg_logits"]).abs().max() > 1e-4  # the mask reaches the network
