@@ -75,3 +75,32 @@ def test_tre_comparisons_test_each_ours_row_against_each_baseline_on_case_means(
     np.testing.assert_allclose(row["p_bonferroni"], min(1.0, 4 * expected.pvalue))
     assert row["ours_better"] == pytest.approx(np.mean(pose < nifty))
     np.testing.assert_allclose(row["ours_mean"], pose.mean() + 0.5)
+
+
+def test_the_two_tracks_stay_apart_in_tests_and_tables():
+    """A row that reads the vertebra masks is compared, tabled and bolded only with rows of its own
+    track: "Ours (given masks)" against "Affine ICP (GT masks)", "Ours" against NiftyReg."""
+    from gnnreg.evaluation.report import build_tables, summary
+
+    rng = np.random.default_rng(1)
+    values = {"Ours": rng.uniform(2, 4, 10), "NiftyReg-NMI": rng.uniform(2, 4, 10),
+              "Ours (given masks)": rng.uniform(1, 2, 10), "Affine ICP (GT masks)": rng.uniform(2, 3, 10)}
+    from gnnreg import SUBREGIONS
+
+    res = _results(values)
+    res.tre_pair = pd.DataFrame([{"method": m, "case": f"p{i}", "metric": n, "value": float(v[i])}
+                                 for m, v in values.items() for i in range(len(v)) for n in SUBREGIONS])
+    res.tracks = {"Ours": "image only", "NiftyReg-NMI": "image only", "Ours (given masks)": "given masks",
+                  "Affine ICP (GT masks)": "given masks"}
+    res.vertebra = pd.DataFrame([{"method": m, "case": f"c{i}", "metric": k, "value": 0.9}
+                                 for m in values for i in range(3) for k in ("Dice", "HD", "ASSD")])
+    out = tre_comparisons(res)
+    assert sorted(zip(out["ours"], out["other"], strict=True)) == [
+        ("Ours", "NiftyReg-NMI"), ("Ours (given masks)", "Affine ICP (GT masks)")]
+    np.testing.assert_allclose(out["p_bonferroni"], np.minimum(1, 2 * out["p"]))  # one family of two tests
+    tables = build_tables(res, list(values))
+    assert set(tables["appendix_tre_pair"].cells().index) == {"Ours", "NiftyReg-NMI"}
+    assert set(tables["appendix_tre_pair_given_masks"].cells().index) == {"Ours (given masks)",
+                                                                          "Affine ICP (GT masks)"}
+    assert "given masks" in tables["appendix_tre_pair_given_masks"].caption
+    assert dict(zip(summary(res)["method"], summary(res)["track"], strict=True)) == res.tracks

@@ -24,6 +24,9 @@ from gnnreg.evaluation.tables import (
 )
 from gnnreg.mesh.io import labels_to_colors, write_ply
 
+#: the track of a method that registers from the CTs alone (the paper's comparison)
+IMAGE_ONLY = "image only"
+
 
 def _csv(df: pd.DataFrame, path: Path) -> None:
     with atomic_write(path) as tmp:
@@ -31,36 +34,51 @@ def _csv(df: pd.DataFrame, path: Path) -> None:
 
 
 def build_tables(results: EvaluationResults, methods: list[str]) -> dict:
-    """Tables 1-2 bold "Ours" where its paired t-tests are significant against every other row (as
-    the paper); without an "Ours" row (a baseline evaluated alone) they bold nothing."""
+    """The paper's tables, one set per track (:attr:`gnnreg.registration.methods.RegistrationMethod.track`):
+    the image-only rows under the paper's names, the given-masks rows (methods that also read the
+    CTs' vertebra masks) in tables of their own (``..._given_masks``), so no row is compared with a
+    row of the other track. Tables 1-2 bold "Ours" where its paired t-tests are significant against
+    every other row of its track (as the paper); without an "Ours" row they bold nothing."""
+    tables = {}
+    for track in dict.fromkeys(results.tracks.get(m, IMAGE_ONLY) for m in methods):
+        names = [m for m in methods if results.tracks.get(m, IMAGE_ONLY) == track]
+        suffix = "" if track == IMAGE_ONLY else "_" + track.replace(" ", "_")
+        tables |= {stem + suffix: table for stem, table in _track_tables(results.only(names), names, track).items()}
+    return tables
+
+
+def _track_tables(results: EvaluationResults, methods: list[str], track: str) -> dict:
     tables = {}
     vert = results.vertebra
     bold = {"bold": "significance"} if "Ours" in methods else {"bold": None}
+    note = "" if track == IMAGE_ONLY else f" Track: {track} (every row also reads the vertebra masks)."
     if not vert.empty:
         tables["table1_vertebra_segmentation"] = table_vertebra_segmentation(vert, methods=methods, **bold)
     if not results.subregion_hd.empty:
         tables["table2_subregion_hd"] = table_subregion_hd(results.subregion_hd, methods=methods, **bold)
     if not results.tre_reference.empty:
         tables["appendix_tre_reference"] = table_tre(results.tre_reference, methods=methods,
-                                                     caption="TRE results in Reference to target registration.")
+                                                     caption="TRE results in Reference to target registration."
+                                                     + note)
     if not results.tre_pair.empty:
         tables["appendix_tre_pair"] = table_tre(results.tre_pair, methods=methods, pair_key="case",
-                                                caption="TRE results in Pairwise image registration.")
+                                                caption="TRE results in Pairwise image registration." + note)
     for stem, df, task in (("landmarks_tre_reference", results.landmark_reference, "Reference to target"),
                            ("landmarks_tre_pair", results.landmark_pair, "Pairwise image")):
         if not df.empty:
             tables[stem] = table_landmarks(df, methods=[m for m in methods if m in set(df["method"])],
                                            caption=f"TRE (mm) at the anatomical landmarks in {task} registration "
-                                                   "(not the sub-region centroids; per part and all).")
+                                                   "(not the sub-region centroids; per part and all)." + note)
     return tables
 
 
 def summary(results: EvaluationResults) -> pd.DataFrame:
     """One row per method: mean±std of TRE-reference, TRE-pair (pooled over sub-regions), the landmark
-    TREs (pooled over landmarks; columns only when the data has landmarks), Dice, HD, ASSD."""
+    TREs (pooled over landmarks; columns only when the data has landmarks), Dice, HD, ASSD, and the
+    row's track (image only / given masks)."""
     rows = []
     for method in pd.unique(results.vertebra["method"]):
-        row = {"method": method}
+        row = {"method": method, "track": results.tracks.get(method, IMAGE_ONLY)}
         for name, df in (("tre_reference", results.tre_reference), ("tre_pair", results.tre_pair),
                          ("landmarks_reference", results.landmark_reference),
                          ("landmarks_pair", results.landmark_pair)):
@@ -85,17 +103,20 @@ def tre_comparisons(results: EvaluationResults, alpha: float = 0.001) -> pd.Data
     One row per (task, Ours row, other row): ``n``, both means, ``mean_diff`` (other - Ours; > 0:
     Ours is better), ``t``, ``p``, ``p_bonferroni``, ``significant`` and ``ours_better`` (the
     fraction of vertebrae or pairs where Ours' TRE is lower)."""
-    return _comparisons((("TRE-reference", results.tre_reference), ("TRE-pair", results.tre_pair)), alpha)
+    return _comparisons((("TRE-reference", results.tre_reference), ("TRE-pair", results.tre_pair)), alpha,
+                        results.tracks)
 
 
 def landmark_comparisons(results: EvaluationResults, alpha: float = 0.001) -> pd.DataFrame:
     """:func:`tre_comparisons` on the mean TRE over the landmarks of each vertebra / pair: a family of
     its own, so the landmarks do not change the sub-region tests' Bonferroni factor."""
     return _comparisons((("landmarks-reference", results.landmark_reference),
-                         ("landmarks-pair", results.landmark_pair)), alpha)
+                         ("landmarks-pair", results.landmark_pair)), alpha, results.tracks)
 
 
-def _comparisons(tasks, alpha: float) -> pd.DataFrame:
+def _comparisons(tasks, alpha: float, tracks: dict | None = None) -> pd.DataFrame:
+    """Each "Ours..." row against every other row of its own track (``tracks``: method -> track)."""
+    tracks = tracks or {}
     cols = ["task", "ours", "other", "n", "ours_mean", "other_mean", "mean_diff", "t", "p", "p_bonferroni",
             "significant", "ours_better"]
     rows = []
@@ -107,7 +128,9 @@ def _comparisons(tasks, alpha: float) -> pd.DataFrame:
         wide = per_case.pivot(index="case", columns="method", values="value")
         methods = list(pd.unique(per_case["method"]))
         for ours in (m for m in methods if m.startswith("Ours")):
-            others = [m for m in methods if m != ours and not m.startswith("Ours")]
+            track = tracks.get(ours, IMAGE_ONLY)
+            others = [m for m in methods if m != ours and not m.startswith("Ours")
+                      and tracks.get(m, IMAGE_ONLY) == track]
             if not others:
                 continue
             keep = per_case[per_case["method"].isin([ours, *others])]

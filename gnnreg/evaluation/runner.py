@@ -47,6 +47,21 @@ class EvaluationResults:
     # TRE (mm) at each named landmark per (method, case) / (method, pair), where the data has landmarks
     landmark_reference: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=COLUMNS))
     landmark_pair: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=COLUMNS))
+    #: method -> its track ("image only" or "given masks", RegistrationMethod.track)
+    tracks: dict = field(default_factory=dict)
+
+    def only(self, methods) -> EvaluationResults:
+        """These results restricted to the rows of ``methods``."""
+        keep = set(methods)
+
+        def sub(df):
+            return df[df["method"].isin(keep)] if "method" in df else df
+
+        return EvaluationResults(sub(self.vertebra), sub(self.subregion_hd), sub(self.tre_reference),
+                                 sub(self.tre_pair), sub(self.timings),
+                                 {k: v for k, v in self.meshes.items() if k[0] in keep},
+                                 sub(self.landmark_reference), sub(self.landmark_pair),
+                                 {m: t for m, t in self.tracks.items() if m in keep})
 
 
 COLUMNS = ["method", "case", "metric", "value"]
@@ -153,7 +168,8 @@ def evaluate(methods: list[RegistrationMethod], items: list[dict], reference: Re
             lm_pair += _landmark_rows(method.name, key, transfer, lm_src, lm_dst)
     return EvaluationResults(_frame(vert), _frame(sub), _frame(tre_ref), _frame(tre_pair),
                              pd.DataFrame(times, columns=["method", "task", "seconds"]), meshes,
-                             _frame(lm_ref), _frame(lm_pair))
+                             _frame(lm_ref), _frame(lm_pair),
+                             {m.name: getattr(m, "track", "image only") for m in methods})
 
 
 def _frame(rows: list[dict]) -> pd.DataFrame:
