@@ -32,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache-dir", default=".cache/gnnreg")
     p.add_argument("--n-pairs", type=int, default=30)
     p.add_argument("--niftyreg", action="store_true")
+    p.add_argument("--fov-cut-mm", type=float, default=None,
+                   help="also every target as a scan this wide left-right would give it (the Ours rows only)")
     args = p.parse_args(argv)
 
     from data_modules.config import build_datamodule
@@ -78,6 +80,22 @@ def main(argv: list[str] | None = None) -> int:
     cols = ["method", "track"] + [c for c in table.columns if c.startswith(("tre", "landmark")) or c in ("Dice", "ASSD")]
     print(f"validation: {len(items)} vertebrae of {args.val_data}, {args.n_pairs} ordered pairs")
     print(table[[c for c in cols if c in table.columns]].to_markdown(index=False, floatfmt=".2f"))
+    if args.fov_cut_mm:
+        from data_modules.mask_corruption import left_right_field_of_view, with_field_of_view
+
+        fov = left_right_field_of_view(crop, spacing, args.fov_cut_mm)
+        cut_items = [with_field_of_view(it, fov) for it in items]
+        from gnnreg.registration.ours import GNNRegMethod
+
+        ours = [m for m in methods if isinstance(m, GNNRegMethod)]
+        for m in ours:
+            m._cache.clear()  # the deformed meshes of the uncut crops
+        cut = evaluate(ours, cut_items, Reference(np.asarray(ref.verts, np.float64), ref.subregion, ref.targets),
+                       n_pairs=args.n_pairs, seed=0, landmarks=landmarks, progress=False,
+                       reference_landmarks=train.landmarks(ref.case, ref.vertebra))
+        ct = summary(cut)
+        print(f"\nthe same targets cut to a {args.fov_cut_mm:g} mm left-right field of view:")
+        print(ct[[c for c in cols if c in ct.columns]].to_markdown(index=False, floatfmt=".2f"))
     return 0
 
 

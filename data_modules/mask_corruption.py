@@ -152,6 +152,28 @@ def cut_field_of_view(shape, rng: np.random.Generator, spacing: float, keep_mm: 
     return fov
 
 
+def left_right_field_of_view(shape, spacing: float, width_mm: float, centre_mm: float = 0.0) -> np.ndarray:
+    """A field of view (uint8) ``width_mm`` wide left-right (axis 0) centred ``centre_mm`` from the
+    crop centre: a scan that stops at the transverse processes."""
+    x = (np.arange(int(shape[0])) - (int(shape[0]) - 1) / 2.0) * spacing - centre_mm
+    fov = np.zeros(tuple(int(s) for s in shape), dtype=np.uint8)
+    fov[np.abs(x) <= width_mm / 2.0] = 1
+    return fov
+
+
+def with_field_of_view(item: dict, fov: np.ndarray) -> dict:
+    """A crop (:func:`data_modules.dataset.crop_item`) as a scan limited to ``fov`` would give it:
+    the CT blanked and the given mask unknown outside it; the ground truth is kept (a phantom's
+    truth is known everywhere)."""
+    import torch
+
+    keep = torch.from_numpy(np.asarray(fov, np.float32))[None] * item["fov"]
+    out = dict(item)
+    out["image"] = item["image"] * keep
+    out["fov"], out["mask_known"], out["given_mask"] = keep, item["mask_known"] * keep, item["given_mask"] * keep
+    return out
+
+
 @dataclass(frozen=True)
 class MaskInput:
     """How training crops' mask inputs are drawn (the data module's ``mask_input``).
