@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
 
         ours = [m for m in methods if isinstance(m, GNNRegMethod)]
         for m in ours:
-            m._cache.clear()  # the deformed meshes of the uncut crops
+            m._cache.clear()  # the deformed meshes of the uncut crops, and their Phi bases
+            m._bases = {k: v for k, v in m._bases.items() if k == "landmarks"}
         cut = evaluate(ours, cut_items, Reference(np.asarray(ref.verts, np.float64), ref.subregion, ref.targets),
                        n_pairs=args.n_pairs, seed=0, landmarks=landmarks, progress=False,
                        reference_landmarks=train.landmarks(ref.case, ref.vertebra))
