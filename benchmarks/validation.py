@@ -76,7 +76,6 @@ def main(argv: list[str] | None = None) -> int:
                        n_pairs=args.n_pairs, seed=0, landmarks=landmarks, progress=False,
                        reference_landmarks=train.landmarks(ref.case, ref.vertebra))
     table = summary(results)
-    table.insert(1, "track", [getattr(m, "track", "image only") for m in methods])
     cols = ["method", "track"] + [c for c in table.columns if c.startswith(("tre", "landmark")) or c in ("Dice", "ASSD")]
     print(f"validation: {len(items)} vertebrae of {args.val_data}, {args.n_pairs} ordered pairs")
     print(table[[c for c in cols if c in table.columns]].to_markdown(index=False, floatfmt=".2f"))

@@ -61,6 +61,9 @@ class VertebraDataModule(L.LightningDataModule):
             (relative) of training crops.
         reference_pool: also build a reference-like mesh for every training vertebra (the
             "variable reference" ablation draws from it).
+        max_outside_fraction: a vertebra the image border cuts is prepared (its unknown part
+            ignored by the losses) up to this estimated fraction of its bounding box outside the
+            image, skipped beyond it (0: every cut vertebra is skipped).
         mask_input: how training crops give a mask-conditioned model (``input_mode: image+mask``)
             its mask: the probabilities of :class:`data_modules.mask_corruption.MaskInput` (dropout,
             the corruptions of real segmenters, field-of-view cuts); ``None`` gives the ground
@@ -95,6 +98,7 @@ class VertebraDataModule(L.LightningDataModule):
         augment_scale: float = 0.0,
         reference_pool: bool = False,
         mask_input: dict | None = None,
+        max_outside_fraction: float = 0.35,
     ):
         super().__init__()
         self.root = Path(root)
@@ -104,7 +108,8 @@ class VertebraDataModule(L.LightningDataModule):
         self.preprocess = PreprocessConfig(
             spacing=float(spacing), crop_size=tuple(int(c) for c in crop_size), margin=int(margin),
             hu_window=tuple(float(h) for h in hu_window), image_order=int(image_order),
-            mesh_smoothing=int(mesh_smoothing), crop_centre=str(crop_centre))
+            mesh_smoothing=int(mesh_smoothing), crop_centre=str(crop_centre),
+            max_outside_fraction=float(max_outside_fraction))
         self.strict = bool(strict)
         self.vertebrae = list(vertebrae) if vertebrae else None
         self.reference_case = reference_case
