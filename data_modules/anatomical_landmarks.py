@@ -53,12 +53,14 @@ SIDES = {(0, 1): "R", (0, -1): "L", (1, 1): "A", (1, -1): "P", (2, 1): "S", (2, 
 @dataclass
 class VertebraLandmarks:
     """The landmarks one mask holds (world mm RAS), why the others are missing, the vertebra's
-    frame (rows: right, anterior, superior unit vectors) and the world sides ("R", "L", "A", "P", "S",
-    "I") on which the vertebra touches the image border."""
+    frame (rows: right, anterior, superior unit vectors) and its origin (the body centre, also when
+    a cut body leaves it out of ``points``), and the world sides ("R", "L", "A", "P", "S", "I") on
+    which the vertebra touches the image border."""
 
     points: dict[str, np.ndarray]
     missing: dict[str, str] = field(default_factory=dict)
     frame: np.ndarray = field(default_factory=lambda: np.eye(3))
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
     cut_sides: tuple[str, ...] = ()
 
 
@@ -171,4 +173,4 @@ def vertebra_landmarks(mask: np.ndarray, affine: np.ndarray, *, body_mask: np.nd
         else:
             points[name] = tip + body_centre
     return VertebraLandmarks({n: points[n] for n in LANDMARKS if n in points},
-                             {n: missing[n] for n in LANDMARKS if n in missing}, frame, sides)
+                             {n: missing[n] for n in LANDMARKS if n in missing}, frame, body_centre, sides)

@@ -18,6 +18,7 @@ from data_modules.io import load_volume
 from data_modules.records import PAPER_SUBREGIONS, VERSE_LABELS
 from data_modules.subregion_maps import TPTBOX_SUBREGIONS, TPTBOX_TO_PAPER, tptbox_to_paper
 from gnnreg.mesh.frames import voxel_to_world
+from gnnreg.registration.inference import vertebra_label
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 LUMBAR = ("L1", "L2", "L3", "L4", "L5")
@@ -130,3 +131,118 @@ def test_verse_sample_mask_and_centroids():
     # the JSON's X, Y, Z are the mask's array axes 0, 1, 2 (direction P, I, R = the mask's codes)
     raw = nib.load(str(mask_path))
     np.testing.assert_allclose(centroids["L3"], raw.affine[:3, :3] @ [46.5, 202.0, 29.8] + raw.affine[:3, 3])
+
+
+def real_ct_benchmark():
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import real_ct
+
+    return real_ct
+
+
+def test_cross_patient_pairs_and_their_anatomical_landmarks():
+    """The benchmark's cross-patient pairs (every same-level ordered pair of two patients) and the
+    landmarks of each real vertebra, where real lumbar anatomy puts them; the vertebrae the TPTBox
+    scan cuts keep only what it holds."""
+    from data_modules.anatomical_landmarks import LANDMARKS
+
+    for name in ("totalsegmentator", "tptbox", "verse"):
+        folder(name)
+    real_ct = real_ct_benchmark()
+    patients = real_ct.real_patients(REAL)
+    assert [p.name for p in patients] == ["TotalSegmentator", "TPTBox", "VerSe"]
+    assert [p.image is None for p in patients] == [False, False, True]  # VerSe: the mask alone
+    labels = {p.name: load_volume(p.labels, labels=True) for p in patients}
+    schemes = {p.name: p.label_names for p in patients}
+    landmarks = {(p.name, n): lm for p in patients for n, lm in real_ct.patient_landmarks(p, labels[p.name]).items()}
+    assert list(landmarks) == [("TotalSegmentator", n) for n in LUMBAR] + [("TPTBox", n) for n in ("L2", "L3", "L4")] \
+        + [("VerSe", n) for n in LUMBAR]
+    pairs = real_ct.cross_pairs(landmarks)
+    assert len(pairs) == len(set(pairs)) == 2 + 6 + 6 + 6 + 2  # L1 and L5 in two patients, L2-L4 in three
+    assert all(s[0] != t[0] and s[1] == t[1] for s, t in pairs)
+    assert pairs[:2] == [(("TotalSegmentator", "L1"), ("VerSe", "L1")), (("VerSe", "L1"), ("TotalSegmentator", "L1"))]
+    assert [p for p in pairs if "VerSe" not in (p[0][0], p[1][0])] == [
+        ((a, n), (b, n)) for n in ("L2", "L3", "L4") for a, b in (("TotalSegmentator", "TPTBox"),
+                                                                   ("TPTBox", "TotalSegmentator"))]
+
+    cut = {("TPTBox", "L2"): (("S",), ["spinous tip"]), ("TPTBox", "L4"): (("I",), ["right TP tip", "left TP tip"])}
+    for key, (sides, held) in cut.items():
+        assert landmarks[key].cut_sides == sides and list(landmarks[key].points) == held, key
+    verse = read_verse_centroids(REAL / "verse" / "sub-verse004_seg-subreg_ctd.json", labels["VerSe"].affine,
+                                 labels["VerSe"].array.shape)
+    for (patient, name), lm in landmarks.items():
+        if (patient, name) in cut:
+            continue
+        assert list(lm.points) == list(LANDMARKS) and lm.cut_sides == (), (patient, name)
+        volume = labels[patient]
+        mask = volume.array == vertebra_label(name, schemes[patient])
+        centroid = voxel_to_world(volume.affine, np.argwhere(mask).mean(axis=0))
+        body, spinous, right, left = (lm.points[n] for n in LANDMARKS)
+        ap = (body - centroid) @ lm.frame[1]
+        assert 8.0 < ap < 16.0, (patient, name, ap)  # a body centroid lies 9-14 mm anterior of the mask's
+        tip = (spinous - centroid) @ lm.frame.T
+        assert -65.0 < tip[1] < -40.0 and abs(tip[0]) < 6.0, (patient, name, tip)
+        lateral = [(p - body) @ lm.frame[0] for p in (right, left)]
+        assert lateral[0] > 30.0 and lateral[1] < -30.0, (patient, name, lateral)
+        assert right[0] > body[0] > left[0]  # world x: patient right
+        if patient == "VerSe":
+            np.testing.assert_allclose(body, verse[name])  # the centroid file's body centroid
+    sub = load_volume(REAL / "tptbox" / "sub-ct_seg-subreg_label-22_msk.nii.gz", labels=True)
+    corpus = np.isin(sub.array, (49, 50)) & (labels["TPTBox"].array == 22)
+    np.testing.assert_allclose(landmarks[("TPTBox", "L3")].points["body centre"],
+                               voxel_to_world(sub.affine, np.argwhere(corpus).mean(axis=0)))
+
+    # the cut vertebrae's crop centres: from the uncut end and a whole vertebra's extent (here L3's)
+    def bbox(mask):
+        world = voxel_to_world(labels["TPTBox"].affine, np.argwhere(mask))
+        return world.min(axis=0), world.max(axis=0)
+
+    lo, hi = bbox(labels["TPTBox"].array == 22)
+    for name, value, sign in (("L2", 21, 1), ("L4", 23, -1)):
+        mask = labels["TPTBox"].array == value
+        centre = real_ct.visible_centre(mask, labels["TPTBox"].affine, landmarks[("TPTBox", name)], hi - lo)
+        up = sign * (centre - (lo + hi) / 2)[2]  # along the spine, away from L3
+        assert 28.0 < up < 42.0, (name, up)
+        assert sign * (centre - np.mean(bbox(mask), axis=0))[2] > 8.0  # beyond the visible part's centre
+
+
+def test_cross_patient_rows_of_a_known_rigid_map():
+    """The cross-patient table's arithmetic without a model: a target that is a real vertebra turned
+    by 8 degrees and shifted is carried by Affine ICP of the two given masks' surfaces, while
+    centre alignment is off by the turn's lever arm; without segmentations there is no
+    image-only row and no Ours column."""
+    from scipy.spatial.transform import Rotation
+
+    from data_modules.anatomical_landmarks import VertebraLandmarks
+    from data_modules.io import Volume
+    from gnnreg.registration.inference import InferenceConfig
+
+    real_ct = real_ct_benchmark()
+    patient = real_ct.real_patients(folder("totalsegmentator").parent)[0]
+    labels = load_volume(patient.labels, labels=True)
+    lm = real_ct.patient_landmarks(patient, labels)["L3"]
+    binary = Volume((labels.array == 29).astype(np.uint8), labels.affine, labels.path)
+    verts, normals = real_ct.given_surface(binary, InferenceConfig(3.0, (32, 32, 22)))
+    centre = verts.mean(axis=0)
+    rot = Rotation.from_rotvec(np.deg2rad(8.0) * np.array([0.0, 0.0, 1.0])).as_matrix()
+    shift = np.array([4.0, -3.0, 50.0])
+
+    def moved(p):
+        return (np.asarray(p) - centre) @ rot.T + centre + shift
+
+    turned = VertebraLandmarks({n: moved(p) for n, p in lm.points.items()}, {}, lm.frame @ rot.T, moved(lm.origin))
+    vertebrae = {("A", "L3"): real_ct.PatientVertebra(lm, centre, (verts, normals)),
+                 ("B", "L3"): real_ct.PatientVertebra(turned, moved(centre), (moved(verts), normals @ rot.T))}
+    image_rows, mask_rows = real_ct.cross_pair_tre(vertebrae)
+    assert image_rows == [] and [r["pair"] for r in mask_rows] == ["A L3 -> B L3", "B L3 -> A L3"]
+    for row in mask_rows:
+        assert row["landmarks"] == "BSRL" and row["cut"] == "" and "Ours (given masks)" not in row
+        assert row["Affine ICP (given masks)"] < 0.05
+        points = np.stack(list(lm.points.values()))
+        lever = np.linalg.norm((points - centre)[:, :2], axis=1)
+        assert abs(row["centre alignment"] - np.mean(2 * lever * np.sin(np.deg2rad(8.0) / 2))) < 1e-6
+    table = real_ct.format_pairs(mask_rows, real_ct.MASK_TRACK, ("landmarks", "cut")).splitlines()
+    assert table[0] == "| pair | landmarks | cut | Ours (given masks) | Affine ICP (given masks) | centre alignment |"
+    assert table[2].split(" | ")[3] == "-" and table[-2].startswith("| mean |") and table[-1].startswith("| worst |")
