@@ -23,8 +23,9 @@ of the two U-Net masks' surfaces, NiftyReg) from what is given the vertebra mask
 track: Ours with the given masks, Affine ICP of the two given masks' surfaces). Ours with the given
 masks runs where the installed :func:`gnnreg.registration.inference.segment` takes a ``mask`` and the
 checkpoint's model was trained to use one (its ``input_mode`` is not ``image``); otherwise its column
-is ``-`` with a note. Centre alignment (the translation between the two crop centres, where every
-method starts) is the floor of both.
+is ``-`` with a note. Centre alignment is the floor of both: the translation between the two given
+masks' centroids (inter-level pairs) or between the two crop centres, where every method starts
+(cross-patient pairs, whose cut vertebrae have biased centroids).
 
 Inter-level pairs (TotalSegmentator L1 -> L2, ..., L4 -> L5 and TPTBox L3 -> TotalSegmentator L3):
 TRE-pair (mm, mean over the 10 sub-region centroids) of Ours (pairwise through the reference,
@@ -116,22 +117,26 @@ class RealVertebra:
     seg_mask: object = None   # the Segmentation with the given mask, or None
 
 
+def input_mode(model) -> str:
+    """What the checkpoint's network reads: ``image`` (the paper), ``image+mask`` or ``mask``."""
+    return str(model.module.hparams.get("input_mode", "image"))
+
+
 def given_mask_mode(model) -> str | None:
     """Why Ours cannot run with the given masks (this gnnreg's ``segment`` takes none, or the
-    checkpoint's model is image-only), or None when it can."""
+    checkpoint's model reads the CT only), or None when it can."""
     from gnnreg.registration.inference import segment
 
     if "mask" not in inspect.signature(segment).parameters:
         return "this gnnreg's segment() takes no given mask"
-    mode = model.module.hparams.get("input_mode", "image")
-    if mode == "image":
-        return f"the checkpoint's model reads the CT only (input_mode {mode!r})"
+    if not getattr(model, "uses_mask", input_mode(model) != "image"):
+        return f"the checkpoint's model reads the CT only (input_mode {input_mode(model)!r})"
     return None
 
 
 def image_mode(model) -> str | None:
     """Why Ours cannot run on the CT alone (a model that reads only masks), or None when it can."""
-    mode = model.module.hparams.get("input_mode", "image")
+    mode = input_mode(model)
     return f"the checkpoint's model reads masks only (input_mode {mode!r})" if mode == "mask" else None
 
 
@@ -432,19 +437,21 @@ class PatientVertebra:
 
 
 def crop_centre(model, labels, patient: RealPatient, name: str, landmarks) -> tuple[np.ndarray, str]:
-    """The crop centre of a vertebra, as ``transfer`` finds it (``vertebra_centre``), or, for a
-    vertebra the installed ``vertebra_centre`` refuses because the image border cuts it,
-    :func:`visible_centre`; with a note saying which."""
+    """The crop centre of a vertebra as ``transfer`` finds it (``vertebra_centre``, given the
+    reference's extent where it takes one), or, for a cut vertebra that the installed
+    ``vertebra_centre`` refuses, :func:`visible_centre`; with a note saying which."""
     from data_modules.errors import DataError
     from gnnreg.registration.inference import vertebra_centre, vertebra_label
 
+    extent = np.ptp(model.reference.verts_world, axis=0)
+    prior = {"extent_mm": extent} if "extent_mm" in inspect.signature(vertebra_centre).parameters else {}
     try:
-        return vertebra_centre(labels, name, patient.label_names, model.config.crop_centre), ""
+        centre = vertebra_centre(labels, name, patient.label_names, model.config.crop_centre, **prior)
+        return centre, "vertebra_centre, completing the cut vertebra" if landmarks.cut_sides else ""
     except DataError:
         if not landmarks.cut_sides:
             raise
     mask = labels.array == vertebra_label(name, patient.label_names)
-    extent = np.ptp(model.reference.verts_world, axis=0)
     return visible_centre(mask, labels.affine, landmarks, extent), "from its visible part and the reference's extent"
 
 

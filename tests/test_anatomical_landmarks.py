@@ -61,7 +61,7 @@ def test_a_scan_that_cuts_the_left_side(case):
     whole = vertebra_landmarks(mask, case.affine, body_mask=body_mask(case))
     right_axis = 2  # PIR: the array's last axis runs to the patient's right
     first = int(np.argwhere(mask.any(axis=(0, 1)))[0, 0])
-    keep = slice(first + 4, None)  # the image now starts 8 mm inside the left transverse process
+    keep = slice(first + 4, None)  # the image now starts four voxels inside the left transverse process
     cut_mask, cut_body = mask[:, :, keep], body_mask(case)[:, :, keep]
     shift = np.eye(4)
     shift[right_axis, 3] = keep.start

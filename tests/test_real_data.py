@@ -181,7 +181,7 @@ def test_cross_patient_pairs_and_their_anatomical_landmarks():
         centroid = voxel_to_world(volume.affine, np.argwhere(mask).mean(axis=0))
         body, spinous, right, left = (lm.points[n] for n in LANDMARKS)
         ap = (body - centroid) @ lm.frame[1]
-        assert 8.0 < ap < 16.0, (patient, name, ap)  # a body centroid lies 9-14 mm anterior of the mask's
+        assert 8.0 < ap < 16.0, (patient, name, ap)  # in front of the whole mask's, which the processes pull back
         tip = (spinous - centroid) @ lm.frame.T
         assert -65.0 < tip[1] < -40.0 and abs(tip[0]) < 6.0, (patient, name, tip)
         lateral = [(p - body) @ lm.frame[0] for p in (right, left)]
