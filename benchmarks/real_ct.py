@@ -276,7 +276,7 @@ IMAGE_METHODS = ("Ours", "Affine ICP")
 MASK_METHODS = ("Ours (given masks)", "Affine ICP (GT masks)")
 PAIR_METHODS = (*IMAGE_METHODS, *MASK_METHODS, "centre alignment")
 #: the text columns a pair row may hold (not methods)
-NOTE_COLUMNS = ("pair", "landmarks", "cut")
+NOTE_COLUMNS = ("pair", "landmarks", "cut", "by landmark")
 
 
 def format_pairs(rows: list[dict], methods: tuple | None = None, notes: tuple = ()) -> str:
@@ -514,8 +514,9 @@ LANDMARK_LETTERS = {"body centre": "B", "spinous tip": "S", "right TP tip": "R",
 def cross_pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> tuple[list[dict], list[dict]]:
     """The image-only and the given-mask rows of every :func:`cross_pairs` pair of ``vertebrae``
     ((patient, vertebra) -> :class:`PatientVertebra`): TRE (mm, mean over the landmarks both
-    hold) per method; a pair without a common landmark has no row. Image-only rows only where both
-    vertebrae were segmented from their CTs; ``image_methods`` run on the two network crops."""
+    hold) per method, and under ``"by landmark"`` each method's error per landmark; a pair without
+    a common landmark has no row. Image-only rows only where both vertebrae were segmented from
+    their CTs; ``image_methods`` run on the two network crops."""
     from data_modules.anatomical_landmarks import LANDMARKS
 
     image_rows, mask_rows = [], []
@@ -528,23 +529,45 @@ def cross_pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> tupl
         dst = np.stack([t.landmarks.points[n] for n in names])
         cut = [f"{k[0]} {k[1]} {''.join(v.landmarks.cut_sides)}" for k, v in ((s_key, s), (t_key, t))
                if v.landmarks.cut_sides]
-        common = {"pair": f"{s_key[0]} {s_key[1]} -> {t_key[0]} {t_key[1]}",
-                  "landmarks": "".join(LANDMARK_LETTERS[n] for n in names), "cut": ", ".join(cut),
-                  "centre alignment": tre(src + (t.centre - s.centre), dst)}
-        row = dict(common)
+        head = {"pair": f"{s_key[0]} {s_key[1]} -> {t_key[0]} {t_key[1]}",
+                "landmarks": "".join(LANDMARK_LETTERS[n] for n in names), "cut": ", ".join(cut)}
+        mapped = {"centre alignment": src + (t.centre - s.centre),
+                  "Affine ICP (given masks)": icp_transfer(s.surface, t.surface, src)}
         if s.seg_mask is not None and t.seg_mask is not None:
-            row["Ours (given masks)"] = tre(ours_transfer(s.seg_mask, t.seg_mask, src, phi), dst)
-        row["Affine ICP (given masks)"] = tre(icp_transfer(s.surface, t.surface, src), dst)
-        mask_rows.append(row)
+            mapped["Ours (given masks)"] = ours_transfer(s.seg_mask, t.seg_mask, src, phi)
+        mask_rows.append(landmark_row(head, names, mapped, dst))
         if s.seg is None or t.seg is None:
             continue
-        row = dict(common, Ours=tre(ours_transfer(s.seg, t.seg, src, phi), dst))
+        mapped = {"centre alignment": mapped["centre alignment"], "Ours": ours_transfer(s.seg, t.seg, src, phi)}
         if s.unet_surface is not None and t.unet_surface is not None:
-            row["Affine ICP (U-Net masks)"] = tre(icp_transfer(s.unet_surface, t.unet_surface, src), dst)
+            mapped["Affine ICP (U-Net masks)"] = icp_transfer(s.unet_surface, t.unet_surface, src)
         for method in image_methods:
-            row[method.name] = tre(method.pairwise(s.item, t.item)(src).points, dst)
-        image_rows.append(row)
+            mapped[method.name] = method.pairwise(s.item, t.item)(src).points
+        image_rows.append(landmark_row(head, names, mapped, dst))
     return image_rows, mask_rows
+
+
+def landmark_row(head: dict, names: list[str], mapped: dict, truth: np.ndarray) -> dict:
+    """A pair row: ``head``'s notes, each method's TRE (mm) from its ``mapped`` points, and under
+    ``"by landmark"`` each method's error per landmark ``names``."""
+    errors = {m: np.linalg.norm(p - truth, axis=1) for m, p in mapped.items()}
+    return {**head, **{m: float(e.mean()) for m, e in errors.items()},
+            "by landmark": {m: dict(zip(names, e.tolist(), strict=True)) for m, e in errors.items()}}
+
+
+def format_by_landmark(rows: list[dict], methods: tuple) -> str:
+    """Each method's mean error (mm) per landmark over the pairs that hold it."""
+    from data_modules.anatomical_landmarks import LANDMARKS
+
+    lines = ["| landmark | pairs | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
+    for name in LANDMARKS:
+        held = [r["by landmark"] for r in rows if name in next(iter(r["by landmark"].values()))]
+        if not held:
+            continue
+        cells = [f"{np.mean([h[m][name] for h in held if m in h]):.2f}" if any(m in h for h in held) else "-"
+                 for m in methods]
+        lines.append(f"| {name} | {len(held)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def format_vertebrae(vertebrae: dict) -> str:
@@ -653,6 +676,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\n{title}; centre alignment: of the two crop centres")
             print(format_pairs(track_rows, track, ("landmarks", "cut")))
             print(worst_pairs(track_rows, track))
+            print(format_by_landmark(track_rows, track))
     return 0
 
 

@@ -215,7 +215,7 @@ def test_cross_patient_rows_of_a_known_rigid_map():
     image-only row and no Ours column."""
     from scipy.spatial.transform import Rotation
 
-    from data_modules.anatomical_landmarks import VertebraLandmarks
+    from data_modules.anatomical_landmarks import LANDMARKS, VertebraLandmarks
     from data_modules.io import Volume
     from gnnreg.registration.inference import InferenceConfig
 
@@ -243,6 +243,10 @@ def test_cross_patient_rows_of_a_known_rigid_map():
         points = np.stack(list(lm.points.values()))
         lever = np.linalg.norm((points - centre)[:, :2], axis=1)
         assert abs(row["centre alignment"] - np.mean(2 * lever * np.sin(np.deg2rad(8.0) / 2))) < 1e-6
+        assert set(row["by landmark"]) == {"Affine ICP (given masks)", "centre alignment"}
+        assert np.isclose(np.mean(list(row["by landmark"]["centre alignment"].values())), row["centre alignment"])
+    by_landmark = real_ct.format_by_landmark(mask_rows, real_ct.MASK_TRACK).splitlines()
+    assert [line.split(" | ")[:2] for line in by_landmark[2:]] == [[f"| {n}", "2"] for n in LANDMARKS]
     table = real_ct.format_pairs(mask_rows, real_ct.MASK_TRACK, ("landmarks", "cut")).splitlines()
     assert table[0] == "| pair | landmarks | cut | Ours (given masks) | Affine ICP (given masks) | centre alignment |"
     assert table[2].split(" | ")[3] == "-" and table[-2].startswith("| mean |") and table[-1].startswith("| worst |")
