@@ -162,15 +162,17 @@ class Inferred:
 class InferenceCache:
     """Each CT's :class:`~gnnreg.registration.inference.Segmentation`, computed once per content
     (see the module docstring); ``folder`` None keeps it in memory only. ``computed`` counts the
-    inferences actually run."""
+    inferences actually run. ``use_masks``: give a mask-conditioned model each CT's vertebra mask
+    from its label map (part of the cache key)."""
 
     #: images kept in memory (the last read)
     VOLUMES = 4
 
-    def __init__(self, model, label_names: str = "verse", folder: str | Path | None = None):
+    def __init__(self, model, label_names: str = "verse", folder: str | Path | None = None, use_masks: bool = True):
         from gnnreg.models import file_digest
 
         self.model, self.label_names = model, label_names
+        self.use_masks = bool(use_masks) and model.uses_mask
         self.folder = None if folder is None else Path(folder)
         config = json.dumps(dataclasses.asdict(model.config), sort_keys=True, default=str)
         self.model_id = hashlib.sha256(f"{file_digest(model.checkpoint)}|{config}".encode()).hexdigest()
@@ -189,7 +191,7 @@ class InferenceCache:
         return self._digests[key]
 
     def key(self, spec: CTSpec) -> str:
-        parts = [self.model_id, self.label_names, self._digest(spec.image),
+        parts = [self.model_id, self.label_names, "mask" if self.use_masks else "image", self._digest(spec.image),
                  "" if spec.labels is None else self._digest(spec.labels), spec.vertebra or "", spec.centre or ""]
         return hashlib.sha256("|".join(parts).encode()).hexdigest()
 
@@ -208,9 +210,9 @@ class InferenceCache:
         from gnnreg.cli.options import _locate
         from gnnreg.registration.inference import segment
 
-        volume, centre, how = _locate(spec.image, spec.labels, spec.vertebra, spec.centre, self.label_names, "",
-                                      self.model.config.crop_centre)
-        seg = segment(self.model, volume, centre)
+        volume, centre, how, mask = _locate(spec.image, spec.labels, spec.vertebra, spec.centre, self.label_names,
+                                            "", self.model)
+        seg = segment(self.model, volume, centre, mask if self.use_masks else None)
         self._volume(key, lambda: volume)
         self.computed += 1
         self.memory[key] = (seg, how)
@@ -238,7 +240,7 @@ class InferenceCache:
             with np.load(path, allow_pickle=False) as z:
                 sub = z["subregion"]
                 seg = Segmentation(z["verts_world"], z["faces"], None if sub.size == 0 else sub, z["centre"],
-                                   z["crop_to_world"], z["seg_logits"], str(z["pose"]))
+                                   z["crop_to_world"], z["seg_logits"], str(z["pose"]), str(z["mode"]))
                 return seg, str(z["how"])
         except (OSError, KeyError, ValueError):
             return None  # an unreadable entry is recomputed
@@ -251,7 +253,7 @@ class InferenceCache:
             np.savez(tmp, verts_world=seg.verts_world, faces=seg.faces,
                      subregion=np.zeros(0) if seg.subregion is None else np.asarray(seg.subregion),
                      centre=seg.centre, crop_to_world=seg.crop_to_world, seg_logits=seg.seg_logits,
-                     pose=np.str_(seg.pose), how=np.str_(how))
+                     pose=np.str_(seg.pose), mode=np.str_(seg.mode), how=np.str_(how))
 
 
 # ---------------------------------------------------------------------------------- carrying
@@ -271,7 +273,9 @@ def transfer_summary(source: str, target: str, checkpoint, model, source_seg=Non
     """The provenance a transferred points file records (the markups' ``gnnreg`` block)."""
     summary = {"source": source, "target": target, "checkpoint": str(checkpoint),
                "method": "reference -> target" if source_seg is None else "source -> reference -> target (Sec. 2)",
-               "interpolator": dataclasses.asdict(model.phi)}
+               "interpolator": dataclasses.asdict(model.phi),
+               "mode": {side: seg.mode for side, seg in (("source", source_seg), ("target", target_seg))
+                        if seg is not None}}
     poses = {"target": getattr(target_seg, "pose", "")} | ({} if source_seg is None else {"source": source_seg.pose})
     if any(poses.values()):
         summary["pose_stage"] = poses
@@ -381,7 +385,8 @@ def transfer_many(args, model, source: CTSpec | None, targets: list[CTSpec]) -> 
     out: Path = args.out
     if out.suffix.lower() in (".csv", ".json"):
         raise ValueError(f"--out {out}: with a list of targets, --out names a folder")
-    cache = InferenceCache(model, args.label_names, None if args.no_cache else args.cache_dir)
+    cache = InferenceCache(model, args.label_names, None if args.no_cache else args.cache_dir,
+                           use_masks=not args.no_mask)
     if source is not None:  # a bad source is bad input for every target: one error, status 2
         from gnnreg.registration.points_io import read_points
 
@@ -438,7 +443,8 @@ def cmd_correspond(argv: list[str]) -> int:
     if len(specs) < 2:
         raise ValueError(f"{args.images}: all pairs need at least two CTs")
     model = _load_model(args)
-    cache = InferenceCache(model, args.label_names, None if args.no_cache else args.cache_dir)
+    cache = InferenceCache(model, args.label_names, None if args.no_cache else args.cache_dir,
+                           use_masks=not args.no_mask)
     jobs = []
     for s in specs:
         pts = _points_of(s, args.points)

@@ -45,6 +45,8 @@ def _model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-order", type=int, default=None, help="image interpolation order of the model's data")
     p.add_argument("--hu-offset", type=float, default=0.0, help="added to stored intensities to get HU (default 0)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--no-mask", action="store_true",
+                   help="image only: do not give a mask-conditioned model the label map's vertebra mask")
 
 
 def _load_model(args):
@@ -60,13 +62,14 @@ def _load_model(args):
 
 
 def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str | None, label_names: str,
-            prefix: str, crop_centre: str):
-    """(image volume, vertebra centre world mm, how it was found) for one image's arguments;
-    ``prefix`` names the options ('' or 'source-'/'target-'); a labelled vertebra is centred as the
-    model's crops were (``crop_centre``: bbox or centroid)."""
+            prefix: str, model):
+    """(image volume, vertebra centre world mm, how it was found, the vertebra's mask or None) for
+    one image's arguments; ``prefix`` names the options ('' or 'source-'/'target-'); a labelled
+    vertebra is centred as the model's crops were (its ``crop_centre``), one the image border cuts
+    with the model's reference vertebra as the prior of its extent."""
     from data_modules.io import load_volume
     from data_modules.preprocess import check_pair
-    from gnnreg.registration.inference import inside_image, vertebra_centre, vertebra_label
+    from gnnreg.registration.inference import inside_image, locate_vertebra, vertebra_label
 
     by_label = labels is not None or vertebra is not None
     if by_label == (centre is not None):
@@ -85,11 +88,20 @@ def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str 
         xyz = _centre(centre, f"--{prefix}center")
         if not inside_image(xyz, volume)[0]:
             raise ValueError(f"--{prefix}center: {centre} lies outside the image {image} (world mm RAS expected)")
-        return volume, xyz, "given centre"
+        return volume, xyz, "given centre", None
     label_map = load_volume(labels, labels=True)
     check_pair(volume, label_map)
-    return volume, vertebra_centre(label_map, vertebra, label_names, crop_centre), f"{vertebra} of {labels.name}"
+    found = locate_vertebra(label_map, vertebra, label_names, model.config.crop_centre, model.vertebra_extent())
+    return volume, found.centre, f"{vertebra} of {labels.name}", found.mask
 
+
+def _mode_line(seg, mask, args) -> str:
+    """What the network was given, said once per image."""
+    if seg.mode != "image":
+        return f"mode {seg.mode}: the given label map's vertebra mask was used"
+    if mask is not None and not getattr(args, "no_mask", False):
+        return "mode image only: this checkpoint is not mask-conditioned, the label map only located the vertebra"
+    return "mode image only"
 
 def _stem(path: Path) -> str:
     from data_modules.io import ITK_SUFFIXES, NIFTI_SUFFIXES

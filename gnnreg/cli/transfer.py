@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gnnreg.cli.options import _centre, _fmt, _glue, _load_model, _locate, _model_options, _stem  # noqa: F401
+from gnnreg.cli.options import _centre, _fmt, _glue, _load_model, _locate, _mode_line, _model_options, _stem  # noqa: F401
 
 TOOLS = {
     "segment": "segment one vertebra of a CT with a trained model: mask on the CT's grid and labelled mesh",
@@ -59,9 +59,9 @@ def cmd_segment(argv: list[str]) -> int:
 
     args = segment_parser().parse_args(_glue(argv))
     model = _load_model(args)
-    volume, centre, how = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "",
-                                  model.config.crop_centre)
-    seg = segment(model, volume, centre)
+    volume, centre, how, given = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "",
+                                         model)
+    seg = segment(model, volume, centre, None if args.no_mask else given)
     mask = seg.mask(volume)
     stem = _stem(args.image)
     mask_path, mesh_path = args.out / f"{stem}_mask.nii.gz", args.out / f"{stem}_mesh.ply"
@@ -76,6 +76,7 @@ def cmd_segment(argv: list[str]) -> int:
         raise
     voxel_ml = abs(np.linalg.det(volume.affine[:3, :3])) / 1000.0
     print(f"segmented {args.image.name} around {_fmt(centre)} ({how}); preprocessing from {model.config.source}")
+    print(f"  {_mode_line(seg, given, args)}")
     print(f"  mesh: {len(seg.verts_world)} vertices, centroid {_fmt(seg.verts_world.mean(axis=0))}")
     if seg.pose:
         print(f"  {seg.pose}")
@@ -141,20 +142,21 @@ def cmd_transfer(argv: list[str]) -> int:
         if given:
             raise ValueError(f"--{given[0].replace('_', '-')}: not used with --source reference")
     else:
-        src_volume, src_centre, src_how = _locate(Path(args.source), args.source_labels, args.source_vertebra,
-                                                  args.source_center, args.label_names, "source-",
-                                                  model.config.crop_centre)
+        src_volume, src_centre, src_how, src_mask = _locate(Path(args.source), args.source_labels,
+                                                            args.source_vertebra, args.source_center,
+                                                            args.label_names, "source-", model)
         outside = ~inside_image(points.points, src_volume)
         if outside.any():
             names = [points.names[i] for i in np.flatnonzero(outside)]
             raise PointsFileError(args.points, f"{len(names)} point(s) lie outside the source image {args.source} "
                                                f"({', '.join(names[:10])}); are they in world mm RAS of that image?")
-    tgt_volume, tgt_centre, tgt_how = _locate(args.target, args.target_labels, args.target_vertebra,
-                                              args.target_center, args.label_names, "target-",
-                                              model.config.crop_centre)
-    target = segment(model, tgt_volume, tgt_centre)
+    tgt_volume, tgt_centre, tgt_how, tgt_mask = _locate(args.target, args.target_labels, args.target_vertebra,
+                                                        args.target_center, args.label_names, "target-", model)
+    target = segment(model, tgt_volume, tgt_centre, None if args.no_mask else tgt_mask)
+    modes = {"target": _mode_line(target, tgt_mask, args)}
     if not from_reference:
-        source = segment(model, src_volume, src_centre)
+        source = segment(model, src_volume, src_centre, None if args.no_mask else src_mask)
+        modes["source"] = _mode_line(source, src_mask, args)
     moved, flags = batch.carry(points.points, model, tgt_volume, target, source, args.image_margin_mm)
     summary = batch.transfer_summary(str(args.source), str(args.target), args.checkpoint, model, source, target)
     poses = summary.get("pose_stage", {})
@@ -170,6 +172,8 @@ def cmd_transfer(argv: list[str]) -> int:
     where = "the reference frame" if from_reference else f"{Path(args.source).name} ({src_how})"
     print(f"transferred {len(points)} point(s) from {where} to {args.target.name} ({tgt_how}); "
           f"mean shift {shift.mean():.1f} mm")
+    for side, text in modes.items():
+        print(f"  {side} {text}")
     for side, text in poses.items():
         if text:
             print(f"  {side} {text}")
