@@ -1,6 +1,6 @@
 """Real CT as a validation check (never as training data): a phantom-trained checkpoint applied to
-the real lumbar vertebrae in ``../shared/data/real`` (TotalSegmentator L1-L5 at 3 mm, TPTBox L3 at
-1.5 mm; see each folder's ``SOURCE.md``).
+the real lumbar vertebrae in ``../shared/data/real`` (TotalSegmentator L1-L5, TPTBox L3, the VerSe
+mask; see each folder's ``SOURCE.md``).
 
     python benchmarks/real_ct.py CHECKPOINT
 
@@ -35,7 +35,7 @@ install-baselines``), of NiftyReg ``reg_f3d`` with SSD and with NMI between the 
 (centres aligned, :class:`gnnreg.baselines.methods.NiftyRegMethod`, as in the evaluation;
 ``--no-niftyreg`` leaves them out). Each vertebra's 10 target points are the centroids of its
 ground-truth surface's vertices per sub-region, as for the phantoms; the labels come from the planes
-that ``gnnreg subregions propose`` proposes (:func:`data_modules.subregions.propose_labels`,
+that ``gnnreg subregions propose`` proposes (:func:`data_modules.subregion_planes.propose_labels`,
 unreviewed) on every vertebra alike, so the pairs compare like with like.
 
 Cross-patient pairs: every ordered pair of the same level in two patients (TotalSegmentator L1-L5,
@@ -97,7 +97,7 @@ def case_record(case: RealCase):
     return CaseRecord(case.name, case.name, case.image, case.labels, label_names=dict(LABEL_NAMES[case.label_names]))
 
 
-#: the real pairs (source, target) as (case name, vertebra), issue 11
+#: the inter-level real pairs (source, target) as (case name, vertebra)
 PAIRS = [(("TotalSegmentator", f"L{i}"), ("TotalSegmentator", f"L{i + 1}")) for i in range(1, 5)] + [
     (("TPTBox", "L3"), ("TotalSegmentator", "L3"))]
 
@@ -203,7 +203,7 @@ def real_vertebra(model, labels, sample, seg) -> RealVertebra:
     """The ground truth and the model's outputs of one prepared real vertebra."""
     from data_modules.dataset import crop_item
     from data_modules.preprocess import SUBREGIONS, available_targets
-    from data_modules.subregions import propose_labels
+    from data_modules.subregion_planes import propose_labels
     from gnnreg.mesh import frames
 
     mask = labels.array == sample.label

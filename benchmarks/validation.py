@@ -38,8 +38,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from data_modules.config import build_datamodule
     from data_modules.dataset import VertebraDataset
-    from gnnreg.evaluation.report import summary
     from gnnreg.evaluation.protocol import Reference, evaluate
+    from gnnreg.evaluation.report import summary
     from gnnreg.registration.affine_icp import AffineICPMethod
     from gnnreg.registration.checkpoint import load_module
     from gnnreg.registration.identity import CentreAlignment

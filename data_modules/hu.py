@@ -13,7 +13,7 @@ The rule (robust statistics, no fitting):
    present at HU values): offset 0, no warning.
 3. Otherwise the image holds no HU air. ``high`` = the fraction of voxels in [800, 1150]:
    HU + 1000 fat and soft tissue (-200..150 HU) land there, whereas in HU that window is
-   dense bone only, a few percent of any spine CT (0.8 % in the real TPTBox L3 crop). So
+   dense bone only, a few percent of any spine CT. So
    ``high >= 0.15`` means **HU + 1000** (offset -1000) and ``high <= 0.05`` means **HU**.
    In between the image is ambiguous: the nearer threshold decides (``high >= 0.10`` means
    shifted) and a :class:`HUOffsetWarning` is emitted.

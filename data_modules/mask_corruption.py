@@ -11,7 +11,7 @@ boolean mask (R, A, S voxel axes, isotropic ``spacing`` mm, as :mod:`data_module
 * :func:`leak` -- leakage into the bone next to the mask above or below it (the neighbour vertebra
   or the disc's endplate), grown through bright voxels of the CT;
 * :func:`punch_holes` -- small holes inside;
-* :func:`coarsen` -- the mask of a coarser scan (1-3 mm) brought to the crop's grid;
+* :func:`coarsen` -- the mask of a coarser scan (a few millimetres) brought to the crop's grid;
 * :func:`cut_field_of_view` -- a scan that stops short of the vertebra on one or more sides (the
   field of view, which also blanks the CT there).
 

@@ -7,7 +7,7 @@ manually". :func:`propose_planes` proposes those planes (the ``gnnreg-planes/1``
 
 Steps (all lengths in mm, on the mask resampled to a RAS-aligned grid of ``grid_mm``):
 
-1. **Body.** Morphological opening of the mask with a ball of radius ``0.45 x`` the largest
+1. **Body.** Morphological opening of the mask with a ball of ``BODY_OPENING_FRACTION`` times the largest
    inscribed radius (erosion = distance-transform threshold, dilation = distance to the eroded
    core): the thin posterior elements vanish, the thick body stays (largest component).
 2. **Canal.** The vertebral foramen is the enclosed background of the axial (world z) slices:
@@ -55,7 +55,7 @@ from gnnreg.mesh.labels import PLANE_NAMES, labels_from_planes, validate_planes
 #: robust extent of the canal: this percentile and its complement of its voxels' coordinates
 CANAL_PERCENTILE = 5.0
 #: the pedicle-lamina junction lies this far anterior of the canal's posterior edge (the laminae
-#: close the canal behind the pedicles; lumbar laminae are about 5-7 mm thick)
+#: close the canal behind the pedicles; this is half a lumbar lamina's thickness)
 LAMINA_HALF_THICKNESS_MM = 3.0
 #: the spinous process starts this far posterior of the canal's posterior edge: the laminae run
 #: posteriorly and medially to their junction (chosen by the sub-region agreement with the

@@ -79,7 +79,6 @@ def offences(root: Path = ROOT, folders=SCANNED) -> list[str]:
     return out
 
 
-@pytest.mark.xfail(strict=False, reason="figures and history are being moved from code comments to docs/")
 def test_comments_and_docstrings_carry_no_figures_commits_or_trackers():
     bad = offences()
     print("\n".join(bad))

@@ -35,14 +35,14 @@ the superior ones of the vertebra below (facet joints in contact).
 Intensities (HU), as real CT shows them. Soft tissue (subcutaneous fat, then a fat/muscle mix
 with psoas, erector spinae and quadratus lumborum muscles, aorta and vena cava, plain or
 contrast-enhanced, viscera in front, air behind the skin), CSF in the canal, discs, and bone: a
-thin bright cortex (0.6-1.4 mm over the body, 1.2-2.5 mm over the slender posterior elements) over
-cancellous bone of lower density with a trabecular-like texture (band-pass noise of 0.6-1.2 mm
+thin bright cortex (thinner over the body than over the slender posterior elements; :mod:`.anatomy`) over
+cancellous bone of lower density with a trabecular-like texture (band-pass noise of millimetre
 grain). The anatomy is rendered analytically on the signed distance d: a layer boundary at depth
 t contributes ``(I_in - I_out) * Phi((-d - t) / sigma)`` with ``sigma^2 = RENDER_BLUR_MM^2 +
-spacing^2 / 12`` (exact for a locally flat surface), so a 2 mm phantom shows the same anatomy as a
-0.5 mm one without staircase aliasing. Then the scanner (:mod:`.scanner`), randomised where real
+spacing^2 / 12`` (exact for a locally flat surface), so a coarse phantom shows the same anatomy as a
+fine one without staircase aliasing. Then the scanner (:mod:`.scanner`), randomised where real
 scanners differ: calibration scale and offset, in-plane reconstruction kernel and slice thickness
-(anisotropic blur), an acquisition grid of 0.5-1.5 mm in plane and 0.5-3 mm between slices with
+(anisotropic blur), an acquisition grid of random in-plane and between-slice spacing (:mod:`.scanner`) with
 spatially correlated noise of random level and grain added there, linear resampling to the output
 spacing, and (half the cases) a circular reconstruction field of view with padding outside it,
 always clear of the central vertebra by :data:`MARGIN_MM`.

@@ -319,7 +319,7 @@ def _rotation(deg: tuple[float, float, float]) -> np.ndarray:
 
 
 def _sample_warp(rng: np.random.Generator, amplitude: float, modes: int = 4) -> list[dict]:
-    """Random low-frequency displacement modes (wavelength 60-120 mm, per-component amplitude
+    """Random low-frequency displacement modes (wavelengths of a vertebra's size or more, per-component amplitude
     ``amplitude`` mm): RMS displacement about ``amplitude * sqrt(1.5 * modes)``/sqrt(2)."""
     out = []
     for _ in range(modes):

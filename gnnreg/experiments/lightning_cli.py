@@ -221,7 +221,7 @@ def _with_safe_checkpoint_io(plugins) -> list:
 def torch_settings() -> None:
     """Torch settings of every fit, applied after the Trainer set its deterministic mode:
     that mode also makes torch fill every new tensor with NaN (to expose reads of uninitialised
-    memory, which no op here makes), about 5 % of a cpu-profile training step."""
+    memory, which no op here makes), a cost on every training step."""
     torch.utils.deterministic.fill_uninitialized_memory = False
 
 

@@ -1,7 +1,7 @@
 """Classical pose of one surface onto another: trimmed, symmetric ICP, rigid -> similarity -> affine.
 
 Not in the paper (our pose stage). Chamfer, normal and edge losses cannot see a surface
-slide along itself, so a reference vertebra turned by 10-15 degrees or 15 % larger than its target is
+slide along itself, so a reference vertebra turned or scaled against its target is
 matched by sliding vertices rather than by turning and scaling the mesh. This module finds that
 global map first, by iterated closest points (Besl & McKay 1992) with a closed-form update per
 iteration:

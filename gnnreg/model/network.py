@@ -43,7 +43,7 @@ class CNNGNN(Part, nn.Module):
         gnn_layers_per_step: Eq. 1 layers per deformation step (before the displacement head).
         steps: number of deformation steps M (Vox2Cortex: 4).
         alphas: the distances list of Eq. 3 in **millimetres** along the vertex normal
-            (default 0, +-1, +-2 mm, i.e. 0, +-2, +-4 voxels at the paper's 0.5 mm); converted at
+            (default 0, +-1, +-2 mm: 0, +-2, +-4 voxels at the paper's spacing); converted at
             each call to model-frame units from the image's shape and ``spacing_mm``. ``[0.0]``
             is the "w/o norm. feat." ablation.
         spacing_mm: the (isotropic) voxel spacing of the prepared crops; ``None`` until the owner sets
