@@ -150,7 +150,7 @@ def build(args) -> int:
                              capture_output=True, text=True, cwd=ROOT)
         if res.returncode != 0:
             raise RuntimeError(f"benchmarks/real_ct.py failed: {res.stderr.strip().splitlines()[-1:]}")
-        real_text = res.stdout.strip()
+        real_text = res.stdout.strip().replace(f"{ROOT}/", "")  # paths as a clone names them
         print(real_text)
     t = _step("the card's reference case")
     ref_folder = work / "reference_case"
