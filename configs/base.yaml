@@ -72,6 +72,9 @@ data:
     reference_choice: medoid   # the training vertebra the others differ least from after an affine fit (or: random)
     reference_vertices: 6000
     reference_smoothing: 30
+    # the phantoms' neighbours above and below are partial stand-ins cut by the image border, not
+    # training vertebrae: skip every cut vertebra here (a real dataset's config keeps them)
+    max_outside_fraction: 0.0
     split: {train: 24, val: 0, test: 11}   # subjects (normalised): the paper's 24 / 11, no validation set
     seed: 0
     batch_size: 1

@@ -1,5 +1,6 @@
-"""The README's first command, ``gnnreg demo``, on the smoke profile: both Ours rows (the paper's
-method, and the profile's default: the pose stage and the part-aware Chamfer), NiftyReg-SSD/-NMI,
+"""The README's first command, ``gnnreg demo``, on the smoke profile: the Ours rows (the paper's
+method, the profile's default: the pose stage and the part-aware Chamfer, and the mask-conditioned
+model on both tracks), NiftyReg-SSD/-NMI,
 Affine ICP on the U-Net's and on the label masks and centre alignment are evaluated on the same
 held-out pairs, with the paired t-tests of each Ours row against every other row."""
 
@@ -18,15 +19,21 @@ def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, 
                  "--n-pairs", "4"]) == 0
     printed = capsys.readouterr().out
     summary = pd.read_csv(out / "evaluation" / "metrics" / "summary.csv")
-    rows = ["Ours", "Ours + pose + part", "NiftyReg-SSD", "NiftyReg-NMI", "Affine ICP", "Affine ICP (GT masks)",
-            "Centre alignment"]
+    rows = ["Ours", "Ours + pose + part", "Ours + masks", "Ours + masks (given masks)", "NiftyReg-SSD",
+            "NiftyReg-NMI", "Affine ICP", "Affine ICP (GT masks)", "Centre alignment"]
     assert list(summary["method"]) == rows
+    given = {"Ours + masks (given masks)", "Affine ICP (GT masks)"}  # the two tracks, on the same pairs
+    assert dict(zip(summary["method"], summary["track"], strict=True)) == {
+        m: "given masks" if m in given else "image only" for m in rows}
     pairs = pd.read_csv(out / "evaluation" / "metrics" / "tre_pair.csv")
     keys = {m: set(pairs[pairs["method"] == m]["case"]) for m in rows}
     assert all(k == keys["Ours"] and k for k in keys.values())  # the same pairs for every row
     tests = pd.read_csv(out / "evaluation" / "tables" / "tre_tests.csv")
-    assert len(tests) == 2 * 2 * 5  # 2 tasks x 2 Ours rows x 5 other rows
-    assert set(tests["ours"]) == {"Ours", "Ours + pose + part"} and "NiftyReg-NMI" in set(tests["other"])
+    # 2 tasks x (3 image-only Ours rows x 4 image-only others + 1 given-masks Ours row x 1 given-masks other)
+    assert len(tests) == 2 * (3 * 4 + 1 * 1)
+    assert set(tests["ours"]) == {"Ours", "Ours + pose + part", "Ours + masks", "Ours + masks (given masks)"}
+    assert set(tests[tests["ours"] == "Ours + masks (given masks)"]["other"]) == {"Affine ICP (GT masks)"}
+    assert "## appendix_tre_pair_given_masks" in printed
     assert "## tre_tests" in printed and "Ours + pose + part" in printed
     # the phantoms' anatomical landmarks, on the same pairs, with their own tests
     landmarks = pd.read_csv(out / "evaluation" / "metrics" / "landmark_pair.csv")
@@ -46,7 +53,9 @@ def test_demo_smoke_profile_evaluates_every_row_on_the_same_pairs(phantom_root, 
     # the pose model's checkpoint records its pose stage; the paper row's does not use one
     import torch
 
-    for run, mode, part in (("ours", "none", 0.0), ("ours_pose", "affine", 3.0)):
+    for run, mode, part, inputs in (("ours", "none", 0.0, "image"), ("ours_pose", "affine", 3.0, "image"),
+                                    ("ours_masks", "affine", 3.0, "image+mask")):
         ckpt = torch.load(out / run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
         assert ckpt["hyper_parameters"]["pose_stage"]["init_args"]["mode"] == mode
         assert ckpt["hyper_parameters"]["loss"]["init_args"]["lambda_part"] == part
+        assert ckpt["hyper_parameters"]["network"]["init_args"]["input_mode"] == inputs

@@ -7,6 +7,7 @@
 data:
   class_path: data_modules.dataset_datamodules.MixedSpineDataModule
   init_args:
+    max_outside_fraction: 0.35   # keep vertebrae the field of view cuts (their unknown part is ignored)
     sources:
       - {name: xvertseg, dataset: xvertseg, root: /path/to/xVertSeg.v1, options: {}}
       - {name: spiseg, dataset: spiseg, root: /path/to/SpiSeg, options: {verify: true}}

@@ -4,6 +4,7 @@
 data:
   class_path: data_modules.dataset_datamodules.TotalSegmentatorDataModule
   init_args:
+    max_outside_fraction: 0.35   # keep vertebrae the field of view cuts (their unknown part is ignored)
     root: /path/to/Totalsegmentator_dataset
     image_glob: "*/ct.nii.gz"
     merge_dir: .cache/gnnreg-totalseg/merged

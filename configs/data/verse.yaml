@@ -3,6 +3,7 @@
 data:
   class_path: data_modules.dataset_datamodules.VerSeDataModule
   init_args:
+    max_outside_fraction: 0.35   # keep vertebrae the field of view cuts (their unknown part is ignored)
     root: /path/to/verse
     hu_offset: 0.0
     vertebrae: null          # every complete vertebra; e.g. [L1, L2, L3, L4, L5]

@@ -1,8 +1,9 @@
 """``gnnreg demo``: the main job on embedded data, end to end.
 
-generate phantom CTs -> prepare -> train "Ours" twice: the paper's method (no pose stage) and the
+generate phantom CTs -> prepare -> train "Ours" three times: the paper's method (no pose stage), the
 profile's default with the classical pose stage ("Ours + pose init"; "Ours + pose + part"
-when the profile also turns the part-aware Chamfer on) -> optionally train one learning baseline
+when the profile also turns the part-aware Chamfer on), and that default given the vertebra masks
+too ("Ours + masks", ``configs/ablations/with_masks.yaml``: a row on each track) -> optionally train one learning baseline
 (``--baseline``) -> evaluate them, NiftyReg-SSD and -NMI (when the binaries are installed), Affine
 ICP on the U-Net's masks and on the label masks, and the centre-alignment floor, on the same
 held-out phantoms and pairs -> print the paper's tables and the paired t-tests of each Ours row
@@ -19,6 +20,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 DESCRIPTION = "the main job on embedded data: phantoms -> prepare -> train -> evaluate -> tables"
+
+
+#: the row label of the demo's mask-conditioned model (configs/ablations/with_masks.yaml)
+MASK_LABEL = "Ours + masks"
 
 
 def _step(msg: str) -> float:
@@ -66,6 +71,8 @@ def cmd_demo(argv: list[str]) -> int:
                         "every learning baseline, at its own budget, is in `make ablation-all`)")
     p.add_argument("--baseline-steps", type=int, default=None, help="override the baseline's max_steps")
     p.add_argument("--n-pairs", type=int, default=100)
+    p.add_argument("--no-masks", action="store_true",
+                   help="leave out the mask-conditioned model (and so the given-masks track)")
     args, extra = p.parse_known_args(argv)
     t0 = time.perf_counter()
     config = ROOT / "configs" / f"{args.profile}.yaml"
@@ -80,9 +87,13 @@ def cmd_demo(argv: list[str]) -> int:
     cmd_prepare(["--config", str(config), *data])
     print(f"    {time.perf_counter() - t:.0f} s")
     paper = ROOT / "configs" / "ablations" / "paper_method.yaml"
+    masks = ROOT / "configs" / "ablations" / "with_masks.yaml"
     checkpoints, names = [], []
     default = _default_label(config)
-    for label, configs, run in (("Ours", [config, paper], "ours"), (default, [config], "ours_pose")):
+    # the mask-conditioned model (the profile's method given the vertebra masks too) gives the
+    # given-masks track its Ours row; its image-only row sits beside the others
+    for label, configs, run in (("Ours", [config, paper], "ours"), (default, [config], "ours_pose"),
+                                (None if args.no_masks else MASK_LABEL, [config, masks], "ours_masks")):
         if label is None:
             continue  # a profile without the pose stage: its default is the paper's method
         t = _step(f"training {label} ({args.profile} profile)")
