@@ -76,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
                        n_pairs=args.n_pairs, seed=0, landmarks=landmarks, progress=False,
                        reference_landmarks=train.landmarks(ref.case, ref.vertebra))
     table = summary(results)
-    cols = ["method", "track"] + [c for c in table.columns if c.startswith(("tre", "landmark")) or c in ("Dice", "ASSD")]
+    cols = ["method", "track"] + [c for c in table.columns
+                                  if c.startswith(("tre", "landmark")) or c in ("Dice", "ASSD")]
     print(f"validation: {len(items)} vertebrae of {args.val_data}, {args.n_pairs} ordered pairs")
     print(table[[c for c in cols if c in table.columns]].to_markdown(index=False, floatfmt=".2f"))
     if args.fov_cut_mm:

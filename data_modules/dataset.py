@@ -63,7 +63,8 @@ def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: 
         image = sample.image[sl]
         mask = sample.mask[sl]
         scan = None if sample.scan is None else sample.scan[sl] > 0
-    scan = torch.ones((1, *crop_size)) if scan is None else torch.from_numpy(np.ascontiguousarray(scan, np.float32))[None]
+    scan = (torch.ones((1, *crop_size)) if scan is None
+            else torch.from_numpy(np.ascontiguousarray(scan, np.float32))[None])
     to_model = frames.model_frame(crop_size, spacing)
     half = frames.half_extent_mm(crop_size, spacing)
     item = {

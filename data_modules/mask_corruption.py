@@ -102,7 +102,8 @@ def leak(mask: np.ndarray, image: np.ndarray, rng: np.random.Generator, depth: t
     return grown
 
 
-def punch_holes(mask: np.ndarray, rng: np.random.Generator, count: tuple = (1, 4), radius: tuple = (1.0, 2.0)) -> np.ndarray:
+def punch_holes(mask: np.ndarray, rng: np.random.Generator, count: tuple = (1, 4),
+                radius: tuple = (1.0, 2.0)) -> np.ndarray:
     """``count`` small balls (``radius`` voxels) removed inside the mask, each centred more than
     its radius plus a voxel from the background (a hole, not a dent in the boundary)."""
     mask = _as_bool(mask)

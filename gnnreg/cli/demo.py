@@ -3,7 +3,8 @@
 generate phantom CTs -> prepare -> train "Ours" three times: the paper's method (no pose stage), the
 profile's default with the classical pose stage ("Ours + pose init"; "Ours + pose + part"
 when the profile also turns the part-aware Chamfer on), and that default given the vertebra masks
-too ("Ours + masks", ``configs/ablations/with_masks.yaml``: a row on each track) -> optionally train one learning baseline
+too ("Ours + masks", ``configs/ablations/with_masks.yaml``: a row on each track) -> optionally
+train one learning baseline
 (``--baseline``) -> evaluate them, NiftyReg-SSD and -NMI (when the binaries are installed), Affine
 ICP on the U-Net's masks and on the label masks, and the centre-alignment floor, on the same
 held-out phantoms and pairs -> print the paper's tables and the paired t-tests of each Ours row
