@@ -239,10 +239,10 @@ def ours_transfer(source, target, points: np.ndarray, phi=None) -> np.ndarray:
 
 def icp_transfer(source: tuple, target: tuple, points: np.ndarray) -> np.ndarray:
     """Affine ICP of the surface ``source`` (verts, normals) onto ``target``, applied to ``points``."""
-    from gnnreg.mesh import icp
+    from gnnreg.mesh import frames, icp
 
     fit = icp.fit_pose(source[0], target[0], "affine", target_normals=target[1])
-    return icp.apply(fit.affine, points)
+    return frames.apply_affine(fit.affine, points)
 
 
 def pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> list[dict]:
