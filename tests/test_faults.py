@@ -201,11 +201,11 @@ def settings_for(tmp_path, **kwargs):
 @pytest.fixture
 def stub_runs(monkeypatch):
     """``run_experiment`` without the work: each fit and evaluation is recorded (the run folder's name)."""
-    from gnnreg.experiments import runner
+    from gnnreg.experiments import runs
 
     calls = []
-    monkeypatch.setattr(runner, "_cli", lambda args: calls.append(("fit", Path(args[args.index("--run_dir") + 1]))))
-    monkeypatch.setattr(runner, "_evaluate", lambda options: calls.append(("evaluate", Path(options["out"]))))
+    monkeypatch.setattr(runs, "_cli", lambda args: calls.append(("fit", Path(args[args.index("--run_dir") + 1]))))
+    monkeypatch.setattr(runs, "_evaluate", lambda options: calls.append(("evaluate", Path(options["out"]))))
     return calls
 
 

@@ -139,6 +139,6 @@ def print_report(rep: dict, out: str | Path) -> None:
               "(their own Bonferroni family).\n")
         print(tests.to_markdown(index=False, floatfmt=".3g"))
     print(f"\nwrote {out}/(metrics, tables, figures, meshes)")
-    summ = rep["summary"].set_index("method")
+    summ = rep["summary"].set_index("method").select_dtypes("number")  # the figures, not the track names
     print(json.dumps({m: {k: round(float(v), 3) for k, v in r.items() if np.isfinite(v)}
                       for m, r in summ.iterrows()}, indent=1), file=sys.stderr)
