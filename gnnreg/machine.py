@@ -53,9 +53,20 @@ def machine(cpuinfo: str | Path = "/proc/cpuinfo") -> dict:
     return info
 
 
+#: the ``gnnreg`` command being run (set by :func:`gnnreg.cli.main`, which may be called in-process)
+_invocation: list[str] | None = None
+
+
+def set_invocation(argv: list[str]) -> None:
+    """Record the command :func:`command_line` names (the program and its arguments)."""
+    global _invocation
+    _invocation = list(argv)
+
+
 def command_line(argv: list[str] | None = None) -> str:
-    """The command as typed, the program by its name (``gnnreg demo ...``), quoted for a shell."""
-    argv = list(sys.argv if argv is None else argv)
+    """The command as typed, the program by its name (``gnnreg demo ...``), quoted for a shell:
+    ``argv``, else the ``gnnreg`` command being run, else the process's own arguments."""
+    argv = list((_invocation if _invocation is not None else sys.argv) if argv is None else argv)
     if not argv:
         return ""
     return shlex.join([Path(argv[0]).name, *argv[1:]])

@@ -60,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     command, rest = argv[0], argv[1:]
+    from gnnreg.machine import set_invocation
+
+    set_invocation(["gnnreg", *argv])
     from gnnreg.runtime import retain_freed_memory
 
     retain_freed_memory()  # big tensors: reuse freed pages instead of faulting them in again
