@@ -47,6 +47,12 @@ def _inside_scan(batch: dict) -> dict:
     return out
 
 
+def _partial_scan(batch: dict) -> torch.Tensor | None:
+    """The batch's ``scan`` where some voxel lies outside it, else ``None`` (L_seg's plain mean)."""
+    scan = batch.get("scan")
+    return None if scan is None or bool(scan.all()) else scan
+
+
 def _scan_at(scan: torch.Tensor, verts_model: torch.Tensor) -> torch.Tensor:
     """(V,) True where model-frame points fall in a voxel of ``scan`` (D, H, W) that the scan
     holds, and whose neighbours it holds too (the cap closing a cut lies on the scan's edge)."""
@@ -290,7 +296,7 @@ class GNNRegModule(L.LightningModule):
         total, terms, weights = self.loss(int(self.global_step), out["seg_logits"], batch["mask"], meshes, ref.faces,
                                           ref.edges, ref.face_pairs, disp, batch["verts"], batch["normals"],
                                           gt_weights, pred_labels=pred_labels, gt_labels=batch.get("subregion"),
-                                          seg_known=batch.get("scan"))
+                                          seg_known=_partial_scan(batch))
         if self.loss.lambda_target > 0:
             triangulation = self.reference_bases(Phi(), id(ref), ref.verts_world, ref.faces.cpu().numpy())
             terms["target"] = self.target_term(batch, ref, meshes[-1], triangulation)
