@@ -16,6 +16,7 @@ from gnnreg.evaluation.validation import to_world, validation_rows
 from gnnreg.flat_hparams import parts_from_flat
 from gnnreg.losses import CompositeLoss
 from gnnreg.losses.target import TargetTerm
+from gnnreg.mesh import frames
 from gnnreg.model import CNNGNN
 from gnnreg.model.inputs import assemble, given_mask, uses_mask
 from gnnreg.model.pose_stage import PoseResult, PoseStage
@@ -56,10 +57,8 @@ def _partial_scan(batch: dict) -> torch.Tensor | None:
 def _scan_at(scan: torch.Tensor, verts_model: torch.Tensor) -> torch.Tensor:
     """(V,) True where model-frame points fall in a voxel of ``scan`` (D, H, W) that the scan
     holds, and whose neighbours it holds too (the cap closing a cut lies on the scan's edge)."""
-    shape = torch.tensor(scan.shape, dtype=verts_model.dtype, device=verts_model.device)
-    # the model frame is isotropic, scaled by the crop's longest side (gnnreg.mesh.frames.model_frame)
-    vox = torch.round(verts_model * (shape.max() - 1) / 2 + (shape - 1) / 2).long()
-    vox = torch.minimum(torch.maximum(vox, torch.zeros_like(vox)), (shape - 1).long())
+    vox = torch.as_tensor(frames.nearest_voxel(tuple(scan.shape), verts_model.detach().double().cpu().numpy()),
+                          device=scan.device)
     inner = -torch.nn.functional.max_pool3d(-scan[None, None].float(), 3, stride=1, padding=1)[0, 0]
     return inner[vox[:, 0], vox[:, 1], vox[:, 2]] > 0.5
 

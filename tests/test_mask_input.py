@@ -143,3 +143,24 @@ def test_one_checkpoint_gives_the_image_only_result_without_a_mask():
     for key in ("seg_logits", "displacements"):
         torch.testing.assert_close(alone[key], explicit[key])
     assert (given["seg_logits"] - alone["seg_logits"]).abs().max() > 1e-4  # the mask reaches the network
+
+
+def test_nearest_voxel_inverts_the_model_frame_and_the_losses_drop_the_unscanned_surface():
+    from gnnreg.lightning_module import _inside_scan
+    from gnnreg.mesh import frames
+
+    shape = (10, 8, 6)
+    ijk = np.array([[0, 0, 0], [9, 7, 5], [4, 3, 2]])
+    model = frames.apply_affine(frames.model_frame(shape, 2.0), ijk)
+    np.testing.assert_array_equal(frames.nearest_voxel(shape, model + 0.01), ijk)
+    # three times as far from the centre: c + 3 (ijk - c), clipped into the crop
+    np.testing.assert_array_equal(frames.nearest_voxel(shape, model * 3), [[0, 0, 0], [9, 7, 5], [3, 2, 1]])
+    scan = torch.ones((1, 1, *shape))
+    scan[..., 5:, :, :] = 0  # the scan stops half way along the first axis
+    verts = torch.as_tensor(frames.apply_affine(frames.model_frame(shape, 2.0), np.array(
+        [[1, 3, 2], [3, 3, 2], [4, 3, 2], [8, 3, 2]], dtype=float)), dtype=torch.float32)
+    batch = {"scan": scan, "verts": [verts], "normals": [verts], "curvature": [torch.arange(4.0)]}
+    kept = _inside_scan(batch)
+    torch.testing.assert_close(kept["curvature"][0], torch.tensor([0.0, 1.0]))  # the edge and beyond go
+    whole = {**batch, "scan": torch.ones_like(scan)}
+    assert _inside_scan(whole) is whole  # a crop wholly inside the scan is left as it is

@@ -39,6 +39,14 @@ def apply_affine(affine, points):
     return points @ np.asarray(affine)[:3, :3].T + np.asarray(affine)[:3, 3]
 
 
+def nearest_voxel(crop_shape: tuple[int, int, int], points_model) -> np.ndarray:
+    """(N, 3) integer indices of the crop voxels nearest to model-frame points, clipped into the
+    crop (the inverse of :func:`model_frame`, whose scale does not depend on the spacing)."""
+    shape = np.asarray(crop_shape, dtype=int)
+    vox = np.rint(apply_affine(np.linalg.inv(model_frame(tuple(shape), 1.0)), np.asarray(points_model)))
+    return np.clip(vox.astype(int), 0, shape - 1)
+
+
 def voxel_to_world(affine: np.ndarray, ijk: np.ndarray) -> np.ndarray:
     return apply_affine(affine, ijk)
 

@@ -77,11 +77,3 @@ def given_mask(mode: str, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] 
         return None
     i = CHANNELS.index("mask")
     return x[:, i:i + 1], x[:, i + 1:i + 2]
-
-
-def field_of_view(mode: str, x: torch.Tensor) -> torch.Tensor | None:
-    """The field-of-view channel (B, 1, D, H, W) of an assembled input, or ``None`` (image mode)."""
-    if check_mode(mode) == "image":
-        return None
-    i = CHANNELS.index("fov")
-    return x[:, i:i + 1]

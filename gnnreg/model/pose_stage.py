@@ -158,9 +158,7 @@ class PoseStage(Part):
             verts, normals = found
             if not inside.all():
                 inner = ndimage.binary_erosion(inside, iterations=1, border_value=1)
-                shape = np.asarray(inside.shape)
-                vox = np.rint(verts * (shape.max() - 1) / 2 + (shape - 1) / 2).astype(int)
-                vox = np.clip(vox, 0, shape - 1)
+                vox = frames.nearest_voxel(inside.shape, verts)
                 keep = inner[vox[:, 0], vox[:, 1], vox[:, 2]]
                 verts, normals = verts[keep], normals[keep]
             out.append((verts, normals) if len(verts) >= 8 else (None if fallback is None else fallback[b]))
