@@ -628,6 +628,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="those columns' tangential weight (gnnreg.registration.thin_plate; default 1)")
     p.add_argument("--centres", type=int, default=0, help="those columns' kernel centres (default 0: all)")
     p.add_argument("--inverse-consistent", action="store_true", help="those columns' Phi inverse-consistent")
+    p.add_argument("--surface-fit", nargs="+", metavar="FIELD=VALUE", default=None,
+                   help="with the given masks, fit Ours' mesh onto the mask this way instead of the checkpoint's "
+                        "own setting (gnnreg.model.surface_fit.SurfaceFit fields; iterations=0: off)")
     args = p.parse_args(argv)
     cases, patients = real_cases(args.real), real_patients(args.real)
     if not cases and not patients:
@@ -637,10 +640,16 @@ def main(argv: list[str] | None = None) -> int:
     from gnnreg.registration.phi import Phi
 
     model = load_model(args.checkpoint)
+    if args.surface_fit is not None:
+        from gnnreg.model.surface_fit import SurfaceFit
+        from gnnreg.parts import from_fields
+
+        model.module.surface_fit = from_fields(SurfaceFit, args.surface_fit)
     cfg = model.config
     print(f"{args.checkpoint}: {cfg.spacing} mm, crop {'x'.join(map(str, cfg.crop_size))} voxels, "
           f"centred on the {cfg.crop_centre}; preprocessing from {cfg.source}")
     print(f"Ours' Phi: {model.phi}")
+    print(f"Ours' fit onto a given mask: {model.module.surface_fit}")
     no_masks = given_mask_mode(model)
     if no_masks:
         print(f"Ours (given masks): not run, {no_masks}")

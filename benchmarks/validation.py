@@ -34,12 +34,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--niftyreg", action="store_true")
     p.add_argument("--fov-cut-mm", type=float, default=None,
                    help="also every target as a scan this wide left-right would give it (the Ours rows only)")
+    p.add_argument("--surface-fit", nargs="+", metavar="FIELD=VALUE", action="append", default=None,
+                   help="with the given masks, also each mask-conditioned model with this fit of its mesh onto "
+                        "the mask (gnnreg.model.surface_fit.SurfaceFit fields, e.g. iterations=5); repeatable")
     args = p.parse_args(argv)
 
     from data_modules.config import build_datamodule
     from data_modules.dataset import VertebraDataset
     from gnnreg.evaluation.protocol import Reference, evaluate
     from gnnreg.evaluation.report import summary
+    from gnnreg.model.surface_fit import SurfaceFit
+    from gnnreg.parts import from_fields
     from gnnreg.registration.affine_icp import AffineICPMethod
     from gnnreg.registration.checkpoint import load_module
     from gnnreg.registration.identity import CentreAlignment
@@ -62,6 +67,11 @@ def main(argv: list[str] | None = None) -> int:
         methods.append(module.registration_method(train, name=name))
         if getattr(module, "uses_mask", False):
             methods.append(module.registration_method(train, name=name, use_masks=True))
+            for fields in args.surface_fit or []:
+                fitted = load_module(ckpt)
+                fitted.surface_fit = from_fields(SurfaceFit, fields)
+                methods.append(fitted.registration_method(train, name=f"{name} fit {' '.join(fields)}",
+                                                          use_masks=True))
         segmenter = segmenter or module
     crop, spacing = train.preprocess.crop_size, train.preprocess.spacing
     methods += [AffineICPMethod(ref.verts, ref.faces, crop, spacing, "unet", module=segmenter),

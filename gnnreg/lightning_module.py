@@ -21,6 +21,7 @@ from gnnreg.model import CNNGNN
 from gnnreg.model.inputs import assemble, given_mask, uses_mask
 from gnnreg.model.pose_stage import PoseResult, PoseStage
 from gnnreg.model.reference_state import ReferenceState
+from gnnreg.model.surface_fit import SurfaceFit
 from gnnreg.optimisation import Optimisation
 from gnnreg.parts import build, spec
 from gnnreg.registration.phi import BasisCache, Phi
@@ -75,6 +76,8 @@ class GNNRegModule(L.LightningModule):
         phi: the ``Phi`` that carries points over the correspondence
             (:class:`gnnreg.registration.phi.Phi`): the validation TRE, ``evaluate`` and ``transfer``.
         optimisation: learning rates and weight decay (:class:`gnnreg.optimisation.Optimisation`).
+        surface_fit: at inference with a given mask, the fit of the network's mesh onto that mask's
+            surface (our addition, :class:`gnnreg.model.surface_fit.SurfaceFit`); off by default.
         spacing_mm: the data's voxel spacing (linked from the data config); None: the network's.
         reference_landmarks: what carries the reference's own points (its atlas landmarks, its
             sub-region centroids) to a target (our addition). ``"mesh"`` (the paper, Sec. 2): the
@@ -100,6 +103,7 @@ class GNNRegModule(L.LightningModule):
         spacing_mm: float | None = None,
         reference_landmarks: str = "mesh",
         variable_reference: bool = False,
+        surface_fit: SurfaceFit | None = None,
         **flat_hparams,
     ):
         super().__init__()
@@ -120,6 +124,7 @@ class GNNRegModule(L.LightningModule):
         self.pose_stage = build(pose_stage, PoseStage, "pose_stage")
         self.phi = build(phi, Phi, "phi")
         self.optimisation = build(optimisation, Optimisation, "optimisation")
+        self.surface_fit = build(surface_fit, SurfaceFit, "surface_fit")
         if spacing_mm is None:
             spacing_mm = self.network.spacing_mm if self.network.spacing_mm is not None else 0.5
         if self.network.spacing_mm is None:
@@ -132,7 +137,8 @@ class GNNRegModule(L.LightningModule):
         self.save_hyperparameters({
             "network": spec(self.network), "loss": spec(self.loss), "pose_stage": spec(self.pose_stage),
             "phi": spec(self.phi), "optimisation": spec(self.optimisation), "spacing_mm": float(spacing_mm),
-            "reference_landmarks": reference_landmarks, "variable_reference": bool(variable_reference)})
+            "reference_landmarks": reference_landmarks, "variable_reference": bool(variable_reference),
+            "surface_fit": spec(self.surface_fit)})
         self.reference: ReferenceState | None = None
         self.reference_pool: list[ReferenceState] = []
         self.crop_size: tuple[int, int, int] | None = None
@@ -268,7 +274,29 @@ class GNNRegModule(L.LightningModule):
         out = self.network(x, verts, ref.faces.to(x.device), ref.edge_index.to(x.device), pose=pose)
         if result:
             out["pose_fits"] = result[-1].fits
+        if not self.training and self.surface_fit.enabled:
+            given = given_mask(self.network.input_mode, x)
+            if given is not None:
+                out["meshes"] = [*out["meshes"][:-1], self.fit_to_given(out["meshes"][-1], *given, ref)]
         return out
+
+    def fit_to_given(self, meshes: torch.Tensor, mask: torch.Tensor, known: torch.Tensor,
+                     ref: ReferenceState) -> torch.Tensor:
+        """The batch's final meshes (B, V, 3, model frame) fitted onto the given masks' surfaces
+        (:attr:`surface_fit`); an item with no mask keeps its mesh, and vertices where the mask is
+        unknown follow the fit of the others."""
+        surfaces = self.pose_stage.given_targets(mask, known)
+        faces = ref.faces.cpu().numpy()
+        edges = ref.edge_index.cpu().numpy().T
+        fitted = []
+        for b, found in enumerate(surfaces):
+            verts = meshes[b].detach().double().cpu().numpy()
+            if found is None:
+                fitted.append(verts)
+                continue
+            inside = _scan_at(known[b, 0] > 0.5, meshes[b]).cpu().numpy()
+            fitted.append(self.surface_fit(verts, faces, edges, found[0], found[1], inside))
+        return torch.as_tensor(np.stack(fitted), dtype=meshes.dtype, device=meshes.device)
 
     @staticmethod
     def batch_inputs(batch: dict) -> dict:

@@ -15,7 +15,7 @@ import importlib
 import inspect
 from collections.abc import Mapping
 
-__all__ = ["Part", "build", "spec"]
+__all__ = ["Part", "build", "from_fields", "spec"]
 
 
 class Part:
@@ -79,3 +79,21 @@ def build(value, default: type, name: str):
         if not (isinstance(cls, type) and issubclass(cls, default)):
             raise TypeError(f"{name}: {value['class_path']} is not a {default.__name__}")
     return cls(**dict(value.get("init_args") or {}))
+
+
+def from_fields(cls: type, fields: list[str]):
+    """A dataclass part ``cls`` from ``FIELD=VALUE`` strings (values read as YAML, so ``3``,
+    ``true`` and ``[1, 2]`` are a number, a flag and a list); ``ValueError`` names what is wrong."""
+    import yaml
+
+    known = [f.name for f in dataclasses.fields(cls) if f.init]
+    kwargs = {}
+    for item in fields:
+        name, sep, value = item.partition("=")
+        if not sep or name not in known:
+            raise ValueError(f"{item}: expected FIELD=VALUE with FIELD one of {known}")
+        kwargs[name] = yaml.safe_load(value)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as err:
+        raise ValueError(str(err)) from err

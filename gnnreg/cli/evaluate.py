@@ -56,23 +56,13 @@ def parser() -> argparse.ArgumentParser:
 
 def phi_from_fields(fields: list[str]):
     """A :class:`gnnreg.registration.phi.Phi` from ``FIELD=VALUE`` strings (values read as YAML)."""
-    import dataclasses
-
-    import yaml
-
+    from gnnreg.parts import from_fields
     from gnnreg.registration.phi import Phi
 
-    known = [f.name for f in dataclasses.fields(Phi)]
-    kwargs = {}
-    for item in fields:
-        name, sep, value = item.partition("=")
-        if not sep or name not in known:
-            parser().error(f"--phi {item}: expected FIELD=VALUE with FIELD one of {known}")
-        kwargs[name] = yaml.safe_load(value)
     try:
-        return Phi(**kwargs)
-    except (TypeError, ValueError) as err:
-        parser().error(f"--phi: {err}")
+        return from_fields(Phi, fields)
+    except ValueError as err:
+        parser().error(f"--phi {err}")
 
 
 def cmd_evaluate(argv: list[str]) -> int:
