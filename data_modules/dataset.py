@@ -12,6 +12,7 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from data_modules.cache import load_sample
+from data_modules.intensity import BoneContrast
 from data_modules.mask_corruption import MaskInput
 from data_modules.preprocess import VertebraSample
 from gnnreg.mesh import frames
@@ -91,7 +92,8 @@ def crop_item(sample: VertebraSample, crop_size: tuple[int, int, int], spacing: 
 class VertebraDataset(torch.utils.data.Dataset):
     def __init__(self, paths: list[Path], crop_size, spacing: float, train: bool = False, seed: int = 0,
                  rotation_deg: float = 0.0, scale: float = 0.0, in_memory: bool = True,
-                 mask_input: MaskInput | None = None):
+                 mask_input: MaskInput | None = None, bone_contrast: BoneContrast | None = None,
+                 hu_window: tuple[float, float] = (-1000.0, 2000.0)):
         self.paths = list(paths)
         self.crop_size = tuple(int(c) for c in crop_size)
         self.spacing = float(spacing)
@@ -104,6 +106,9 @@ class VertebraDataset(torch.utils.data.Dataset):
         self._epoch_draws = 0
         #: training crops' mask inputs (corrupted, dropped; None: the ground truth as given)
         self.mask_input = mask_input
+        #: training crops' random bone contrast (None: the images as prepared), over ``hu_window``
+        self.bone_contrast = bone_contrast
+        self.hu_window = tuple(float(h) for h in hu_window)
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -128,6 +133,8 @@ class VertebraDataset(torch.utils.data.Dataset):
             rot = Rotation.from_rotvec(np.deg2rad(rng.uniform(-self.rotation_deg, self.rotation_deg, 3)))
             augment = rot.as_matrix() * rng.uniform(1 - self.scale, 1 + self.scale)
         item = crop_item(s, self.crop_size, self.spacing, offset=offset, augment=augment)
+        if self.bone_contrast is not None:
+            item["image"] = torch.from_numpy(self.bone_contrast(item["image"][0].numpy(), self.hu_window, rng))[None]
         if self.mask_input is not None:
             drawn = self.mask_input.draw(item["image"][0].numpy(), item["mask"][0].numpy() > 0.5,
                                          item["scan"][0].numpy() > 0.5, self.spacing, rng)

@@ -16,6 +16,7 @@ import torch
 from data_modules.cache import SampleCache, case_key, digest, load_sample
 from data_modules.dataset import VertebraDataset, collate, crop_item
 from data_modules.errors import DataError
+from data_modules.intensity import BoneContrast
 from data_modules.mask_corruption import MaskInput
 from data_modules.preprocess import SKIP_WARNING, PreprocessConfig, cut_warning, prepare_case
 from data_modules.records import CaseRecord
@@ -68,6 +69,9 @@ class VertebraDataModule(L.LightningDataModule):
             its mask: the probabilities of :class:`data_modules.mask_corruption.MaskInput` (dropout,
             the corruptions of real segmenters, field-of-view cuts); ``None`` gives the ground
             truth unchanged (and an image-only model ignores it).
+        bone_contrast: a random bone contrast of training crops (the arguments of
+            :class:`data_modules.intensity.BoneContrast`, ``{}`` for its defaults); ``None``: the
+            images as prepared.
     """
 
     def __init__(
@@ -99,6 +103,7 @@ class VertebraDataModule(L.LightningDataModule):
         reference_pool: bool = False,
         mask_input: dict | None = None,
         max_outside_fraction: float = 0.35,
+        bone_contrast: dict | None = None,
     ):
         super().__init__()
         self.root = Path(root)
@@ -127,6 +132,7 @@ class VertebraDataModule(L.LightningDataModule):
         self.augment_scale = float(augment_scale)
         self.reference_pool_enabled = bool(reference_pool)
         self.mask_input = None if mask_input is None else MaskInput(**mask_input)
+        self.bone_contrast = None if bone_contrast is None else BoneContrast(**bone_contrast)
         self.samples: dict[str, list[Path]] = {}
         self.splits: dict[str, list[str]] = {}
         self.reference_mesh: ReferenceMesh | None = None
@@ -268,7 +274,8 @@ class VertebraDataModule(L.LightningDataModule):
         return VertebraDataset(
             self.samples.get(split, []), self.preprocess.crop_size, self.preprocess.spacing, train=train,
             seed=self.seed, rotation_deg=self.augment_rotation_deg if train else 0.0,
-            scale=self.augment_scale if train else 0.0, mask_input=self.mask_input if train else None)
+            scale=self.augment_scale if train else 0.0, mask_input=self.mask_input if train else None,
+            bone_contrast=self.bone_contrast if train else None, hu_window=self.preprocess.hu_window)
 
     def _loader(self, split: str, train: bool) -> torch.utils.data.DataLoader:
         return torch.utils.data.DataLoader(

@@ -64,7 +64,8 @@ class AffineICPMethod(RegistrationMethod):
                 surf = np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
             else:
                 with torch.inference_mode():
-                    logits = self.module.network.unet(item["image"][None].to(self.module.device))[0]
+                    x = self.module.network_input(item["image"][None].to(self.module.device))  # image only
+                    logits = self.module.network.unet(x)[0]
                 found = surface_from_logits(logits[0, 0].float().cpu().numpy(), self.crop_size, self.spacing)
                 if found is None:
                     raise ValueError(f"{item['case']} {item['vertebra']}: the U-Net found no vertebra to fit")
