@@ -22,6 +22,11 @@ def test_the_shipped_model_loads_and_reproduces_its_card(tmp_path):
     assert not {"optimizer_states", "lr_schedulers", "loops", "callbacks"} & set(raw)
     model = load_model(ckpt)
     assert model.config.source.startswith("run config")  # its data settings travel beside it
+    calls = []
+    forward = model.module.forward
+    model.module.forward = lambda *a, **k: calls.append(1) or forward(*a, **k)
+    frame = model.landmark_frame()
+    assert model.landmark_frame() is frame and len(calls) <= 1  # one forward pass per loaded model, not per pair
     ref = card["reference_case"]
     assert f"{ref['tre_mm']:.2f} mm" in MODEL_CARD.read_text()
     tre = reference_tre(ckpt, tuple(ref["seeds"]), ref["spacing_mm"], tmp_path)

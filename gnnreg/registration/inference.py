@@ -99,15 +99,19 @@ class TrainedModel:
     module: torch.nn.Module
     config: InferenceConfig
     checkpoint: Path
+    _landmark_frame: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def reference(self):
         return self.module.reference
 
     def landmark_frame(self) -> np.ndarray:
-        """World vertices that carry the reference's own points (the module's ``reference_landmarks``)."""
-        frame = getattr(self.module, "landmark_frame", None)
-        return self.module.reference.verts_world if frame is None else frame()
+        """World vertices that carry the reference's own points (the module's ``reference_landmarks``),
+        computed once per loaded model: with ``reference_landmarks: image`` it is a forward pass."""
+        if self._landmark_frame is None:
+            frame = getattr(self.module, "landmark_frame", None)
+            self._landmark_frame = self.module.reference.verts_world if frame is None else frame()
+        return self._landmark_frame
 
     @property
     def uses_mask(self) -> bool:
