@@ -6,6 +6,12 @@ model:
     network:
       init_args:
         input_mode: image+mask
+    # with a given mask, the network's mesh is then fitted onto that mask's surface
+    # (gnnreg.model.surface_fit; off: iterations 0)
+    surface_fit:
+      init_args:
+        iterations: 5
+        stiffness: [10.0, 3.0, 1.0]
 data:
   init_args:
     mask_input:
