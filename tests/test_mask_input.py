@@ -164,3 +164,39 @@ def test_nearest_voxel_inverts_the_model_frame_and_the_losses_drop_the_unscanned
     torch.testing.assert_close(kept["curvature"][0], torch.tensor([0.0, 1.0]))  # the edge and beyond go
     whole = {**batch, "scan": torch.ones_like(scan)}
     assert _inside_scan(whole) is whole  # a crop wholly inside the scan is left as it is
+
+
+def test_surface_fit_brings_the_mesh_onto_the_given_mask_and_only_with_a_mask():
+    """With a given mask the module fits its final mesh onto the mask's surface (SurfaceFit);
+    without one its output is the network's own."""
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.mesh import frames
+    from gnnreg.mesh.kdtree import KDTree
+    from gnnreg.mesh.surface import mask_to_mesh
+    from gnnreg.model.reference_state import ReferenceState
+    from gnnreg.model.surface_fit import SurfaceFit
+
+    shape = (24, 24, 16)
+    mask, image = vertebra_like(shape)
+    frame = frames.model_frame(shape, 2.0)
+    truth = mask_to_mesh(mask, frame, smoothing_iterations=5, name="truth")
+    start = mask_to_mesh(ndimage.binary_erosion(mask), frame, smoothing_iterations=5, name="reference")
+    outputs = {}
+    for iterations in (0, 5):
+        torch.manual_seed(0)
+        module = GNNRegModule(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1,
+                              alphas=[0.0], spacing_mm=2.0, input_mode="image+mask",
+                              surface_fit=SurfaceFit(iterations=iterations)).eval()
+        module.crop_size = shape
+        module.pose_stage.set_geometry(shape)
+        module.reference = ReferenceState(torch.as_tensor(np.asarray(start.vertices), dtype=torch.float32),
+                                          torch.as_tensor(np.asarray(start.faces)))
+        x = torch.from_numpy(image)[None, None]
+        with torch.no_grad():
+            given = module(x, mask=torch.from_numpy(mask.astype(np.float32))[None, None])["meshes"][-1][0]
+            alone = module(x)["meshes"][-1][0]
+        outputs[iterations] = given.double().numpy(), alone.double().numpy()
+    tree = KDTree(np.asarray(truth.vertices, np.float64))
+    off, on = (tree.query(np.ascontiguousarray(outputs[i][0]), k=1)[0].mean() for i in (0, 5))
+    assert on < 0.5 * off, (on, off)
+    np.testing.assert_allclose(outputs[5][1], outputs[0][1])  # no mask: no fit
