@@ -113,3 +113,34 @@ def test_import_graph_sees_every_form(tmp_path, source, expected):
     assert find_cycle(edges) is None
     (tmp_path / "pkg" / "b.py").write_text("def g():\n    import pkg.a\n")
     assert find_cycle(import_graph(tmp_path, ("pkg",))) in (["pkg.a", "pkg.b", "pkg.a"], ["pkg.b", "pkg.a", "pkg.b"])
+
+
+def _our_from_imports(roots=("gnnreg", "data_modules", "benchmarks")):
+    """(file, line, module, name) of every ``from <ours> import name``, inside functions too."""
+    for folder in roots:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+                if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module \
+                        and node.module.split(".")[0] in PACKAGES:
+                    for alias in node.names:
+                        yield path.relative_to(ROOT), node.lineno, node.module, alias.name
+
+
+def test_every_import_of_ours_resolves():
+    """An import inside a function runs only when the function does: a renamed module breaks it
+    silently (``gnnreg model build`` once imported a module that had been renamed)."""
+    import importlib
+
+    missing = []
+    for path, line, module, name in _our_from_imports():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            missing.append(f"{path}:{line}: {module} ({err})")
+            continue
+        if name != "*" and not hasattr(mod, name):
+            try:
+                importlib.import_module(f"{module}.{name}")
+            except ModuleNotFoundError:
+                missing.append(f"{path}:{line}: {module} has no {name}")
+    assert not missing, "\n".join(missing)

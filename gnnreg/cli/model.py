@@ -2,7 +2,7 @@
 
 phantoms (generator version, seed, count, spacing) -> prepare -> fit the profile config at a fixed
 seed -> strip the checkpoint to what inference needs -> evaluate it on the phantom test split (the
-paper's evaluation, :func:`gnnreg.experiments.evaluate.run_evaluation`) and, when the real CTs are
+paper's evaluation, :func:`gnnreg.experiments.evaluate_checkpoints.run_evaluation`) and, when the real CTs are
 present beside the clone, on them (``benchmarks/real_ct.py``, validation only) -> a small
 reference case (:func:`gnnreg.models.reference_tre`) -> ``MODEL_CARD.md`` and ``card.json``,
 written entirely from these results. The profile is a parameter (``--config``): a new default
@@ -89,7 +89,7 @@ def build(args) -> int:
 
     from data_modules.phantoms import GENERATOR_VERSION, write_phantom_dataset
     from gnnreg.cli.data import cmd_prepare
-    from gnnreg.experiments.evaluate import print_report, run_evaluation
+    from gnnreg.experiments.evaluate_checkpoints import print_report, run_evaluation
     from gnnreg.experiments.runs import run_lightning
 
     config = args.config.resolve()
