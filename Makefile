@@ -45,11 +45,14 @@ demo: $(BASELINES_STAMP)
 	$(BIN)/gnnreg demo --profile $(PROFILE) --data $(DEMO_DATA) --cases $(DEMO_CASES) --out $(DEMO_DIR) \
 	  --baseline $(DEMO_BASELINE)
 
-# the shipped model (gnnreg/models: checkpoint, card, figures) rebuilt from nothing with the profile
-# MODEL_CONFIG at fixed seeds; the card is written by the command from its own results
+# the shipped models (gnnreg/models: checkpoint, card, figures) rebuilt from nothing with the profile
+# MODEL_CONFIG at fixed seeds: the default one, and the mask-conditioned one (the with_masks preset
+# over the profile) in gnnreg/models/with_masks; each card is written by the command from its own results
 MODEL_CONFIG ?= configs/$(PROFILE).yaml
 model: $(STAMP)
 	$(BIN)/gnnreg model build --config $(MODEL_CONFIG) --work runs/model
+	$(BIN)/gnnreg model build --config $(MODEL_CONFIG) --config configs/ablations/with_masks.yaml \
+	  --out gnnreg/models/with_masks --name with_masks --work runs/model_with_masks
 
 # the real NiftyReg baseline is built (once, cached in .venv) so that none of its tests is skipped
 test: $(BASELINES_STAMP)

@@ -442,7 +442,7 @@ def cmd_correspond(argv: list[str]) -> int:
     specs = read_list(args.images, args.labels, args.vertebra)
     if len(specs) < 2:
         raise ValueError(f"{args.images}: all pairs need at least two CTs")
-    model = _load_model(args)
+    model = _load_model(args, labelled=all(s.labels is not None for s in specs))
     cache = InferenceCache(model, args.label_names, None if args.no_cache else args.cache_dir,
                            use_masks=not args.no_mask)
     jobs = []

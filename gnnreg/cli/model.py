@@ -20,7 +20,15 @@ import time
 from pathlib import Path
 
 from gnnreg.atomic import atomic_write
-from gnnreg.models import CARD_DATA, DEFAULT_CHECKPOINT, MODEL_CARD, file_digest, reference_tre, strip_checkpoint
+from gnnreg.models import (
+    CARD_DATA,
+    DEFAULT_CHECKPOINT,
+    MODEL_CARD,
+    MODELS,
+    file_digest,
+    reference_tre,
+    strip_checkpoint,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 REAL = ROOT.parent / "shared" / "data" / "real"
@@ -37,9 +45,13 @@ CARD_COLUMNS = ("tre_reference", "tre_pair", "landmarks_reference", "landmarks_p
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gnnreg model build", description=DESCRIPTION)
-    p.add_argument("--config", type=Path, default=ROOT / "configs" / "cpu.yaml", help="the profile to train")
+    p.add_argument("--config", type=Path, action="append", default=None,
+                   help="the profile to train (default configs/cpu.yaml); repeat it for a preset over the profile, "
+                        "e.g. --config configs/cpu.yaml --config configs/ablations/with_masks.yaml")
     p.add_argument("--out", type=Path, default=DEFAULT_CHECKPOINT.parent,
                    help="folder of the shipped model (default: the package's gnnreg/models)")
+    p.add_argument("--name", default=DEFAULT_CHECKPOINT.stem,
+                   help="the checkpoint's name in --out, without .ckpt (default: default)")
     p.add_argument("--work", type=Path, default=Path("runs/model"), help="phantoms, cache, run and evaluation")
     p.add_argument("--cases", type=int, default=24, help="phantom cases (one subject each)")
     p.add_argument("--data-seed", type=int, default=0, help="the phantom generator's seed")
@@ -92,9 +104,12 @@ def build(args) -> int:
     from gnnreg.experiments.evaluate_checkpoints import print_report, run_evaluation
     from gnnreg.experiments.runs import run_lightning
 
-    config = args.config.resolve()
-    if not config.is_file():
-        raise FileNotFoundError(f"{config}: no such profile config")
+    configs = [c.resolve() for c in (args.config or [ROOT / "configs" / "cpu.yaml"])]
+    for config in configs:
+        if not config.is_file():
+            raise FileNotFoundError(f"{config}: no such profile config")
+    config_args = [a for c in configs for a in ("--config", str(c))]
+    config = configs[0]
     work = args.work
     phantoms, cache, run = work / "phantoms", work / "cache", work / "run"
     data = ["--data.root", str(phantoms), "--data.cache_dir", str(cache)]
@@ -114,11 +129,11 @@ def build(args) -> int:
         if stale.exists():
             shutil.rmtree(stale)
     t = _step("preparing")
-    cmd_prepare(["--config", str(config), *data])
+    cmd_prepare([*config_args, *data])
     print(f"    {time.perf_counter() - t:.0f} s")
-    t = _step(f"training {config.name} at seed {args.seed}")
+    t = _step(f"training {' + '.join(c.name for c in configs)} at seed {args.seed}")
     steps = [] if args.max_steps is None else ["--trainer.max_steps", str(args.max_steps)]
-    run_lightning(["fit", "--config", str(config), *data, "--run_dir", str(run), "--seed_everything", str(args.seed),
+    run_lightning(["fit", *config_args, *data, "--run_dir", str(run), "--seed_everything", str(args.seed),
                    "--wandb", "false", *steps])
     train_s = time.perf_counter() - t
     print(f"    {train_s:.0f} s")
@@ -126,7 +141,7 @@ def build(args) -> int:
     run_info = json.loads((run / "run_info.json").read_text()) if (run / "run_info.json").is_file() else {}
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / DEFAULT_CHECKPOINT.name
+    ckpt = out / f"{args.name}.ckpt"
     strip_checkpoint(run / "checkpoints" / "last.ckpt", ckpt)
     data_cfg = (run_config.get("data") or {}).get("init_args") or {}
     keep = {k: data_cfg[k] for k in ("spacing", "crop_size", "hu_window", "image_order", "margin", "crop_centre")
@@ -135,10 +150,13 @@ def build(args) -> int:
         tmp.write_text("# data settings of the shipped model's training run (read by gnnreg's inference)\n"
                        + yaml.safe_dump({"data": {"init_args": keep}}, sort_keys=False))
     t = _step("evaluating on the phantom test split")
-    rep = run_evaluation(config, work / "evaluation", checkpoints=[ckpt], names=["shipped"], n_pairs=args.n_pairs,
+    rep = run_evaluation(configs, work / "evaluation", checkpoints=[ckpt], names=["shipped"], n_pairs=args.n_pairs,
                          data_overrides=data)
     print_report(rep, work / "evaluation")
-    summary = rep["summary"].set_index("method").loc["shipped"]
+    from gnnreg.registration.inference import load_model
+
+    masks = load_model(ckpt).uses_mask  # a mask-conditioned model's card gives its given-masks figures
+    summary = rep["summary"].set_index("method").loc["shipped (given masks)" if masks else "shipped"]
     phantom = {k: [round(float(summary[k]), 3), round(float(summary.get(f"{k}_std", float("nan"))), 3)]
                for k in CARD_COLUMNS if k in summary and summary[k] == summary[k]}
     info = work / "evaluation" / "evaluation_info.json"
@@ -155,11 +173,15 @@ def build(args) -> int:
     t = _step("the card's reference case")
     ref_folder = work / "reference_case"
     ref_folder.mkdir(parents=True, exist_ok=True)
-    ref_tre = round(reference_tre(ckpt, REFERENCE_SEEDS, REFERENCE_SPACING, ref_folder), 2)
+    ref_tre = round(reference_tre(ckpt, REFERENCE_SEEDS, REFERENCE_SPACING, ref_folder, masks=masks), 2)
     print(f"    TRE {ref_tre:.2f} mm")
     card = {
-        "checkpoint": ckpt.name, "size_bytes": ckpt.stat().st_size, "sha256": file_digest(ckpt),
-        "profile": config.name, "profile_sha256": file_digest(config),
+        "checkpoint": str(ckpt.resolve().relative_to(MODELS)) if ckpt.resolve().is_relative_to(MODELS) else ckpt.name,
+        "size_bytes": ckpt.stat().st_size, "sha256": file_digest(ckpt),
+        "profile": " + ".join(str(c.relative_to(ROOT / "configs")) if c.is_relative_to(ROOT / "configs") else c.name
+                              for c in configs),
+        "profile_sha256": file_digest(config), "presets_sha256": [file_digest(c) for c in configs[1:]],
+        "given_masks": masks,
         "training_data": {"generator": "data_modules.phantoms", "generator_version": GENERATOR_VERSION,
                           "seed": args.data_seed, "cases": args.cases, "spacing_mm": args.spacing},
         "training": {"seed": args.seed, "max_steps": int((run_config.get("trainer") or {}).get("max_steps") or 0),
@@ -169,6 +191,7 @@ def build(args) -> int:
         "phantom_test": {"n_pairs": args.n_pairs, **phantom},
         "real_validation": real_text,
         "reference_case": {"seeds": list(REFERENCE_SEEDS), "spacing_mm": REFERENCE_SPACING, "vertebra": "L3",
+                           "given_masks": masks,
                            "tre_mm": ref_tre, "tolerance_mm": REFERENCE_TOLERANCE_MM},
     }
     with atomic_write(out / CARD_DATA.name) as tmp:
@@ -191,29 +214,34 @@ def card_markdown(card: dict, n_test: int | None = None) -> str:
              "ASSD": "ASSD (mm)", "dice_cnn": "Dice of the U-Net's mask"}
     rows = "\n".join(f"| {names.get(k, k)} | {v[0]:.3f} | {v[1]:.3f} |" for k, v in ph.items() if k != "n_pairs")
     commit = train["commit"] or "unknown"
+    masks = bool(card.get("given_masks"))
     lines = [
-        "# Model card: gnnreg's shipped model",
+        "# Model card: gnnreg's shipped " + ("mask-conditioned model" if masks else "model"),
         "",
         "Written by `gnnreg model build` (`make model`); do not edit by hand.",
         "",
         f"- File: `gnnreg/models/{card['checkpoint']}`, {card['size_bytes'] / 1e6:.2f} MB "
         f"(weights, hyper-parameters and the reference mesh; no optimizer state), sha256 `{card['sha256'][:16]}...`",
         "- What it does: segments one lumbar vertebra in a CT crop (U-Net) and deforms the reference mesh onto it "
-        "(GNN); the deformed meshes carry points between CTs (`gnnreg transfer`).",
+        "(GNN); the deformed meshes carry points between CTs (`gnnreg transfer`)."
+        + (" It reads the vertebra's mask of a label map beside the CT and fits its mesh onto that mask; the "
+           "commands use it when every CT of a job has a label map and no --checkpoint is given." if masks else ""),
         "",
         "## Training",
         "",
         f"- Data: {data['cases']} synthetic phantom CTs of `{data['generator']}`, generator version "
         f"{data['generator_version']}, seed {data['seed']}, {data['spacing_mm']} mm (`gnnreg phantom --cases "
         f"{data['cases']} --seed {data['seed']} --spacing {data['spacing_mm']}`); the configuration's split.",
-        f"- Profile: `configs/{card['profile']}` (sha256 `{card['profile_sha256'][:16]}...`), "
+        "- Profile: " + " over ".join(f"`configs/{c}`" for c in reversed(card["profile"].split(" + ")))
+        + f" (sha256 of the profile `{card['profile_sha256'][:16]}...`), "
         f"{train['max_steps']} steps, seed {train['seed']}, {train.get('torch_threads', '?')} torch thread(s), "
         f"trained in {train['seconds']} s.",
         f"- Commit: `{commit}`" + (" (with uncommitted changes)" if train["dirty"] else ""),
         "",
         "## Figures on the phantom test split",
         "",
-        "" if n_test is None else f"{n_test} held-out vertebrae.",
+        ("" if n_test is None else f"{n_test} held-out vertebrae.") + (" With the label maps' masks given."
+                                                                       if masks else ""),
         "",
         "| metric | mean | std |",
         "|---|---|---|",
@@ -231,7 +259,8 @@ def card_markdown(card: dict, n_test: int | None = None) -> str:
         "## Reference case (reproduced by the test suite)",
         "",
         f"The ten true sub-region centroids of the phantom of seed {ref['seeds'][0]} carried to the phantom of seed "
-        f"{ref['seeds'][1]} ({ref['spacing_mm']} mm, {ref['vertebra']} located by its label): mean TRE "
+        f"{ref['seeds'][1]} ({ref['spacing_mm']} mm, {ref['vertebra']} located by its label"
+        f"{' and its mask given' if ref.get('given_masks') else ''}): mean TRE "
         f"**{ref['tre_mm']:.2f} mm**, to be reproduced within {ref['tolerance_mm']} mm (a bfloat16 U-Net on CPUs "
         "that have it rounds differently from float32).",
         "",

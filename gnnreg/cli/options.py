@@ -49,11 +49,13 @@ def _model_options(p: argparse.ArgumentParser) -> None:
                    help="image only: do not give a mask-conditioned model the label map's vertebra mask")
 
 
-def _load_model(args):
+def _load_model(args, labelled: bool = False):
+    """The model of ``--checkpoint``, else a shipped one: the mask-conditioned one when every CT of
+    the job has a label map (``labelled``) and ``--no-mask`` is not given, the default otherwise."""
     from gnnreg.models import resolve_checkpoint
     from gnnreg.registration.inference import load_model
 
-    args.checkpoint = resolve_checkpoint(args.checkpoint)
+    args.checkpoint = resolve_checkpoint(args.checkpoint, masks=labelled and not args.no_mask)
     if not args.checkpoint.is_file():
         raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
 

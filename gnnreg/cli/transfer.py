@@ -58,7 +58,7 @@ def cmd_segment(argv: list[str]) -> int:
     from gnnreg.registration.inference import segment
 
     args = segment_parser().parse_args(_glue(argv))
-    model = _load_model(args)
+    model = _load_model(args, labelled=args.labels is not None)
     volume, centre, how, given = _locate(args.image, args.labels, args.vertebra, args.center, args.label_names, "",
                                          model)
     seg = segment(model, volume, centre, None if args.no_mask else given)
@@ -127,7 +127,9 @@ def cmd_transfer(argv: list[str]) -> int:
         args.target = Path(args.target)
         points_format(args.out)  # a bad output name fails before any work
     points = read_points(args.points)
-    model = _load_model(args)
+    target_labels = (all(t.labels is not None for t in targets) if targets is not None
+                     else args.target_labels is not None)
+    model = _load_model(args, labelled=target_labels and (from_reference or args.source_labels is not None))
     if targets is not None:
         given = [o for o in ("source_labels", "source_vertebra", "source_center") if getattr(args, o) is not None]
         if from_reference and given:

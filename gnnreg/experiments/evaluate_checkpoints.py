@@ -20,7 +20,8 @@ from pathlib import Path
 __all__ = ["print_report", "run_evaluation"]
 
 
-def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence[str | Path] = (),
+def run_evaluation(config: str | Path | Sequence[str | Path], out: str | Path, *,
+                   checkpoints: Sequence[str | Path] = (),
                    names: Sequence[str] = (), niftyreg: Sequence[str] = (), niftyreg_threads: int = 1,
                    niftyreg_affine_init: bool = False, centre_alignment: bool = False,
                    affine_icp: Sequence[str] = (), split: str = "test",
@@ -45,7 +46,10 @@ def run_evaluation(config: str | Path, out: str | Path, *, checkpoints: Sequence
     out = Path(out)
     if names and len(names) != len(checkpoints):
         raise ValueError("give one name per checkpoint")
-    dm = build_datamodule(["--config", str(config), *data_overrides], "gnnreg evaluate", "evaluation data")
+    configs = [config] if isinstance(config, str | Path) else list(config)  # a profile and presets over it
+    config = " + ".join(str(c) for c in configs)
+    dm = build_datamodule([*(a for c in configs for a in ("--config", str(c))), *data_overrides], "gnnreg evaluate",
+                          "evaluation data")
     dm.prepare_data(progress=True)
     dm.setup()
     items = [dm.dataset_for(split)[i] for i in range(len(dm.samples.get(split, [])))]
