@@ -270,8 +270,11 @@ def card_markdown(card: dict, n_test: int | None = None) -> str:
         "phantom ones; check every transfer (`gnnreg transfer --qc DIR`).",
         "- One vertebra per crop, located by a label map or a given centre; the crop size bounds the vertebra it sees.",
         "- CPU profile: a small network at 2 mm, not the paper's size.",
-        "",
     ]
+    if masks:
+        lines.append("- Made for label maps: without a mask (image only) it does worse than the default model, on the "
+                     "phantoms and on real CT (the image-only rows above), so the commands use the default model then.")
+    lines.append("")
     return "\n".join(lines)
 
 
