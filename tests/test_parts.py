@@ -12,6 +12,7 @@ from gnnreg.lightning_module import GNNRegModule
 from gnnreg.losses import CompositeLoss
 from gnnreg.model import CNNGNN
 from gnnreg.model.pose_stage import PoseStage
+from gnnreg.model.surface_fit import SurfaceFit
 from gnnreg.optimisation import Optimisation
 from gnnreg.parts import build, spec
 from gnnreg.registration.phi import Phi
@@ -36,14 +37,16 @@ def test_the_module_rebuilds_from_its_hyperparameters_alone():
     torch.manual_seed(0)
     module = GNNRegModule(network=CNNGNN(**SMALL), loss=CompositeLoss(lambda_target=0.5),
                           pose_stage=PoseStage("affine", "predicted"), phi=Phi("thin_plate", 2.0),
-                          optimisation=Optimisation(lr_cnn=1e-3), spacing_mm=2.0, reference_landmarks="image")
+                          optimisation=Optimisation(lr_cnn=1e-3), spacing_mm=2.0, reference_landmarks="image",
+                          surface_fit=SurfaceFit(iterations=3, stiffness=(5.0, 1.0)))
     hp = dict(module.hparams)
     assert set(hp) == {"network", "loss", "pose_stage", "phi", "optimisation", "spacing_mm", "reference_landmarks",
-                       "variable_reference"}
+                       "variable_reference", "surface_fit"}
     again = GNNRegModule(**yaml.safe_load(yaml.safe_dump(hp)))  # as a checkpoint or a YAML file holds them
     assert dict(again.hparams) == hp and again.network.spacing_mm == 2.0
     assert again.phi == Phi("thin_plate", 2.0) and again.pose_stage.target == "predicted"
     assert again.loss.lambda_target == 0.5 and again.optimisation.lr_cnn == 1e-3
+    assert again.surface_fit == SurfaceFit(iterations=3, stiffness=(5.0, 1.0))
     assert again.state_dict().keys() == module.state_dict().keys()
 
 
