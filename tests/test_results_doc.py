@@ -140,3 +140,19 @@ def test_machine_reads_cpu_model_and_vector_flags(tmp_path):
     assert m["cpu"] == "AMD EPYC Test" and m["vector_flags"] == ["avx2", "avx512f", "amx_bf16"]
     assert m["cores"] >= 1
     assert command_line(["/x/.venv/bin/gnnreg", "demo", "--out", "a b"]) == "gnnreg demo --out 'a b'"
+
+
+def test_relative_checkpoints_are_read_from_the_runs_own_tree(tmp_path, monkeypatch):
+    """A demo records its checkpoints relative to where it ran; reported from another folder that
+    holds an older run of the same names, the run's own training records are the ones read."""
+    run = _demo_run(tmp_path / "clone" / "runs")
+    info_path = run / "evaluation" / "evaluation_info.json"
+    info = json.loads(info_path.read_text())
+    info["checkpoints"] = ["runs/demo/ours/checkpoints/last.ckpt"]
+    info_path.write_text(json.dumps(info))
+    elsewhere = tmp_path / "other"
+    (elsewhere / "runs" / "demo" / "ours").mkdir(parents=True)
+    (elsewhere / "runs" / "demo" / "ours" / "run_info.json").write_text(json.dumps({"git_commit": "f" * 40}))
+    monkeypatch.chdir(elsewhere)
+    records = read_run(run).records
+    assert [r["git_commit"] for _, r in records] == [COMMIT, COMMIT]

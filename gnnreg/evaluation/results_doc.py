@@ -82,10 +82,23 @@ def _json(path: Path) -> dict:
         raise ValueError(f"{path}: not JSON ({exc})") from None
 
 
-def _training_records(info: dict, extra: list[Path]) -> list[tuple[str, dict]]:
-    """The ``run_info.json`` of each evaluated checkpoint's run folder (``RUN/checkpoints/x.ckpt``,
-    relative to the working folder as the evaluation recorded it) and of the folders in ``extra``."""
-    folders = [Path(c).parent.parent for c in info.get("checkpoints", []) if Path(c).parent.name == "checkpoints"]
+def _checkpoint_folder(checkpoint: str, run: Path) -> Path:
+    """The training run folder of an evaluated checkpoint (``RUN/checkpoints/x.ckpt``). A relative
+    path was relative to the evaluation's working folder, unknown here: it is looked up from the
+    run folder ``run`` upwards first (the run's own tree), then from the current folder."""
+    folder = Path(checkpoint).parent.parent
+    if folder.is_absolute():
+        return folder
+    for base in [run.resolve(), *run.resolve().parents]:
+        if (base / folder / "run_info.json").is_file():
+            return base / folder
+    return folder
+
+
+def _training_records(info: dict, extra: list[Path], run: Path = Path(".")) -> list[tuple[str, dict]]:
+    """The ``run_info.json`` of each evaluated checkpoint's run folder (:func:`_checkpoint_folder`)
+    and of the folders in ``extra``."""
+    folders = [_checkpoint_folder(c, run) for c in info.get("checkpoints", []) if Path(c).parent.name == "checkpoints"]
     out, seen = [], set()
     for folder in [*folders, *extra]:
         record = _json(folder / "run_info.json")
@@ -106,7 +119,7 @@ def read_run(path: str | Path) -> RunFolder:
         records = [("evaluation", info)] if info else []
         kind = "demo" if evaluation != path else "evaluation"
         runs = sorted(p.parent for p in path.glob("*/run_info.json")) if kind == "demo" else []
-        records += _training_records(info, runs)
+        records += _training_records(info, runs, path)
         return RunFolder(path, kind, evaluation / "tables", pd.read_csv(evaluation / "metrics" / "summary.csv"),
                          records)
     if (path / "runs_used.json").is_file():
