@@ -265,7 +265,7 @@ class GNNRegModule(L.LightningModule):
                 if batch is not None and self.training and self.pose_stage.target == "gt":
                     result.append(self.pose_stage.ground_truth_poses(ref, batch))
                 else:
-                    targets = self.pose_stage.predicted_targets(logits)
+                    targets = self.pose_stage.predicted_targets(logits, known=fov)
                     if given is not None:
                         targets = self.pose_stage.given_targets(*given, fallback=targets)
                     result.append(self.pose_stage(verts, targets))

@@ -200,3 +200,28 @@ def test_surface_fit_brings_the_mesh_onto_the_given_mask_and_only_with_a_mask():
     off, on = (tree.query(np.ascontiguousarray(outputs[i][0]), k=1)[0].mean() for i in (0, 5))
     assert on < 0.5 * off, (on, off)
     np.testing.assert_allclose(outputs[5][1], outputs[0][1])  # no mask: no fit
+
+
+def test_the_cap_a_scan_edge_closes_is_left_out_of_the_pose_stages_targets():
+    """A mask the scan cuts is closed by a cap on the scan's edge: neither the given mask's surface
+    nor the U-Net's (with the scan's extent known) keeps it; with the whole crop known both keep all."""
+    from gnnreg.mesh import frames
+    from gnnreg.model.pose_stage import PoseStage
+
+    shape = (24, 24, 16)
+    stage = PoseStage("affine").set_geometry(shape, 2.0)
+    box = np.zeros(shape, np.float32)
+    box[4:20, 6:18, 4:12] = 1.0
+    known = np.ones(shape, np.float32)
+    known[:10] = 0.0  # the scan stops at x = 10 voxels: the box's part below it is not seen
+    seen = box * known
+    t = lambda a: torch.from_numpy(a)[None, None]  # noqa: E731
+    given = stage.given_targets(t(seen), t(known))[0][0]
+    unet = stage.predicted_targets(t(seen * 2.0 - 1.0), known=t(known))[0][0]
+    whole = stage.predicted_targets(t(seen * 2.0 - 1.0))[0][0]
+    to_voxel = np.linalg.inv(frames.model_frame(shape, 2.0))
+    for verts in (given, unet):
+        x = frames.apply_affine(to_voxel, verts)[:, 0]
+        assert x.min() > 10.4, x.min()  # no vertex on the cap at x = 9.5
+    assert frames.apply_affine(to_voxel, whole)[:, 0].min() < 10.0  # without the scan's extent the cap stays
+    assert len(unet) < len(whole)

@@ -61,6 +61,21 @@ def surface_from_logits(logits: np.ndarray, crop_size, spacing: float) -> tuple[
     return np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
 
 
+def _in_known(found: tuple[np.ndarray, np.ndarray], inside: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """A surface's (vertices, normals) without those outside the known region ``inside`` (bool,
+    the crop's shape) or on its edge (the cap that closes a mask the scan cuts); ``None`` when
+    fewer than 8 are left."""
+    from scipy import ndimage
+
+    verts, normals = found
+    if inside.all():
+        return found
+    inner = ndimage.binary_erosion(inside, iterations=1, border_value=1)
+    vox = frames.nearest_voxel(inside.shape, verts)
+    keep = inner[vox[:, 0], vox[:, 1], vox[:, 2]]
+    return (verts[keep], normals[keep]) if keep.sum() >= 8 else None
+
+
 class PoseStage(Part):
     """Fits the reference (model frame) to target surfaces; ``mode`` is ``none`` | ``rigid`` |
     ``similarity`` | ``affine``; ``target`` the training-time target surface, ``gt`` (the
@@ -141,8 +156,6 @@ class PoseStage(Part):
         ``mask`` where the mask is known, or ``fallback[b]`` (the U-Net's) where no mask is
         given. Vertices outside the known region or on its edge (the cap that closes a mask cut
         by the field of view) are left out: they are not the vertebra's surface."""
-        from scipy import ndimage
-
         masks = mask.detach().float().cpu().numpy()
         knowns = known.detach().float().cpu().numpy() > 0.5
         out = []
@@ -155,19 +168,21 @@ class PoseStage(Part):
             if found is None:
                 out.append(None if fallback is None else fallback[b])
                 continue
-            verts, normals = found
-            if not inside.all():
-                inner = ndimage.binary_erosion(inside, iterations=1, border_value=1)
-                vox = frames.nearest_voxel(inside.shape, verts)
-                keep = inner[vox[:, 0], vox[:, 1], vox[:, 2]]
-                verts, normals = verts[keep], normals[keep]
-            out.append((verts, normals) if len(verts) >= 8 else (None if fallback is None else fallback[b]))
+            found = _in_known(found, inside)
+            out.append(found if found is not None else (None if fallback is None else fallback[b]))
         return out
 
-    def predicted_targets(self, seg_logits: torch.Tensor) -> list:
-        """The U-Net's surfaces for a batch of logits (B, 1, D, H, W)."""
+    def predicted_targets(self, seg_logits: torch.Tensor, known: torch.Tensor | None = None) -> list:
+        """The U-Net's surfaces for a batch of logits (B, 1, D, H, W); with ``known`` (where the
+        scan holds the crop, the same shape) the cap that closes a mask the scan cuts is left out,
+        as for a given mask: it is the scan's edge, not the vertebra's surface."""
         logits = seg_logits.detach().float().cpu().numpy()
-        return [surface_from_logits(logits[b, 0], self.crop_size, self.spacing) for b in range(len(logits))]
+        inside = None if known is None else known.detach().float().cpu().numpy() > 0.5
+        out = []
+        for b in range(len(logits)):
+            found = surface_from_logits(logits[b, 0], self.crop_size, self.spacing)
+            out.append(found if found is None or inside is None else _in_known(found, inside[b, 0]))
+        return out
 
     def ground_truth_poses(self, reference, batch: dict) -> PoseResult:
         """Training-time poses to the ground-truth surfaces (``target: gt``) of the

@@ -52,7 +52,7 @@ class GNNRegMethod(RegistrationMethod):
         """(deformed vertices in world mm, segmentation logits) for one item."""
         device = self.module.device
         image = item["image"][None].to(device)
-        parts = {}
+        parts = {"fov": item["fov"][None].to(device)} if "fov" in item else {}  # where the scan holds the crop
         if self.use_masks:
             parts = {k: item[key][None].to(device) for k, key in
                      (("mask", "given_mask"), ("fov", "fov"), ("mask_known", "mask_known"))}
