@@ -68,3 +68,20 @@ def test_segment_without_a_checkpoint_says_which_shipped_model_it_uses(how, tmp_
     assert str(MASKS_CHECKPOINT if masks else default_checkpoint()) in out.err
     assert ("image+mask" in out.out) == masks
     assert (tmp_path / "seg" / "ct_mask.nii.gz").is_file()
+
+
+def test_a_ct_without_a_plausible_vertebra_is_warned_about(tmp_path, capsys):
+    """No vertebra where the centre says (here: air): the pose stage has nothing to fit, and
+    segment says in one line that the result is unreliable and what would help."""
+    import numpy as np
+
+    from data_modules.io import save_nifti
+    from gnnreg.cli.transfer import cmd_segment
+
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    save_nifti(np.full((60, 60, 40), -1000.0, np.float32), affine, tmp_path / "air.nii.gz")
+    assert cmd_segment(["--image", str(tmp_path / "air.nii.gz"), "--center", "60,60,40",
+                        "--out", str(tmp_path / "seg")]) == 0
+    err = capsys.readouterr().err
+    assert err.count("so the correspondence is unreliable") == 1
+    assert "air.nii.gz" in err and "give the vertebra's label map" in err

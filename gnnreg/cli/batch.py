@@ -240,7 +240,8 @@ class InferenceCache:
             with np.load(path, allow_pickle=False) as z:
                 sub = z["subregion"]
                 seg = Segmentation(z["verts_world"], z["faces"], None if sub.size == 0 else sub, z["centre"],
-                                   z["crop_to_world"], z["seg_logits"], str(z["pose"]), str(z["mode"]))
+                                   z["crop_to_world"], z["seg_logits"], str(z["pose"]), str(z["mode"]),
+                                   str(z["pose_stage"]) if "pose_stage" in z else "")
                 return seg, str(z["how"])
         except (OSError, KeyError, ValueError):
             return None  # an unreadable entry is recomputed
@@ -253,7 +254,8 @@ class InferenceCache:
             np.savez(tmp, verts_world=seg.verts_world, faces=seg.faces,
                      subregion=np.zeros(0) if seg.subregion is None else np.asarray(seg.subregion),
                      centre=seg.centre, crop_to_world=seg.crop_to_world, seg_logits=seg.seg_logits,
-                     pose=np.str_(seg.pose), mode=np.str_(seg.mode), how=np.str_(how))
+                     pose=np.str_(seg.pose), mode=np.str_(seg.mode), how=np.str_(how),
+                     pose_stage=np.str_(seg.pose_stage))
 
 
 # ---------------------------------------------------------------------------------- carrying
@@ -326,6 +328,7 @@ def run_jobs(jobs: list[Job], model, cache: InferenceCache, checkpoint, margin_m
 
     rows, failures = [], 0
     points_cache: dict[Path, object] = {}
+    warned: set[Path] = set()  # a CT whose pose stage rejected every fit is said once, not per pair
     for job in bar(jobs, desc=desc, unit="target"):
         t0 = time.perf_counter()
         row = {"source": "reference" if job.source is None else job.source.name, "target": job.target.name}
@@ -338,6 +341,11 @@ def run_jobs(jobs: list[Job], model, cache: InferenceCache, checkpoint, margin_m
                 src = cache.get(job.source)
                 _check_inside(points, src.volume, job.points_path, job.source.image)
             tgt = cache.get(job.target)
+            for spec, entry in ((job.target, tgt), (job.source, src)):
+                warning = None if entry is None else entry.seg.pose_warning(spec.image)
+                if warning and spec.image not in warned:
+                    warned.add(spec.image)
+                    print(warning, file=sys.stderr, flush=True)
             moved, flags = carry(points.points, model, tgt.volume, tgt.seg, None if src is None else src.seg,
                                  margin_mm)
             summary = transfer_summary(str(job.source.image) if src else "reference", str(job.target.image),

@@ -307,6 +307,22 @@ class Segmentation:
     pose: str = ""
     #: what the network was given: "image", "image+mask" or "mask"
     mode: str = "image"
+    #: the pose stage it reached ("centroid": every fitted stage was rejected; "none": there was
+    #: no surface to fit); "" without a pose stage
+    pose_stage: str = ""
+
+    def pose_warning(self, image) -> str | None:
+        """One warning line when the pose stage found no surface or rejected every fit (the
+        vertebra surface it was given is missing or implausible, so the result is unreliable),
+        else ``None``."""
+        if self.pose_stage not in ("centroid", "none"):
+            return None
+        surface = "the U-Net's mask" if self.mode == "image" else "the given mask"
+        what = (f"{surface} has no vertebra surface" if self.pose_stage == "none"
+                else f"every pose stage was rejected on {surface} (its surface is implausible)")
+        hint = ("; give the vertebra's label map so that a mask-conditioned model uses its mask"
+                if self.mode == "image" else "; check the label map")
+        return f"warning: {image}: {what}, so the correspondence is unreliable{hint}"
 
     def mask(self, volume: Volume) -> np.ndarray:
         """The predicted vertebra mask (uint8) on ``volume``'s grid: see :func:`mesh_mask`."""
@@ -340,7 +356,8 @@ def segment(model: TrainedModel, image: Volume | None, centre: np.ndarray, mask:
     pose = (fits[0].describe() if hasattr(fits[0], "describe") else str(fits[0])) if fits else ""
     mode = "mask" if image is None else ("image+mask" if use_mask else "image")
     return Segmentation(verts, ref.faces.cpu().numpy(), ref.subregion, np.asarray(centre, np.float64),
-                        crop_to_world, out["seg_logits"][0, 0].float().cpu().numpy(), pose, mode)
+                        crop_to_world, out["seg_logits"][0, 0].float().cpu().numpy(), pose, mode,
+                        str(getattr(fits[0], "stage", "none")) if fits else "")
 
 
 def mesh_mask(verts_world: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape) -> np.ndarray:
