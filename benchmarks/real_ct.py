@@ -547,6 +547,21 @@ def cross_pair_tre(vertebrae: dict, image_methods: tuple = (), phi=None) -> tupl
     return image_rows, mask_rows
 
 
+def same_pairs(image_rows: list[dict], mask_rows: list[dict]) -> str:
+    """The two tracks on the pairs they share (both vertebrae with a CT), so that Ours with the
+    given masks meets NiftyReg on the same pairs: each method's mean TRE (mm) over them."""
+    shared = {r["pair"]: r for r in image_rows}
+    rows = [(shared[m["pair"]], m) for m in mask_rows if m["pair"] in shared]
+    if not rows:
+        return ""
+    cells = []
+    for method in dict.fromkeys([*MASK_TRACK, *IMAGE_TRACK]):
+        values = [(given if method in given else image).get(method) for image, given in rows]
+        if all(v is not None for v in values):
+            cells.append(f"{method} {np.mean(values):.2f}")
+    return f"On the {len(rows)} pairs of both tracks (both vertebrae with a CT), mean TRE (mm): " + "; ".join(cells)
+
+
 def landmark_row(head: dict, names: list[str], mapped: dict, truth: np.ndarray) -> dict:
     """A pair row: ``head``'s notes, each method's TRE (mm) from its ``mapped`` points, and under
     ``"by landmark"`` each method's error per landmark ``names``."""
@@ -686,6 +701,9 @@ def main(argv: list[str] | None = None) -> int:
             print(format_pairs(track_rows, track, ("landmarks", "cut")))
             print(worst_pairs(track_rows, track))
             print(format_by_landmark(track_rows, track))
+        line = same_pairs(image_rows, mask_rows)
+        if line:
+            print(f"\n{line}")
     return 0
 
 

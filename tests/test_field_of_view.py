@@ -305,3 +305,22 @@ def test_real_ct_pair_tre_against_a_known_rigid_map():
     assert abs(row["centre alignment"] - expected) < 1e-6
     assert "Affine ICP" not in row  # no U-Net surfaces given
     assert format_pairs(rows).splitlines()[2].split(" | ")[2] == "-"
+
+
+def test_real_ct_both_tracks_meet_on_their_shared_pairs():
+    """The given-mask track has pairs without a CT; NiftyReg meets Ours (given masks) only on the
+    pairs both tracks hold, and the means are over those alone."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from real_ct import same_pairs
+
+    image = [{"pair": "a", "Ours": 9.0, "NiftyReg-NMI": 3.0, "centre alignment": 5.0}]
+    given = [{"pair": "a", "Ours (given masks)": 4.0, "Affine ICP (given masks)": 6.0, "centre alignment": 5.0},
+             {"pair": "b", "Ours (given masks)": 1.0, "Affine ICP (given masks)": 2.0, "centre alignment": 7.0}]
+    line = same_pairs(image, given)
+    assert line.startswith("On the 1 pairs of both tracks")
+    for text in ("Ours (given masks) 4.00", "Affine ICP (given masks) 6.00", "NiftyReg-NMI 3.00", "Ours 9.00",
+                 "centre alignment 5.00"):
+        assert text in line, text
+    assert same_pairs([], given) == ""
