@@ -256,36 +256,40 @@ class GNNRegModule(L.LightningModule):
         x = self.network_input(image, mask, fov, mask_known)
         ref = reference or self.reference
         verts = ref.verts_model.to(x.device)
+        given = given_mask(self.network.input_mode, x)
+        made: dict[str, list] = {}  # the given masks' surfaces, made once for the pose stage and the fit
+
+        def given_surfaces() -> list:
+            if "surfaces" not in made:
+                made["surfaces"] = self.pose_stage.given_targets(*given)
+            return made["surfaces"]
+
         result: list[PoseResult] = []
         pose = None
         if self.pose_stage.enabled:
-            given = given_mask(self.network.input_mode, x)
 
             def pose(logits):
                 if batch is not None and self.training and self.pose_stage.target == "gt":
                     result.append(self.pose_stage.ground_truth_poses(ref, batch))
                 else:
                     targets = self.pose_stage.predicted_targets(logits, known=fov)
-                    if given is not None:
-                        targets = self.pose_stage.given_targets(*given, fallback=targets)
+                    if given is not None:  # the given mask's surface where there is one, the U-Net's elsewhere
+                        targets = [g if g is not None else t for g, t in zip(given_surfaces(), targets, strict=True)]
                     result.append(self.pose_stage(verts, targets))
                 return result[-1].affine
 
         out = self.network(x, verts, ref.faces.to(x.device), ref.edge_index.to(x.device), pose=pose)
         if result:
             out["pose_fits"] = result[-1].fits
-        if not self.training and self.surface_fit.enabled:
-            given = given_mask(self.network.input_mode, x)
-            if given is not None:
-                out["meshes"] = [*out["meshes"][:-1], self.fit_to_given(out["meshes"][-1], *given, ref)]
+        if not self.training and self.surface_fit.enabled and given is not None:
+            out["meshes"] = [*out["meshes"][:-1], self.fit_to_given(out["meshes"][-1], given_surfaces(), given[1], ref)]
         return out
 
-    def fit_to_given(self, meshes: torch.Tensor, mask: torch.Tensor, known: torch.Tensor,
+    def fit_to_given(self, meshes: torch.Tensor, surfaces: list, known: torch.Tensor,
                      ref: ReferenceState) -> torch.Tensor:
-        """The batch's final meshes (B, V, 3, model frame) fitted onto the given masks' surfaces
-        (:attr:`surface_fit`); an item with no mask keeps its mesh, and vertices where the mask is
-        unknown follow the fit of the others."""
-        surfaces = self.pose_stage.given_targets(mask, known)
+        """The batch's final meshes (B, V, 3, model frame) fitted (:attr:`surface_fit`) onto the
+        given masks' ``surfaces`` (:meth:`PoseStage.given_targets`); an item with no mask keeps its
+        mesh, and vertices where the mask is unknown (``known``) follow the fit of the others."""
         faces = ref.faces.cpu().numpy()
         edges = ref.edge_index.cpu().numpy().T
         fitted = []

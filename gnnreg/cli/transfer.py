@@ -80,8 +80,8 @@ def cmd_segment(argv: list[str]) -> int:
     print(f"  mesh: {len(seg.verts_world)} vertices, centroid {_fmt(seg.verts_world.mean(axis=0))}")
     if seg.pose:
         print(f"  {seg.pose}")
-    if seg.pose_warning(args.image):
-        print(seg.pose_warning(args.image), file=sys.stderr)
+    if warning := seg.pose_warning(args.image):
+        print(warning, file=sys.stderr)
     print(f"  mask: {int(mask.sum())} voxels ({mask.sum() * voxel_ml:.1f} ml) on the image grid {volume.array.shape}")
     print(f"  wrote {mask_path} and {mesh_path}")
     return 0
@@ -182,8 +182,8 @@ def cmd_transfer(argv: list[str]) -> int:
         if text:
             print(f"  {side} {text}")
     for image, seg in ((args.target, target), (args.source, source)):
-        if seg is not None and seg.pose_warning(image):
-            print(seg.pose_warning(image), file=sys.stderr)
+        if seg is not None and (warning := seg.pose_warning(image)):
+            print(warning, file=sys.stderr)
     for key, flag in flags.items():
         if flag.any():
             names = ", ".join(points.names[i] for i in np.flatnonzero(flag))

@@ -90,7 +90,8 @@ class SurfaceFit:
         lap = graph_laplacian(edges, n)
         ltl = (lap.T @ lap).tocsr()
         rest = ltl @ v0
-        tree = KDTree(np.ascontiguousarray(surface, np.float64))
+        surface = np.ascontiguousarray(surface, np.float64)
+        tree = KDTree(surface)
         balance = n / len(surface)
         v = v0.copy()
         for lam in self.stiffness:
@@ -99,7 +100,7 @@ class SurfaceFit:
                 d, idx = tree.query(np.ascontiguousarray(v), k=1)
                 agree = np.einsum("ij,ij->i", normals, surface_normals[idx]) > self.normal_agreement
                 w = (known & (d < self.trim_mm) & agree).astype(np.float64)
-                d_back, j = KDTree(np.ascontiguousarray(v)).query(np.ascontiguousarray(surface, np.float64), k=1)
+                d_back, j = KDTree(np.ascontiguousarray(v)).query(surface, k=1)
                 u = ((d_back < self.trim_mm) & known[j]
                      & (np.einsum("ij,ij->i", normals[j], surface_normals) > self.normal_agreement)) * balance
                 diag = w + np.bincount(j, weights=u, minlength=n)

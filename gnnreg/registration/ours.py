@@ -54,8 +54,7 @@ class GNNRegMethod(RegistrationMethod):
         image = item["image"][None].to(device)
         parts = {"fov": item["fov"][None].to(device)} if "fov" in item else {}  # where the scan holds the crop
         if self.use_masks:
-            parts = {k: item[key][None].to(device) for k, key in
-                     (("mask", "given_mask"), ("fov", "fov"), ("mask_known", "mask_known"))}
+            parts |= {"mask": item["given_mask"][None].to(device), "mask_known": item["mask_known"][None].to(device)}
         reference = None if verts_model is None else ReferenceState(verts_model, faces).to(device)
         out = self.module(image, reference, **parts)
         verts = out["meshes"][-1][0].double().cpu().numpy()
