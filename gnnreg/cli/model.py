@@ -153,10 +153,9 @@ def build(args) -> int:
     rep = run_evaluation(configs, work / "evaluation", checkpoints=[ckpt], names=["shipped"], n_pairs=args.n_pairs,
                          data_overrides=data)
     print_report(rep, work / "evaluation")
-    from gnnreg.registration.inference import load_model
-
-    masks = load_model(ckpt).uses_mask  # a mask-conditioned model's card gives its given-masks figures
-    summary = rep["summary"].set_index("method").loc["shipped (given masks)" if masks else "shipped"]
+    table = rep["summary"].set_index("method")
+    masks = "shipped (given masks)" in table.index  # a mask-conditioned model: its card gives that track's figures
+    summary = table.loc["shipped (given masks)" if masks else "shipped"]
     phantom = {k: [round(float(summary[k]), 3), round(float(summary.get(f"{k}_std", float("nan"))), 3)]
                for k in CARD_COLUMNS if k in summary and summary[k] == summary[k]}
     info = work / "evaluation" / "evaluation_info.json"
