@@ -328,7 +328,7 @@ def run_jobs(jobs: list[Job], model, cache: InferenceCache, checkpoint, margin_m
 
     rows, failures = [], 0
     points_cache: dict[Path, object] = {}
-    warned: set[Path] = set()  # a CT whose pose stage rejected every fit is said once, not per pair
+    warned: set[Path] = set()  # a CT whose pose stage found no plausible surface is said once, not per pair
     for job in bar(jobs, desc=desc, unit="target"):
         t0 = time.perf_counter()
         row = {"source": "reference" if job.source is None else job.source.name, "target": job.target.name}
