@@ -37,6 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--surface-fit", nargs="+", metavar="FIELD=VALUE", action="append", default=None,
                    help="with the given masks, also each mask-conditioned model with this fit of its mesh onto "
                         "the mask (gnnreg.model.surface_fit.SurfaceFit fields, e.g. iterations=5); repeatable")
+    p.add_argument("--phi", nargs="+", metavar="FIELD=VALUE", action="append", default=None,
+                   help="also each model with this interpolator instead of its own, on each track it runs on "
+                        "(gnnreg.registration.phi.Phi fields over the model's own, e.g. smoothing=1); repeatable")
     args = p.parse_args(argv)
 
     from data_modules.config import build_datamodule
@@ -48,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     from gnnreg.registration.affine_icp import AffineICPMethod
     from gnnreg.registration.checkpoint import load_module
     from gnnreg.registration.identity import CentreAlignment
+    from gnnreg.registration.phi import Phi
 
     common = ["--config", str(args.config), "--data.cache_dir", args.cache_dir]
     train = build_datamodule([*common, "--data.root", str(args.train_data)], "validation", "training data")
@@ -65,6 +69,13 @@ def main(argv: list[str] | None = None) -> int:
         module = load_module(ckpt)
         name = args.names[k] if args.names else ckpt.parent.parent.name
         methods.append(module.registration_method(train, name=name))
+        for fields in args.phi or []:
+            other = load_module(ckpt)
+            other.phi = from_fields(Phi, fields, base=module.phi)
+            label = f"{name} Phi {' '.join(fields)}"
+            methods.append(other.registration_method(train, name=label))
+            if getattr(other, "uses_mask", False):
+                methods.append(other.registration_method(train, name=label, use_masks=True))
         if getattr(module, "uses_mask", False):
             methods.append(module.registration_method(train, name=name, use_masks=True))
             for fields in args.surface_fit or []:

@@ -81,9 +81,10 @@ def build(value, default: type, name: str):
     return cls(**dict(value.get("init_args") or {}))
 
 
-def from_fields(cls: type, fields: list[str]):
+def from_fields(cls: type, fields: list[str], base=None):
     """A dataclass part ``cls`` from ``FIELD=VALUE`` strings (values read as YAML, so ``3``,
-    ``true`` and ``[1, 2]`` are a number, a flag and a list); ``ValueError`` names what is wrong."""
+    ``true`` and ``[1, 2]`` are a number, a flag and a list), the other fields from ``base`` (an
+    instance of ``cls``; default ``cls``'s defaults); ``ValueError`` names what is wrong."""
     import yaml
 
     known = [f.name for f in dataclasses.fields(cls) if f.init]
@@ -94,6 +95,6 @@ def from_fields(cls: type, fields: list[str]):
             raise ValueError(f"{item}: expected FIELD=VALUE with FIELD one of {known}")
         kwargs[name] = yaml.safe_load(value)
     try:
-        return cls(**kwargs)
+        return cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
     except (TypeError, ValueError) as err:
         raise ValueError(str(err)) from err

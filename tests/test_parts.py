@@ -94,3 +94,16 @@ def test_a_config_reads_its_bases_first(tmp_path):
     (tmp_path / "a.yaml").write_text("base: c.yaml\n")
     with pytest.raises(ValueError, match="comes back to it"):
         config_chain(tmp_path / "c.yaml")
+
+
+def test_fields_on_the_command_line_override_a_base_part():
+    from gnnreg.parts import from_fields
+
+    base = Phi("thin_plate", 3.0, tangential_weight=0.03, centres=200, inverse_consistent=True)
+    assert from_fields(Phi, ["smoothing=1"], base=base) == Phi("thin_plate", 1.0, 0.03, 200, True)
+    assert from_fields(Phi, ["smoothing=1", "kind=thin_plate"]) == Phi("thin_plate", 1.0)  # defaults otherwise
+    assert from_fields(SurfaceFit, ["stiffness=[3, 1]"]).stiffness == (3.0, 1.0)
+    with pytest.raises(ValueError, match="FIELD one of"):
+        from_fields(Phi, ["smooth=1"], base=base)
+    with pytest.raises(ValueError, match="piecewise linear"):
+        from_fields(Phi, ["kind=piecewise_linear"], base=base)  # the base's smoothing 3 does not fit it

@@ -12,6 +12,11 @@ model:
       init_args:
         iterations: 5
         stiffness: [10.0, 3.0, 1.0]
+    # the fitted vertices lie on the mask's surface, so Phi trusts them more than the base's
+    # (chosen on the validation split's given-mask track)
+    phi:
+      init_args:
+        smoothing: 1.0
 data:
   init_args:
     mask_input:
