@@ -22,6 +22,27 @@ from pathlib import Path
 import numpy as np
 
 
+def corrupt_given(items: list[dict], kinds: list[str], spacing: float, seed: int = 0) -> None:
+    """Replace each item's ``given_mask`` by its corruption with every one of ``kinds``
+    (:class:`data_modules.mask_corruption.MaskInput` with those at probability 1), kept inside the
+    field of view; one generator seeded ``seed`` over the items in order."""
+    import dataclasses
+
+    import torch
+
+    from data_modules.mask_corruption import KINDS, MaskInput
+
+    unknown = sorted(set(kinds) - set(KINDS))
+    if unknown:
+        raise ValueError(f"--corrupt-given: unknown kinds {unknown}; expected some of {KINDS}")
+    draw = MaskInput(**{f.name: float(f.name in kinds) for f in dataclasses.fields(MaskInput)})
+    rng = np.random.default_rng(seed)
+    for it in items:
+        given = it["given_mask"][0].numpy() > 0.5
+        out = draw.corrupt(given, it["image"][0].numpy(), spacing, rng) & (it["fov"][0].numpy() > 0)
+        it["given_mask"] = torch.from_numpy(out.astype(np.float32))[None]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoints", nargs="+", type=Path)
@@ -40,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--phi", nargs="+", metavar="FIELD=VALUE", action="append", default=None,
                    help="also each model with this interpolator instead of its own, on each track it runs on "
                         "(gnnreg.registration.phi.Phi fields over the model's own, e.g. smoothing=1); repeatable")
+    p.add_argument("--corrupt-given", nargs="+", metavar="KIND", default=None,
+                   help="give the given-mask rows each target's mask corrupted by these kinds, each applied once "
+                        "(data_modules.mask_corruption.KINDS, seeded), as a real segmenter errs; the Affine ICP "
+                        "and evaluation masks stay the true ones")
     args = p.parse_args(argv)
 
     from data_modules.config import build_datamodule
@@ -63,6 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     val.setup()
     paths = [q for q in val.samples["train"] if not val._outside_scan(q.name.split("__")[0], q)]
     items = [VertebraDataset(paths, train.preprocess.crop_size, train.preprocess.spacing)[i] for i in range(len(paths))]
+    if args.corrupt_given:
+        corrupt_given(items, args.corrupt_given, train.preprocess.spacing)
+        print(f"given masks corrupted by {', '.join(args.corrupt_given)} (each once, seed 0)")
     ref = train.reference_mesh
     methods, segmenter = [], None
     for k, ckpt in enumerate(args.checkpoints):

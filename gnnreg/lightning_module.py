@@ -289,9 +289,12 @@ class GNNRegModule(L.LightningModule):
                      ref: ReferenceState) -> torch.Tensor:
         """The batch's final meshes (B, V, 3, model frame) fitted (:attr:`surface_fit`) onto the
         given masks' ``surfaces`` (:meth:`PoseStage.given_targets`); an item with no mask keeps its
-        mesh, and vertices where the mask is unknown (``known``) follow the fit of the others."""
+        mesh, and vertices where the mask is unknown (``known``) follow the fit of the others. The
+        fit runs in mm (the model frame scaled by the crop's half extent), where its ``trim_mm``
+        is meant."""
         faces = ref.faces.cpu().numpy()
         edges = ref.edge_index.cpu().numpy().T
+        mm = frames.half_extent_mm(tuple(known.shape[-3:]), float(self.network.spacing_mm))
         fitted = []
         for b, found in enumerate(surfaces):
             verts = meshes[b].detach().double().cpu().numpy()
@@ -299,7 +302,7 @@ class GNNRegModule(L.LightningModule):
                 fitted.append(verts)
                 continue
             inside = _scan_at(known[b, 0] > 0.5, meshes[b]).cpu().numpy()
-            fitted.append(self.surface_fit(verts, faces, edges, found[0], found[1], inside))
+            fitted.append(self.surface_fit(verts * mm, faces, edges, np.asarray(found[0]) * mm, found[1], inside) / mm)
         return torch.as_tensor(np.stack(fitted), dtype=meshes.dtype, device=meshes.device)
 
     @staticmethod

@@ -202,6 +202,35 @@ def test_surface_fit_brings_the_mesh_onto_the_given_mask_and_only_with_a_mask():
     np.testing.assert_allclose(outputs[5][1], outputs[0][1])  # no mask: no fit
 
 
+def test_the_modules_fit_trims_pairs_in_mm_not_in_model_units():
+    """The module fits in mm: with trim_mm 6 a surface 3 mm off pulls a stiff mesh onto it, one
+    whose nearest point is 20 mm off (a gross error of the mask) leaves it where the network put
+    it. In model units (1 = the crop's half extent, 23 mm here) both would be pulled."""
+    import trimesh
+
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.model.reference_state import ReferenceState
+    from gnnreg.model.surface_fit import SurfaceFit
+
+    shape, spacing = (24, 24, 16), 2.0
+    half = (max(shape) - 1) * spacing / 2.0
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=10.0 / half)
+    verts = torch.as_tensor(np.asarray(sphere.vertices), dtype=torch.float32)
+    module = GNNRegModule(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1, alphas=[0.0],
+                          spacing_mm=spacing, input_mode="image+mask",
+                          surface_fit=SurfaceFit(iterations=30, stiffness=(1e4,), trim_mm=6.0)).eval()
+    ref = ReferenceState(verts, torch.as_tensor(np.asarray(sphere.faces)))
+    known = torch.ones((1, 1, *shape))
+    normals = np.asarray(sphere.vertex_normals)
+    moved = {}
+    for shift_mm in (3.0, 40.0):
+        surface = np.asarray(sphere.vertices) + np.array([shift_mm / half, 0.0, 0.0])
+        out = module.fit_to_given(verts[None], [(surface, normals)], known, ref)[0].double().numpy()
+        moved[shift_mm] = (out - verts.double().numpy()).mean(axis=0) * half
+    np.testing.assert_allclose(moved[3.0], [3.0, 0.0, 0.0], atol=0.1)
+    np.testing.assert_allclose(moved[40.0], [0.0, 0.0, 0.0], atol=1e-3)
+
+
 def test_the_cap_a_scan_edge_closes_is_left_out_of_the_pose_stages_targets():
     """A mask the scan cuts is closed by a cap on the scan's edge: neither the given mask's surface
     nor the U-Net's (with the scan's extent known) keeps it; with the whole crop known both keep all."""

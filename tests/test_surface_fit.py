@@ -70,3 +70,16 @@ def test_unknown_vertices_follow_the_known_ones():
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="stiffness"):
         SurfaceFit(iterations=3, stiffness=(0.0,))
+
+
+def test_the_fit_corrects_the_network_by_at_most_about_trim_mm():
+    """Pairs count within trim_mm of the network's own vertices, so a mask 5 mm off (a gross
+    error) cannot walk the mesh there pair by pair; with a trim beyond it the fit follows it."""
+    verts, faces, edges = _sphere()
+    shift = np.array([5.0, 0.0, 0.0])
+    normals = vertex_normals_np(verts, faces)
+    moved = {trim: (SurfaceFit(iterations=30, stiffness=(1e4,), trim_mm=trim)(verts, faces, edges, verts + shift,
+                                                                             normals) - verts).mean(axis=0)
+             for trim in (2.0, 8.0)}
+    np.testing.assert_allclose(moved[8.0], shift, atol=0.05)
+    assert moved[2.0][0] < 2.0, moved

@@ -12,8 +12,10 @@ mesh pairs (surface point ``t``, its closest vertex ``v_j(t)``) and the graph La
 the reference mesh, so the fitted mesh keeps the network's local shape (and so its vertices'
 identity, the correspondence) while its surface becomes the mask's. ``lambda`` steps down
 ``stiffness``. A pair counts only when its two normals agree (no snapping onto the far side of a
-thin process) and it is shorter than ``trim_mm``; vertices where the mask is unknown (outside the
-scan) are moved by the Laplacian term alone, so the reference completes what the scan cut.
+thin process) and its surface point lies within ``trim_mm`` of the network's own vertex, so the fit
+corrects the network by at most about that much and a gross error of the mask (a lost process tip,
+a leak) is left to the network; vertices where the mask is unknown (outside the scan) are moved by
+the Laplacian term alone, so the reference completes what the scan cut.
 """
 
 from __future__ import annotations
@@ -59,7 +61,8 @@ class SurfaceFit:
     Args:
         iterations: closest-point iterations per stiffness step; 0 turns the fit off.
         stiffness: the Laplacian weights ``lambda``, from stiff to supple.
-        trim_mm: pairs longer than this are left out (a gross error of the mask or of the mesh).
+        trim_mm: pairs whose surface point lies farther than this from the network's own vertex are
+            left out (a gross error of the mask, or of the mesh).
         normal_agreement: least cosine between the two normals of a pair.
     """
 
@@ -97,11 +100,14 @@ class SurfaceFit:
         for lam in self.stiffness:
             for _ in range(self.iterations):
                 normals = vertex_normals_np(v, faces)
-                d, idx = tree.query(np.ascontiguousarray(v), k=1)
+                _, idx = tree.query(np.ascontiguousarray(v), k=1)
                 agree = np.einsum("ij,ij->i", normals, surface_normals[idx]) > self.normal_agreement
-                w = (known & (d < self.trim_mm) & agree).astype(np.float64)
-                d_back, j = KDTree(np.ascontiguousarray(v)).query(surface, k=1)
-                u = ((d_back < self.trim_mm) & known[j]
+                # a pair counts within trim_mm of the network's own vertex, not of the moving one,
+                # so that the fit corrects the network by at most that much
+                near = np.linalg.norm(surface[idx] - v0, axis=1) < self.trim_mm
+                w = (known & near & agree).astype(np.float64)
+                _, j = KDTree(np.ascontiguousarray(v)).query(surface, k=1)
+                u = ((np.linalg.norm(surface - v0[j], axis=1) < self.trim_mm) & known[j]
                      & (np.einsum("ij,ij->i", normals[j], surface_normals) > self.normal_agreement)) * balance
                 diag = w + np.bincount(j, weights=u, minlength=n)
                 rhs = w[:, None] * surface[idx] + np.stack(
