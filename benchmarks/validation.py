@@ -23,19 +23,20 @@ import numpy as np
 
 
 def corrupt_given(items: list[dict], kinds: list[str], spacing: float, seed: int = 0) -> None:
-    """Replace each item's ``given_mask`` by its corruption with every one of ``kinds``
-    (:class:`data_modules.mask_corruption.MaskInput` with those at probability 1), kept inside the
-    field of view; one generator seeded ``seed`` over the items in order."""
+    """Replace each item's ``given_mask`` by its corruption (:class:`data_modules.mask_corruption.MaskInput`
+    with each of ``kinds``, ``KIND`` at probability 1 or ``KIND=P`` at P, the others at 0), kept
+    inside the field of view; one generator seeded ``seed`` over the items in order."""
     import dataclasses
 
     import torch
 
     from data_modules.mask_corruption import KINDS, MaskInput
 
-    unknown = sorted(set(kinds) - set(KINDS))
+    chosen = {k.partition("=")[0]: float(k.partition("=")[2] or 1.0) for k in kinds}
+    unknown = sorted(set(chosen) - set(KINDS))
     if unknown:
         raise ValueError(f"--corrupt-given: unknown kinds {unknown}; expected some of {KINDS}")
-    draw = MaskInput(**{f.name: float(f.name in kinds) for f in dataclasses.fields(MaskInput)})
+    draw = MaskInput(**{f.name: chosen.get(f.name, 0.0) for f in dataclasses.fields(MaskInput)})
     rng = np.random.default_rng(seed)
     for it in items:
         given = it["given_mask"][0].numpy() > 0.5
@@ -62,9 +63,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="also each model with this interpolator instead of its own, on each track it runs on "
                         "(gnnreg.registration.phi.Phi fields over the model's own, e.g. smoothing=1); repeatable")
     p.add_argument("--corrupt-given", nargs="+", metavar="KIND", default=None,
-                   help="give the given-mask rows each target's mask corrupted by these kinds, each applied once "
-                        "(data_modules.mask_corruption.KINDS, seeded), as a real segmenter errs; the Affine ICP "
-                        "and evaluation masks stay the true ones")
+                   help="give the given-mask rows each target's mask corrupted as a real segmenter errs: each KIND "
+                        "(data_modules.mask_corruption.KINDS) applied once, or KIND=P with probability P (seeded); "
+                        "the Affine ICP and evaluation masks stay the true ones")
     args = p.parse_args(argv)
 
     from data_modules.config import build_datamodule
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     items = [VertebraDataset(paths, train.preprocess.crop_size, train.preprocess.spacing)[i] for i in range(len(paths))]
     if args.corrupt_given:
         corrupt_given(items, args.corrupt_given, train.preprocess.spacing)
-        print(f"given masks corrupted by {', '.join(args.corrupt_given)} (each once, seed 0)")
+        print(f"given masks corrupted by {', '.join(args.corrupt_given)} (seed 0; a kind without =P: every mask)")
     ref = train.reference_mesh
     methods, segmenter = [], None
     for k, ckpt in enumerate(args.checkpoints):

@@ -7,11 +7,13 @@ model:
       init_args:
         input_mode: image+mask
     # with a given mask, the network's mesh is then fitted onto that mask's surface
-    # (gnnreg.model.surface_fit; off: iterations 0)
+    # (gnnreg.model.surface_fit; off: iterations 0), by up to trim_mm from the network's mesh:
+    # on real vertebrae the phantom-trained network is that far off (chosen on the real CTs)
     surface_fit:
       init_args:
         iterations: 5
         stiffness: [10.0, 3.0, 1.0]
+        trim_mm: 15.0
     # the fitted vertices lie on the mask's surface, so Phi trusts them more than the base's
     # (chosen on the validation split's given-mask track)
     phi:
