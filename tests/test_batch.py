@@ -67,6 +67,11 @@ def test_the_cache_computes_each_content_once_and_a_changed_file_again(smoke_che
     changed = again.get(spec)
     assert not changed.cached and again.computed == 1
     assert np.abs(changed.seg.verts_world - first.seg.verts_world).max() > 1.0
+    # another fit onto the given mask (--no-fit, a new setting) is another model: not the cached result
+    from gnnreg.model.surface_fit import SurfaceFit
+
+    model.module.surface_fit = SurfaceFit(iterations=5)
+    assert InferenceCache(model, folder=tmp_path / "cache").key(spec) != again.key(spec)
 
 
 def test_one_source_onto_a_list_with_a_broken_target(smoke_checkpoint, phantom_root, tmp_path, capsys):

@@ -85,3 +85,27 @@ def test_a_ct_without_a_plausible_vertebra_is_warned_about(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("so the correspondence is unreliable") == 1
     assert "air.nii.gz" in err and "give the vertebra's label map" in err
+
+
+@pytest.mark.skipif(not MASKS_CHECKPOINT.is_file(), reason="no mask-conditioned model")
+def test_no_fit_keeps_the_networks_mesh_with_a_given_mask(tmp_path):
+    """--no-fit: the mask-conditioned model still reads the mask, but its mesh is not fitted onto
+    the mask's surface (the fit moves it by millimetres on this phantom)."""
+    import numpy as np
+    import trimesh
+
+    from data_modules.io import save_nifti
+    from data_modules.phantoms import make_phantom
+    from gnnreg.cli.transfer import cmd_segment
+
+    case = make_phantom(5, 2.0)
+    save_nifti(case.image, case.affine, tmp_path / "ct.nii.gz")
+    save_nifti(case.labels, case.affine, tmp_path / "lab.nii.gz")
+    where = ["--image", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "lab.nii.gz"), "--vertebra", "L3"]
+    meshes = {}
+    for extra in ([], ["--no-fit"]):
+        out = tmp_path / ("plain" if extra else "fit")
+        assert cmd_segment([*where, "--out", str(out), *extra]) == 0
+        meshes[bool(extra)] = np.asarray(trimesh.load(out / "ct_mesh.ply", process=False).vertices)
+    moved = np.linalg.norm(meshes[True] - meshes[False], axis=1)
+    assert moved.mean() > 0.2 and moved.max() < 15.0 + 1.0, (moved.mean(), moved.max())

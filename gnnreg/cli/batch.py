@@ -42,6 +42,9 @@ __all__ = ["MAX_STATUS", "CTSpec", "InferenceCache", "carry", "cmd_correspond", 
 
 #: the largest exit status a batch returns (the number of failures, capped)
 MAX_STATUS = 100
+#: part of every inference cache key: raised when the same checkpoint and settings segment
+#: differently (2: the fit onto a given mask runs in mm)
+CACHE_VERSION = 2
 SUMMARY_COLUMNS = ("source", "target", "status", "points", "mean_shift_mm", "outside_hull", "outside_image",
                    "seconds", "output", "qc", "error")
 
@@ -174,8 +177,12 @@ class InferenceCache:
         self.model, self.label_names = model, label_names
         self.use_masks = bool(use_masks) and model.uses_mask
         self.folder = None if folder is None else Path(folder)
+        from gnnreg.parts import spec
+
         config = json.dumps(dataclasses.asdict(model.config), sort_keys=True, default=str)
-        self.model_id = hashlib.sha256(f"{file_digest(model.checkpoint)}|{config}".encode()).hexdigest()
+        fit = json.dumps(spec(model.module.surface_fit), sort_keys=True, default=str)
+        self.model_id = hashlib.sha256(
+            f"{CACHE_VERSION}|{file_digest(model.checkpoint)}|{config}|{fit}".encode()).hexdigest()
         self.memory: dict[str, object] = {}
         self.computed = 0
         self._digests: dict[tuple, str] = {}

@@ -47,6 +47,9 @@ def _model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--no-mask", action="store_true",
                    help="image only: do not give a mask-conditioned model the label map's vertebra mask")
+    p.add_argument("--no-fit", action="store_true",
+                   help="with a given mask, keep the network's mesh instead of fitting it onto the mask's surface "
+                        "(for masks you trust less than the model: the fit follows a mask's errors)")
 
 
 def _load_model(args, labelled: bool = False):
@@ -59,8 +62,13 @@ def _load_model(args, labelled: bool = False):
     if not args.checkpoint.is_file():
         raise FileNotFoundError(f"{args.checkpoint}: checkpoint not found")
 
-    return load_model(args.checkpoint, hu_window=args.hu_window, image_order=args.image_order,
-                      hu_offset=args.hu_offset, device=args.device)
+    model = load_model(args.checkpoint, hu_window=args.hu_window, image_order=args.image_order,
+                       hu_offset=args.hu_offset, device=args.device)
+    if getattr(args, "no_fit", False):
+        from gnnreg.model.surface_fit import SurfaceFit
+
+        model.module.surface_fit = SurfaceFit(iterations=0)
+    return model
 
 
 def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str | None, label_names: str,
