@@ -151,25 +151,20 @@ class PoseStage(Part):
         affine = torch.as_tensor(np.stack(poses), dtype=reference_model.dtype, device=reference_model.device)
         return PoseResult(affine, fits)
 
-    def given_targets(self, mask: torch.Tensor, known: torch.Tensor, fallback: list | None = None) -> list:
+    def given_targets(self, mask: torch.Tensor, known: torch.Tensor) -> list:
         """The given masks' surfaces for a batch (B, 1, D, H, W each): per item the surface of
-        ``mask`` where the mask is known, or ``fallback[b]`` (the U-Net's) where no mask is
-        given. Vertices outside the known region or on its edge (the cap that closes a mask cut
-        by the field of view) are left out: they are not the vertebra's surface."""
+        ``mask`` where the mask is known, or ``None`` where no mask is given (or too little of it
+        is known). Vertices outside the known region or on its edge (the cap that closes a mask
+        cut by the field of view) are left out: they are not the vertebra's surface."""
         masks = mask.detach().float().cpu().numpy()
         knowns = known.detach().float().cpu().numpy() > 0.5
         out = []
         for b in range(len(masks)):
             inside = knowns[b, 0]
-            if inside.sum() < 8 or (masks[b, 0] * inside).sum() < 8:
-                out.append(None if fallback is None else fallback[b])
-                continue
-            found = surface_from_logits(np.where(inside, masks[b, 0], 0.0) - 0.5, self.crop_size, self.spacing)
-            if found is None:
-                out.append(None if fallback is None else fallback[b])
-                continue
-            found = _in_known(found, inside)
-            out.append(found if found is not None else (None if fallback is None else fallback[b]))
+            found = None
+            if inside.sum() >= 8 and (masks[b, 0] * inside).sum() >= 8:
+                found = surface_from_logits(np.where(inside, masks[b, 0], 0.0) - 0.5, self.crop_size, self.spacing)
+            out.append(None if found is None else _in_known(found, inside))
         return out
 
     def predicted_targets(self, seg_logits: torch.Tensor, known: torch.Tensor | None = None) -> list:

@@ -13,9 +13,10 @@ the reference mesh, so the fitted mesh keeps the network's local shape (and so i
 identity, the correspondence) while its surface becomes the mask's. ``lambda`` steps down
 ``stiffness``. A pair counts only when its two normals agree (no snapping onto the far side of a
 thin process) and its surface point lies within ``trim_mm`` of the network's own vertex, so the fit
-corrects the network by at most about that much and a mask error farther than that from the
-network's mesh is left to the network (a closer one is followed: the fit trusts the mask); vertices where the mask is unknown (outside the scan) are moved by
-the Laplacian term alone, so the reference completes what the scan cut.
+corrects the network by at most about that much: a mask error farther than that from the network's
+mesh is left to the network, a closer one is followed (the fit trusts the mask). Vertices where the
+mask is unknown (outside the scan) are moved by the Laplacian term alone, so the reference
+completes what the scan cut.
 """
 
 from __future__ import annotations
