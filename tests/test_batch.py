@@ -140,3 +140,23 @@ def test_a_bad_source_is_one_error_before_any_target(smoke_checkpoint, phantom_r
     err = capsys.readouterr().err.strip().splitlines()
     assert status == 2 and err[-1].startswith(f"error: {far}: 1 point(s) lie outside the source image")
     assert not (tmp_path / "out").exists()
+
+
+def test_a_ct_without_a_plausible_surface_is_warned_about_once_per_batch(capsys):
+    """The batch commands say a CT's pose warning once, however many pairs it is in; one command
+    on one pair says each side's."""
+    from gnnreg.cli.options import _warn_pose
+    from gnnreg.registration.inference import Segmentation
+
+    def seg(stage):
+        return Segmentation(np.zeros((4, 3)), np.zeros((1, 3), np.int64), None, np.zeros(3), np.eye(4),
+                            np.zeros((2, 2, 2)), pose_stage=stage)
+
+    bad, good = seg("none"), seg("similarity")
+    said: set = set()
+    for _ in range(3):
+        _warn_pose([("air.nii.gz", bad), ("ct.nii.gz", good), ("none.nii.gz", None)], said)
+    err = capsys.readouterr().err
+    assert err.count("warning: air.nii.gz") == 1 and "ct.nii.gz" not in err and said == {"air.nii.gz"}
+    _warn_pose([("air.nii.gz", bad), ("air.nii.gz", bad)])
+    assert capsys.readouterr().err.count("warning: air.nii.gz") == 2

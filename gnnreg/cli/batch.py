@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from gnnreg.atomic import atomic_write
+from gnnreg.cli.options import _warn_pose
 
 __all__ = ["MAX_STATUS", "CTSpec", "InferenceCache", "carry", "cmd_correspond", "is_list", "read_list",
            "transfer_many"]
@@ -348,11 +349,8 @@ def run_jobs(jobs: list[Job], model, cache: InferenceCache, checkpoint, margin_m
                 src = cache.get(job.source)
                 _check_inside(points, src.volume, job.points_path, job.source.image)
             tgt = cache.get(job.target)
-            for spec, entry in ((job.target, tgt), (job.source, src)):
-                warning = None if entry is None else entry.seg.pose_warning(spec.image)
-                if warning and spec.image not in warned:
-                    warned.add(spec.image)
-                    print(warning, file=sys.stderr, flush=True)
+            _warn_pose([(spec.image, entry.seg) for spec, entry in ((job.target, tgt), (job.source, src))
+                        if entry is not None], warned)
             moved, flags = carry(points.points, model, tgt.volume, tgt.seg, None if src is None else src.seg,
                                  margin_mm)
             summary = transfer_summary(str(job.source.image) if src else "reference", str(job.target.image),

@@ -5,6 +5,7 @@ or a centre, and the inference cache's options."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +104,19 @@ def _locate(image: Path, labels: Path | None, vertebra: str | None, centre: str 
     check_pair(volume, label_map)
     found = locate_vertebra(label_map, vertebra, label_names, model.config.crop_centre, model.vertebra_extent())
     return volume, found.centre, f"{vertebra} of {labels.name}", found.mask
+
+
+def _warn_pose(sides, said: set | None = None) -> None:
+    """Print on stderr the pose warning (:meth:`Segmentation.pose_warning`) of each (image,
+    segmentation or None) of ``sides``; with ``said`` (the images already warned about, updated)
+    once per image."""
+    for image, seg in sides:
+        if seg is None or (said is not None and image in said):
+            continue
+        if warning := seg.pose_warning(image):
+            if said is not None:
+                said.add(image)
+            print(warning, file=sys.stderr, flush=True)
 
 
 def _mode_line(seg, mask, args) -> str:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gnnreg.cli.options import _centre, _fmt, _glue, _load_model, _locate, _mode_line, _model_options, _stem  # noqa: F401
+from gnnreg.cli.options import _centre, _fmt, _glue, _load_model, _locate, _mode_line, _model_options, _stem, _warn_pose  # noqa: F401
 
 TOOLS = {
     "segment": "segment one vertebra of a CT with a trained model: mask on the CT's grid and labelled mesh",
@@ -80,8 +80,7 @@ def cmd_segment(argv: list[str]) -> int:
     print(f"  mesh: {len(seg.verts_world)} vertices, centroid {_fmt(seg.verts_world.mean(axis=0))}")
     if seg.pose:
         print(f"  {seg.pose}")
-    if warning := seg.pose_warning(args.image):
-        print(warning, file=sys.stderr)
+    _warn_pose([(args.image, seg)])
     print(f"  mask: {int(mask.sum())} voxels ({mask.sum() * voxel_ml:.1f} ml) on the image grid {volume.array.shape}")
     print(f"  wrote {mask_path} and {mesh_path}")
     return 0
@@ -181,9 +180,7 @@ def cmd_transfer(argv: list[str]) -> int:
     for side, text in poses.items():
         if text:
             print(f"  {side} {text}")
-    for image, seg in ((args.target, target), (args.source, source)):
-        if seg is not None and (warning := seg.pose_warning(image)):
-            print(warning, file=sys.stderr)
+    _warn_pose([(args.target, target), (args.source, source)])
     for key, flag in flags.items():
         if flag.any():
             names = ", ".join(points.names[i] for i in np.flatnonzero(flag))
