@@ -44,7 +44,7 @@ __all__ = ["MAX_STATUS", "CTSpec", "InferenceCache", "carry", "cmd_correspond", 
 #: the largest exit status a batch returns (the number of failures, capped)
 MAX_STATUS = 100
 #: part of every inference cache key: raised when the same checkpoint and settings segment
-#: differently (2: the fit onto a given mask runs in mm)
+#: differently (the CHANGELOG says when and why)
 CACHE_VERSION = 2
 SUMMARY_COLUMNS = ("source", "target", "status", "points", "mean_shift_mm", "outside_hull", "outside_image",
                    "seconds", "output", "qc", "error")
