@@ -272,9 +272,11 @@ class GNNRegModule(L.LightningModule):
                 if batch is not None and self.training and self.pose_stage.target == "gt":
                     result.append(self.pose_stage.ground_truth_poses(ref, batch))
                 else:
-                    targets = self.pose_stage.predicted_targets(logits, known=fov)
-                    if given is not None:  # the given mask's surface where there is one, the U-Net's elsewhere
-                        targets = [g if g is not None else t for g, t in zip(given_surfaces(), targets, strict=True)]
+                    # the given mask's surface where there is one, the U-Net's elsewhere (made only there)
+                    targets = given_surfaces() if given is not None else [None] * len(logits)
+                    if any(t is None for t in targets):
+                        predicted = self.pose_stage.predicted_targets(logits, known=fov)
+                        targets = [t if t is not None else p for t, p in zip(targets, predicted, strict=True)]
                     result.append(self.pose_stage(verts, targets))
                 return result[-1].affine
 
