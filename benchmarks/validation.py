@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--niftyreg", action="store_true")
     p.add_argument("--fov-cut-mm", type=float, default=None,
                    help="also every target as a scan this wide left-right would give it (the Ours rows only)")
+    p.add_argument("--scan-end-mm", type=float, default=None,
+                   help="also every target as a scan ending this far above the crop centre would give it (a "
+                        "cranio-caudal cut; the Ours rows only)")
     p.add_argument("--surface-fit", nargs="+", metavar="FIELD=VALUE", action="append", default=None,
                    help="with the given masks, also each mask-conditioned model with this fit of its mesh onto "
                         "the mask (gnnreg.model.surface_fit.SurfaceFit fields, e.g. iterations=5); repeatable")
@@ -70,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from data_modules.config import build_datamodule
     from data_modules.dataset import VertebraDataset
+    from data_modules.field_of_view import left_right_field_of_view, scan_end_field_of_view, with_field_of_view
     from gnnreg.evaluation.protocol import Reference, evaluate
     from gnnreg.evaluation.report import summary
     from gnnreg.model.surface_fit import SurfaceFit
@@ -130,22 +134,26 @@ def main(argv: list[str] | None = None) -> int:
                                   if c.startswith(("tre", "landmark")) or c in ("Dice", "ASSD")]
     print(f"validation: {len(items)} vertebrae of {args.val_data}, {args.n_pairs} ordered pairs")
     print(table[[c for c in cols if c in table.columns]].to_markdown(index=False, floatfmt=".2f"))
+    cuts = []
     if args.fov_cut_mm:
-        from data_modules.mask_corruption import left_right_field_of_view, with_field_of_view
-
-        fov = left_right_field_of_view(crop, spacing, args.fov_cut_mm)
+        cuts.append((f"cut to a {args.fov_cut_mm:g} mm left-right field of view",
+                     left_right_field_of_view(crop, spacing, args.fov_cut_mm)))
+    if args.scan_end_mm is not None:
+        cuts.append((f"with the scan ending {args.scan_end_mm:g} mm above the crop centre",
+                     scan_end_field_of_view(crop, spacing, args.scan_end_mm)))
+    for title, fov in cuts:
         cut_items = [with_field_of_view(it, fov) for it in items]
         from gnnreg.registration.ours import GNNRegMethod
 
         ours = [m for m in methods if isinstance(m, GNNRegMethod)]
         for m in ours:
-            m._cache.clear()  # the deformed meshes of the uncut crops, and their Phi bases
+            m._cache.clear()  # the deformed meshes of other crops, and their Phi bases
             m._bases = {k: v for k, v in m._bases.items() if k == "landmarks"}
         cut = evaluate(ours, cut_items, Reference(np.asarray(ref.verts, np.float64), ref.subregion, ref.targets),
                        n_pairs=args.n_pairs, seed=0, landmarks=landmarks, progress=False,
                        reference_landmarks=train.landmarks(ref.case, ref.vertebra))
         ct = summary(cut)
-        print(f"\nthe same targets cut to a {args.fov_cut_mm:g} mm left-right field of view:")
+        print(f"\nthe same targets {title}:")
         print(ct[[c for c in cols if c in ct.columns]].to_markdown(index=False, floatfmt=".2f"))
     return 0
 

@@ -52,4 +52,8 @@ data:
     margin: 2
     reference_vertices: 1500
     split: {train: 0.7, val: 0.1, test: 0.2}
+    # scans that stop short of the vertebra (data_modules.field_of_view): a third of the training
+    # crops cut left-right or where the scan's range ends above or below (chosen on the validation
+    # split's cut targets and the real CTs)
+    fov_cut: {probability: 0.3, cranio_caudal: 0.5}
     num_workers: 0

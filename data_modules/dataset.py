@@ -12,6 +12,7 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from data_modules.cache import load_sample
+from data_modules.field_of_view import FieldOfViewCut, with_field_of_view
 from data_modules.intensity import BoneContrast
 from data_modules.mask_corruption import MaskInput
 from data_modules.preprocess import VertebraSample
@@ -93,7 +94,7 @@ class VertebraDataset(torch.utils.data.Dataset):
     def __init__(self, paths: list[Path], crop_size, spacing: float, train: bool = False, seed: int = 0,
                  rotation_deg: float = 0.0, scale: float = 0.0, in_memory: bool = True,
                  mask_input: MaskInput | None = None, bone_contrast: BoneContrast | None = None,
-                 hu_window: tuple[float, float] = (-1000.0, 2000.0)):
+                 fov_cut: FieldOfViewCut | None = None, hu_window: tuple[float, float] = (-1000.0, 2000.0)):
         self.paths = list(paths)
         self.crop_size = tuple(int(c) for c in crop_size)
         self.spacing = float(spacing)
@@ -108,6 +109,8 @@ class VertebraDataset(torch.utils.data.Dataset):
         self.mask_input = mask_input
         #: training crops' random bone contrast (None: the images as prepared), over ``hu_window``
         self.bone_contrast = bone_contrast
+        #: training crops' field-of-view cuts (None: the crops as their scans hold them)
+        self.fov_cut = fov_cut
         self.hu_window = tuple(float(h) for h in hu_window)
 
     def __len__(self) -> int:
@@ -135,9 +138,13 @@ class VertebraDataset(torch.utils.data.Dataset):
         item = crop_item(s, self.crop_size, self.spacing, offset=offset, augment=augment)
         if self.bone_contrast is not None:
             item["image"] = torch.from_numpy(self.bone_contrast(item["image"][0].numpy(), self.hu_window, rng))[None]
+        if self.fov_cut is not None:
+            fov = self.fov_cut.draw(self.crop_size, self.spacing, rng)
+            if fov is not None:
+                item = with_field_of_view(item, fov)
         if self.mask_input is not None:
             drawn = self.mask_input.draw(item["image"][0].numpy(), item["mask"][0].numpy() > 0.5,
-                                         item["scan"][0].numpy() > 0.5, self.spacing, rng)
+                                         item["fov"][0].numpy() > 0.5, self.spacing, rng)
             item.update({key: torch.from_numpy(value)[None] for key, value in drawn.items()})
         return item
 

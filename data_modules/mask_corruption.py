@@ -11,9 +11,11 @@ boolean mask (R, A, S voxel axes, isotropic ``spacing`` mm, as :mod:`data_module
 * :func:`leak` -- leakage into the bone next to the mask above or below it (the neighbour vertebra
   or the disc's endplate), grown through bright voxels of the CT;
 * :func:`punch_holes` -- small holes inside;
-* :func:`coarsen` -- the mask of a coarser scan (a few millimetres) brought to the crop's grid;
-* :func:`cut_field_of_view` -- a scan that stops short of the vertebra on one or more sides (the
-  field of view, which also blanks the CT there).
+* :func:`coarsen` -- the mask of a coarser scan (a few millimetres) brought to the crop's grid.
+
+A scan that stops short of the vertebra (the field of view) is not a mask error: it cuts the CT
+too, for any model, and is drawn before the mask (:mod:`data_modules.field_of_view`); outside it
+the mask is unknown.
 
 :class:`MaskInput` draws which of them happen to one training crop, and whether the mask (or the
 CT) is withheld altogether (dropout), so that one checkpoint serves image-only, image+mask and
@@ -139,42 +141,6 @@ def coarsen(mask: np.ndarray, rng: np.random.Generator, spacing: float, resoluti
     return out if out.any() else mask
 
 
-def cut_field_of_view(shape, rng: np.random.Generator, spacing: float, keep_mm: tuple = (25.0, 50.0),
-                      side_probability: float = 0.6) -> np.ndarray:
-    """A field of view (uint8, 1 inside the scan) that stops short of the crop: left and right
-    (axis 0, the narrow left-right field of view of many spine scans) each with
-    ``side_probability``, at ``keep_mm`` from the crop centre; at least one side is cut."""
-    shape = tuple(int(s) for s in shape)
-    fov = np.ones(shape, dtype=np.uint8)
-    x = (np.arange(shape[0]) - (shape[0] - 1) / 2.0) * spacing
-    sides = [s for s in (-1, 1) if rng.random() < side_probability] or [int(rng.choice([-1, 1]))]
-    for side in sides:
-        fov[(side * x) > rng.uniform(*keep_mm)] = 0
-    return fov
-
-
-def left_right_field_of_view(shape, spacing: float, width_mm: float, centre_mm: float = 0.0) -> np.ndarray:
-    """A field of view (uint8) ``width_mm`` wide left-right (axis 0) centred ``centre_mm`` from the
-    crop centre: a scan that stops at the transverse processes."""
-    x = (np.arange(int(shape[0])) - (int(shape[0]) - 1) / 2.0) * spacing - centre_mm
-    fov = np.zeros(tuple(int(s) for s in shape), dtype=np.uint8)
-    fov[np.abs(x) <= width_mm / 2.0] = 1
-    return fov
-
-
-def with_field_of_view(item: dict, fov: np.ndarray) -> dict:
-    """A crop (:func:`data_modules.dataset.crop_item`) as a scan limited to ``fov`` would give it:
-    the CT blanked and the given mask unknown outside it; the ground truth is kept (a phantom's
-    truth is known everywhere)."""
-    import torch
-
-    keep = torch.from_numpy(np.asarray(fov, np.float32))[None] * item["fov"]
-    out = dict(item)
-    out["image"] = item["image"] * keep
-    out["fov"], out["mask_known"], out["given_mask"] = keep, item["mask_known"] * keep, item["given_mask"] * keep
-    return out
-
-
 @dataclass(frozen=True)
 class MaskInput:
     """How training crops' mask inputs are drawn (the data module's ``mask_input``).
@@ -182,13 +148,11 @@ class MaskInput:
     Args:
         dropout: probability that no mask is given (the image-only case).
         image_dropout: probability that no CT is given, with a mask (the mask-only case).
-        fov_cut: probability of a field-of-view cut (:func:`cut_field_of_view`).
         coarsen, jitter, erode_dilate, lose_tip, leak, holes: probability of each corruption.
     """
 
     dropout: float = 0.3
     image_dropout: float = 0.1
-    fov_cut: float = 0.2
     coarsen: float = 0.4
     jitter: float = 0.5
     erode_dilate: float = 0.3
@@ -224,13 +188,12 @@ class MaskInput:
     def draw(self, image: np.ndarray, mask: np.ndarray, scan: np.ndarray, spacing: float,
              rng: np.random.Generator) -> dict[str, np.ndarray]:
         """The network's input parts of one training crop (float32 arrays of the crop's shape):
-        ``image`` (blanked outside a field-of-view cut), ``fov``, ``given_mask`` and ``mask_known``.
+        ``image`` (blank outside the field of view), ``fov``, ``given_mask`` and ``mask_known``.
         A withheld mask (``dropout``) has zero mask and known channels; a withheld CT
         (``image_dropout``, only with a mask) zero image and field-of-view channels. ``scan`` is
-        where the source scan holds the crop."""
+        where the crop's scan holds it (its field of view, cut or not:
+        :mod:`data_modules.field_of_view`)."""
         fov = np.asarray(scan, dtype=np.float32)
-        if rng.random() < self.fov_cut:
-            fov = fov * cut_field_of_view(fov.shape, rng, spacing)
         drop_mask = rng.random() < self.dropout
         drop_image = not drop_mask and rng.random() < self.image_dropout
         zeros = np.zeros_like(fov)

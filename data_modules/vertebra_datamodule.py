@@ -16,6 +16,7 @@ import torch
 from data_modules.cache import SampleCache, case_key, digest, load_sample
 from data_modules.dataset import VertebraDataset, collate, crop_item
 from data_modules.errors import DataError
+from data_modules.field_of_view import FieldOfViewCut
 from data_modules.intensity import BoneContrast
 from data_modules.mask_corruption import MaskInput
 from data_modules.preprocess import SKIP_WARNING, PreprocessConfig, cut_warning, prepare_case
@@ -29,6 +30,16 @@ log = logging.getLogger(__name__)
 
 #: how the reference vertebra is chosen when no ``reference_case`` is given
 REFERENCE_CHOICES = ("random", "medoid")
+
+
+def _moved_fov_cut(mask_input: dict) -> dict:
+    """``mask_input`` as :class:`MaskInput` takes it; its former ``fov_cut`` (a field of view cuts
+    the CT for any model, not only the mask) is refused with where it went."""
+    if "fov_cut" in mask_input:
+        raise ValueError(f"data.mask_input.fov_cut: the field-of-view cut moved to data.fov_cut "
+                         f"(data_modules.field_of_view.FieldOfViewCut), e.g. fov_cut: {{probability: "
+                         f"{mask_input['fov_cut']}}}; remove it from mask_input")
+    return mask_input
 
 
 class VertebraDataModule(L.LightningDataModule):
@@ -67,8 +78,11 @@ class VertebraDataModule(L.LightningDataModule):
             image, skipped beyond it (0: every cut vertebra is skipped).
         mask_input: how training crops give a mask-conditioned model (``input_mode: image+mask``)
             its mask: the probabilities of :class:`data_modules.mask_corruption.MaskInput` (dropout,
-            the corruptions of real segmenters, field-of-view cuts); ``None`` gives the ground
-            truth unchanged (and an image-only model ignores it).
+            the corruptions of real segmenters); ``None`` gives the ground truth unchanged (and
+            an image-only model ignores it).
+        fov_cut: training crops cut by a field of view, left-right or above and below, the CT
+            blanked and the mask unknown beyond it (the arguments of
+            :class:`data_modules.field_of_view.FieldOfViewCut`); ``None``: uncut.
         bone_contrast: a random bone contrast of training crops (the arguments of
             :class:`data_modules.intensity.BoneContrast`, ``{}`` for its defaults); ``None``: the
             images as prepared.
@@ -104,6 +118,7 @@ class VertebraDataModule(L.LightningDataModule):
         mask_input: dict | None = None,
         max_outside_fraction: float = 0.35,
         bone_contrast: dict | None = None,
+        fov_cut: dict | None = None,
     ):
         super().__init__()
         self.root = Path(root)
@@ -131,7 +146,8 @@ class VertebraDataModule(L.LightningDataModule):
         self.augment_rotation_deg = float(augment_rotation_deg)
         self.augment_scale = float(augment_scale)
         self.reference_pool_enabled = bool(reference_pool)
-        self.mask_input = None if mask_input is None else MaskInput(**mask_input)
+        self.mask_input = None if mask_input is None else MaskInput(**_moved_fov_cut(mask_input))
+        self.fov_cut = None if fov_cut is None else FieldOfViewCut(**fov_cut)
         self.bone_contrast = None if bone_contrast is None else BoneContrast(**bone_contrast)
         self.samples: dict[str, list[Path]] = {}
         self.splits: dict[str, list[str]] = {}
@@ -275,7 +291,8 @@ class VertebraDataModule(L.LightningDataModule):
             self.samples.get(split, []), self.preprocess.crop_size, self.preprocess.spacing, train=train,
             seed=self.seed, rotation_deg=self.augment_rotation_deg if train else 0.0,
             scale=self.augment_scale if train else 0.0, mask_input=self.mask_input if train else None,
-            bone_contrast=self.bone_contrast if train else None, hu_window=self.preprocess.hu_window)
+            bone_contrast=self.bone_contrast if train else None, fov_cut=self.fov_cut if train else None,
+            hu_window=self.preprocess.hu_window)
 
     def _loader(self, split: str, train: bool) -> torch.utils.data.DataLoader:
         return torch.utils.data.DataLoader(

@@ -1,5 +1,5 @@
 """The mask-conditioned model's input: the corruptions of real segmenters (each kind, seeded),
-field-of-view cuts, dropout, the assembled channels, and the model's image-only result without a mask."""
+dropout within a field of view, the assembled channels, and the model's image-only result without a mask."""
 
 from __future__ import annotations
 
@@ -70,31 +70,25 @@ def test_each_corruption_is_seeded_and_does_what_it_says():
     assert (mask & ~holed).sum() == (ndimage.binary_erosion(mask) & ~holed).sum()  # never the boundary layer
 
 
-def test_field_of_view_cut_blanks_one_side_or_both():
-    spacing = 2.0
-    for seed in range(6):
-        fov = mc.cut_field_of_view((40, 20, 10), rng(seed), spacing, keep_mm=(20.0, 30.0))
-        x = (np.arange(40) - 19.5) * spacing
-        cut = x[fov[:, 0, 0] == 0]
-        assert cut.size > 0 and (np.abs(cut) > 20.0).all()  # only beyond the kept half-width
-        assert (fov.min(axis=(1, 2)) == fov.max(axis=(1, 2))).all()  # planes across left-right
+def test_mask_input_probabilities_are_checked():
     with pytest.raises(ValueError, match="probability"):
         mc.MaskInput(dropout=1.5)
 
 
 def test_draw_drops_masks_and_images_at_their_rates():
     mask, image = vertebra_like()
-    spec = mc.MaskInput(dropout=0.3, image_dropout=0.2, fov_cut=0.5)
+    spec = mc.MaskInput(dropout=0.3, image_dropout=0.2)
     scan = np.ones(mask.shape, np.float32)
-    draws = [spec.draw(image, mask, scan, 3.0, rng(s)) for s in range(200)]  # 3 mm: every cut falls inside
+    scan[:8] = 0  # a field of view that stops short of the crop on the right
+    draws = [spec.draw(image, mask, scan, 3.0, rng(s)) for s in range(200)]
     no_mask = np.mean([d["mask_known"].max() == 0 for d in draws])
     no_image = np.mean([d["fov"].max() == 0 for d in draws])
-    cut = np.mean([0 < d["fov"].mean() < 1 for d in draws])
-    assert 0.2 < no_mask < 0.4 and 0.08 < no_image < 0.25 and 0.3 < cut < 0.5  # cut: 0.5 of the imaged
+    assert 0.2 < no_mask < 0.4 and 0.08 < no_image < 0.25
     for d in draws:
         assert not (d["given_mask"] > d["mask_known"]).any()  # no mask evidence where nothing is known
         assert not (np.abs(d["image"]) * (1 - d["fov"])).any()  # no CT outside its field of view
         assert d["mask_known"].max() > 0 or d["fov"].max() > 0  # never both withheld
+        assert not d["mask_known"][:8].any() and not d["fov"][:8].any()  # beyond the scan: unknown
     np.testing.assert_array_equal(spec.draw(image, mask, scan, 2.0, rng(9))["given_mask"],
                                   spec.draw(image, mask, scan, 2.0, rng(9))["given_mask"])
 

@@ -24,7 +24,6 @@ data:
     mask_input:
       dropout: 0.3
       image_dropout: 0.1
-      fov_cut: 0.2
       coarsen: 0.4
       jitter: 0.5
       erode_dilate: 0.3
