@@ -190,3 +190,33 @@ def test_bad_arguments_are_named():
         PiecewiseLinearInterpolator(src, src[:3])
     with pytest.raises(ValueError, match="points: expected an"):
         PiecewiseLinearInterpolator(src, src)(np.zeros((2, 2)))
+
+
+def test_a_unet_mask_on_no_bone_is_warned_about_even_when_a_pose_fits():
+    """Image only, a U-Net may draw a shape on air or fat that some pose stage fits; the median CT
+    value under its mask (where the scan holds it) then says there is no bone there."""
+    from gnnreg.registration.inference import BONE_EVIDENCE_HU, Segmentation, mask_hu
+
+    window = (-1000.0, 2000.0)
+    image = np.full((6, 6, 6), 0.0, np.float32)  # -1000 HU
+    image[:3] = (300.0 + 1000.0) / 3000.0  # bone on one half
+    fov = np.ones_like(image)
+    logits = np.full(image.shape, -1.0)
+    logits[1:5] = 1.0  # two slabs on bone, two on air: the median is between
+    assert mask_hu({"image": image, "fov": fov}, logits, window) == pytest.approx(-350.0, abs=1e-3)
+    fov[3:] = 0  # the air half outside the scan does not count
+    assert mask_hu({"image": image, "fov": fov}, logits, window) == pytest.approx(300.0, abs=1e-3)
+    assert np.isnan(mask_hu({"fov": fov}, logits, window))  # no CT (mask only)
+    assert np.isnan(mask_hu({"image": image, "fov": fov}, -np.ones_like(logits), window))  # empty mask
+
+    def seg(hu, mode="image", stage="affine"):
+        return Segmentation(np.zeros((4, 3)), np.zeros((1, 3), np.int64), None, np.zeros(3), np.eye(4),
+                            np.zeros((2, 2, 2)), "pose affine", mode, stage, hu)
+
+    warning = seg(-1000.0).pose_warning("air.nii.gz")
+    assert "air.nii.gz" in warning and "lies on no bone (its median is -1000 HU)" in warning
+    assert "give the vertebra's label map" in warning
+    assert seg(BONE_EVIDENCE_HU + 150.0).pose_warning("ct.nii.gz") is None
+    assert seg(float("nan")).pose_warning("ct.nii.gz") is None
+    assert seg(-1000.0, mode="image+mask").pose_warning("ct.nii.gz") is None  # the pose came from the given mask
+    assert "every pose stage was rejected" in seg(200.0, stage="centroid").pose_warning("ct.nii.gz")

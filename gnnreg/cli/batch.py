@@ -45,7 +45,7 @@ __all__ = ["MAX_STATUS", "CTSpec", "InferenceCache", "carry", "cmd_correspond", 
 MAX_STATUS = 100
 #: part of every inference cache key: raised when the same checkpoint and settings segment
 #: differently (the CHANGELOG says when and why)
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 SUMMARY_COLUMNS = ("source", "target", "status", "points", "mean_shift_mm", "outside_hull", "outside_image",
                    "seconds", "output", "qc", "error")
 
@@ -249,7 +249,8 @@ class InferenceCache:
                 sub = z["subregion"]
                 seg = Segmentation(z["verts_world"], z["faces"], None if sub.size == 0 else sub, z["centre"],
                                    z["crop_to_world"], z["seg_logits"], str(z["pose"]), str(z["mode"]),
-                                   str(z["pose_stage"]) if "pose_stage" in z else "")
+                                   str(z["pose_stage"]) if "pose_stage" in z else "",
+                                   float(z["mask_hu"]) if "mask_hu" in z else float("nan"))
                 return seg, str(z["how"])
         except (OSError, KeyError, ValueError):
             return None  # an unreadable entry is recomputed
@@ -262,7 +263,7 @@ class InferenceCache:
             np.savez(tmp, verts_world=seg.verts_world, faces=seg.faces,
                      subregion=np.zeros(0) if seg.subregion is None else np.asarray(seg.subregion),
                      centre=seg.centre, crop_to_world=seg.crop_to_world, seg_logits=seg.seg_logits,
-                     pose=np.str_(seg.pose), mode=np.str_(seg.mode), how=np.str_(how),
+                     pose=np.str_(seg.pose), mode=np.str_(seg.mode), how=np.str_(how), mask_hu=seg.mask_hu,
                      pose_stage=np.str_(seg.pose_stage))
 
 

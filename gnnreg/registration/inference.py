@@ -207,6 +207,9 @@ class LocatedVertebra:
     cut: FieldOfViewCut | None = None
 
 
+#: the U-Net's mask of a vertebra lies on bone: its median CT value is above water's (cancellous
+#: bone reads 40-300 HU on real CTs, fat and air below 0), else the segmentation is warned about
+BONE_EVIDENCE_HU = 0.0
 #: a vertebra the image border cuts is refused beyond this estimated fraction of its bounding box
 #: outside the image: too little of it is there to place the reference
 MAX_OUTSIDE_FRACTION = 0.5
@@ -310,16 +313,24 @@ class Segmentation:
     #: the pose stage it reached ("centroid": every fitted stage was rejected; "none": there was
     #: no surface to fit); "" without a pose stage
     pose_stage: str = ""
+    #: the median CT value (HU) under the U-Net's mask where the scan holds it (image only; NaN
+    #: when the mask is empty or not known)
+    mask_hu: float = float("nan")
 
     def pose_warning(self, image) -> str | None:
         """One warning line when the pose stage found no surface or rejected every fit (the
-        vertebra surface it was given is missing or implausible, so the result is unreliable),
-        else ``None``."""
-        if self.pose_stage not in ("centroid", "none"):
+        vertebra surface it was given is missing or implausible), or when, image only, the U-Net's
+        mask lies on no bone (its median below :data:`BONE_EVIDENCE_HU`: air or fat, where a U-Net
+        can still draw a shape that some pose fits), so the result is unreliable; else ``None``."""
+        no_bone = self.mode == "image" and self.mask_hu < BONE_EVIDENCE_HU
+        if self.pose_stage not in ("centroid", "none") and not no_bone:
             return None
         surface = "the U-Net's mask" if self.mode == "image" else "the given mask"
-        what = (f"{surface} has no vertebra surface" if self.pose_stage == "none"
-                else f"every pose stage was rejected on {surface} (its surface is implausible)")
+        if no_bone:
+            what = f"{surface} lies on no bone (its median is {self.mask_hu:.0f} HU)"
+        else:
+            what = (f"{surface} has no vertebra surface" if self.pose_stage == "none"
+                    else f"every pose stage was rejected on {surface} (its surface is implausible)")
         hint = ("; give the vertebra's label map so that a mask-conditioned model uses its mask"
                 if self.mode == "image" else "; check the label map")
         return f"warning: {image}: {what}, so the correspondence is unreliable{hint}"
@@ -355,9 +366,23 @@ def segment(model: TrainedModel, image: Volume | None, centre: np.ndarray, mask:
     fits = out.get("pose_fits") or []
     pose = (fits[0].describe() if hasattr(fits[0], "describe") else str(fits[0])) if fits else ""
     mode = "mask" if image is None else ("image+mask" if use_mask else "image")
+    logits = out["seg_logits"][0, 0].float().cpu().numpy()
     return Segmentation(verts, ref.faces.cpu().numpy(), ref.subregion, np.asarray(centre, np.float64),
-                        crop_to_world, out["seg_logits"][0, 0].float().cpu().numpy(), pose, mode,
-                        str(getattr(fits[0], "stage", "none")) if fits else "")
+                        crop_to_world, logits, pose, mode, str(getattr(fits[0], "stage", "none")) if fits else "",
+                        mask_hu(parts, logits, cfg.hu_window))
+
+
+def mask_hu(parts: dict[str, np.ndarray], logits: np.ndarray, hu_window) -> float:
+    """The median CT value (HU) of the crop ``parts["image"]`` (normalised over ``hu_window``)
+    under the U-Net's mask (``logits > 0``) where the scan holds it (``parts["fov"]``); NaN
+    without a CT or with an empty mask."""
+    if "image" not in parts:
+        return float("nan")
+    inside = (logits > 0) & (parts["fov"] > 0.5)
+    if not inside.any():
+        return float("nan")
+    lo, hi = (float(h) for h in hu_window)
+    return float(np.median(parts["image"][inside]) * (hi - lo) + lo)
 
 
 def mesh_mask(verts_world: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape) -> np.ndarray:
