@@ -96,17 +96,23 @@ def test_each_ablation_changes_exactly_its_keys(profile):
     base = flatten(resolved(spec.base_configs() + registry.get("ours").config_paths()))
     profile_cfg = flatten(resolved(spec.base_configs()))
     # "ours" is the profile itself with the paper's method (no pose stage, no part-aware Chamfer,
-    # whatever the default)
+    # training crops uncut by a field of view, whatever the default)
     assert base[POSE + "mode"] == "none" and base[LOSS + "lambda_part"] == 0.0
     assert base[M + "reference_landmarks"] == "mesh"
     assert base[M + "phi"] is None  # Phi's defaults: the paper's piecewise linear interpolator
+    assert base.get("data.init_args.fov_cut") is None
     changed = {k for k in set(base) | set(profile_cfg) if base.get(k) != profile_cfg.get(k)}
-    assert changed <= {POSE + "mode", LOSS + "lambda_part", M + "reference_landmarks", M + "phi"}
+    assert changed <= {POSE + "mode", LOSS + "lambda_part", M + "reference_landmarks", M + "phi",
+                       "data.init_args.fov_cut"}
+    fov_cut = "data.init_args.fov_cut"
     for exp in registry.ABLATIONS:
+        expected = dict(EXPECTED_CHANGES[exp.name])
+        if not exp.configs[0].endswith("paper_method.yaml") and profile_cfg.get(fov_cut) is not None:
+            expected[fov_cut] = profile_cfg[fov_cut]  # the profile's own row keeps its field-of-view cuts
         cfg = flatten(resolved(spec.base_configs() + exp.config_paths()))
-        assert set(cfg) >= set(base) - {k for k in base if k in EXPECTED_CHANGES[exp.name]}
+        assert set(cfg) >= set(base) - {k for k in base if k in expected}
         differ = {k: cfg.get(k) for k in set(cfg) | set(base) if cfg.get(k) != base.get(k)}
-        assert differ == EXPECTED_CHANGES[exp.name], exp.name
+        assert differ == expected, exp.name
 
 
 def test_planned_runs_seed_niftyreg_once():
