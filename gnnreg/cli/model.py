@@ -273,6 +273,9 @@ def card_markdown(card: dict, n_test: int | None = None) -> str:
     if masks:
         lines.append("- Made for label maps: without a mask (image only) it does worse than the default model, on the "
                      "phantoms and on real CT (the image-only rows above), so the commands use the default model then.")
+        lines.append("- Its mesh is fitted onto the given mask (`surface_fit`), so it follows that mask's errors by up "
+                     "to the fit's `trim_mm`; for a mask you trust less than the model, `--no-fit` keeps the "
+                     "network's mesh.")
     lines.append("")
     return "\n".join(lines)
 
