@@ -16,6 +16,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import ndimage
 
+from data_modules.preprocess import hu_of, normalise_hu
+
 __all__ = ["BoneContrast"]
 
 
@@ -64,8 +66,7 @@ class BoneContrast:
         """The crop ``image`` (normalised to [0, 1] over ``hu_window``) with one random bone contrast."""
         if rng.random() >= self.probability:
             return image
-        lo, hi = (float(h) for h in hu_window)
-        hu = np.asarray(image, np.float64) * (hi - lo) + lo
+        hu = hu_of(image, hu_window)
         x, y = self.transfer(rng)
         slope = (y[-1] - y[-2]) / (x[-1] - x[-2])
         bone = hu > x[0]
@@ -75,4 +76,4 @@ class BoneContrast:
             hu = ndimage.gaussian_filter(hu, sigma)
         if self.noise_hu > 0:
             hu = hu + rng.normal(0.0, rng.uniform(0.0, self.noise_hu), hu.shape)
-        return ((np.clip(hu, lo, hi) - lo) / (hi - lo)).astype(np.float32)
+        return normalise_hu(hu, hu_window)

@@ -328,6 +328,13 @@ def normalise_hu(image: np.ndarray, window: tuple[float, float]) -> np.ndarray:
     return ((np.clip(image, lo, hi) - lo) / (hi - lo)).astype(np.float32)
 
 
+def hu_of(normalised: np.ndarray, window: tuple[float, float]) -> np.ndarray:
+    """The HU values (float64) of a crop :func:`normalise_hu` made over ``window`` (its inverse
+    inside the window)."""
+    lo, hi = (float(w) for w in window)
+    return np.asarray(normalised, np.float64) * (hi - lo) + lo
+
+
 def _subregion_ids(record: CaseRecord, subregions: Volume) -> np.ndarray:
     """Voxel sub-region map -> paper ids 1..10 (0 elsewhere); unknown ids are an error."""
     ids = {int(v) for v in np.unique(subregions.array) if v != 0}

@@ -45,6 +45,7 @@ from data_modules.preprocess import (
     completed_centre,
     crop_centre_world,
     crop_grid,
+    hu_of,
     normalise_hu,
     resample_to_grid,
     scan_coverage,
@@ -381,8 +382,7 @@ def mask_hu(parts: dict[str, np.ndarray], logits: np.ndarray, hu_window) -> floa
     inside = (logits > 0) & (parts["fov"] > 0.5)
     if not inside.any():
         return float("nan")
-    lo, hi = (float(h) for h in hu_window)
-    return float(np.median(parts["image"][inside]) * (hi - lo) + lo)
+    return float(hu_of(np.median(parts["image"][inside]), hu_window))
 
 
 def mesh_mask(verts_world: np.ndarray, faces: np.ndarray, affine: np.ndarray, shape) -> np.ndarray:
