@@ -12,7 +12,7 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from data_modules.cache import load_sample
-from data_modules.field_of_view import FieldOfViewCut, with_field_of_view
+from data_modules.field_of_view import RandomFieldOfView, with_field_of_view
 from data_modules.intensity import BoneContrast
 from data_modules.mask_corruption import MaskInput
 from data_modules.preprocess import VertebraSample
@@ -94,7 +94,7 @@ class VertebraDataset(torch.utils.data.Dataset):
     def __init__(self, paths: list[Path], crop_size, spacing: float, train: bool = False, seed: int = 0,
                  rotation_deg: float = 0.0, scale: float = 0.0, in_memory: bool = True,
                  mask_input: MaskInput | None = None, bone_contrast: BoneContrast | None = None,
-                 fov_cut: FieldOfViewCut | None = None, hu_window: tuple[float, float] = (-1000.0, 2000.0)):
+                 fov_cut: RandomFieldOfView | None = None, hu_window: tuple[float, float] = (-1000.0, 2000.0)):
         self.paths = list(paths)
         self.crop_size = tuple(int(c) for c in crop_size)
         self.spacing = float(spacing)

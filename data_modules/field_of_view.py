@@ -4,7 +4,7 @@ Real spine CTs cut vertebrae in two ways: the reconstructed field of view is nar
 (VerSe-style scans that stop at the transverse processes), and the scan's range ends inside a
 vertebra at its top or bottom (the TPTBox scan ends in L2 above and in L4 below). A network that
 never saw such a crop in training reads the blank beyond the scan's edge as air next to bone and
-misses the vertebra that the scan does hold. :class:`FieldOfViewCut` draws, per training crop, a
+misses the vertebra that the scan does hold. :class:`RandomFieldOfView` draws, per training crop, a
 field of view (1 inside the scan) that cuts the crop left-right (axis 0, R) or cranio-caudally
 (axis 2, S); :func:`with_field_of_view` blanks the CT outside it as inference sees it (the HU
 window's minimum), marks it unknown (``fov``, ``mask_known``) and keeps the phantom's ground truth,
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FieldOfViewCut", "cranio_caudal_field_of_view", "cut_field_of_view", "left_right_field_of_view",
+__all__ = ["RandomFieldOfView", "cranio_caudal_field_of_view", "cut_field_of_view", "left_right_field_of_view",
            "scan_end_field_of_view", "with_field_of_view"]
 
 
@@ -82,7 +82,7 @@ def with_field_of_view(item: dict, fov: np.ndarray) -> dict:
 
 
 @dataclass(frozen=True)
-class FieldOfViewCut:
+class RandomFieldOfView:
     """How training crops are cut by a field of view (the data module's ``fov_cut``).
 
     Args:

@@ -16,7 +16,7 @@ import torch
 from data_modules.cache import SampleCache, case_key, digest, load_sample
 from data_modules.dataset import VertebraDataset, collate, crop_item
 from data_modules.errors import DataError
-from data_modules.field_of_view import FieldOfViewCut
+from data_modules.field_of_view import RandomFieldOfView
 from data_modules.intensity import BoneContrast
 from data_modules.mask_corruption import MaskInput
 from data_modules.preprocess import SKIP_WARNING, PreprocessConfig, cut_warning, prepare_case
@@ -37,7 +37,7 @@ def _moved_fov_cut(mask_input: dict) -> dict:
     the CT for any model, not only the mask) is refused with where it went."""
     if "fov_cut" in mask_input:
         raise ValueError(f"data.mask_input.fov_cut: the field-of-view cut moved to data.fov_cut "
-                         f"(data_modules.field_of_view.FieldOfViewCut), e.g. fov_cut: {{probability: "
+                         f"(data_modules.field_of_view.RandomFieldOfView), e.g. fov_cut: {{probability: "
                          f"{mask_input['fov_cut']}}}; remove it from mask_input")
     return mask_input
 
@@ -82,7 +82,7 @@ class VertebraDataModule(L.LightningDataModule):
             an image-only model ignores it).
         fov_cut: training crops cut by a field of view, left-right or above and below, the CT
             blanked and the mask unknown beyond it (the arguments of
-            :class:`data_modules.field_of_view.FieldOfViewCut`); ``None``: uncut.
+            :class:`data_modules.field_of_view.RandomFieldOfView`); ``None``: uncut.
         bone_contrast: a random bone contrast of training crops (the arguments of
             :class:`data_modules.intensity.BoneContrast`, ``{}`` for its defaults); ``None``: the
             images as prepared.
@@ -147,7 +147,7 @@ class VertebraDataModule(L.LightningDataModule):
         self.augment_scale = float(augment_scale)
         self.reference_pool_enabled = bool(reference_pool)
         self.mask_input = None if mask_input is None else MaskInput(**_moved_fov_cut(mask_input))
-        self.fov_cut = None if fov_cut is None else FieldOfViewCut(**fov_cut)
+        self.fov_cut = None if fov_cut is None else RandomFieldOfView(**fov_cut)
         self.bone_contrast = None if bone_contrast is None else BoneContrast(**bone_contrast)
         self.samples: dict[str, list[Path]] = {}
         self.splits: dict[str, list[str]] = {}

@@ -41,18 +41,18 @@ def test_a_cranio_caudal_cut_ends_the_scan_above_or_below_within_its_range():
 
 
 def test_the_cut_is_drawn_at_its_rates_and_seeded():
-    spec = fv.FieldOfViewCut(probability=0.4, cranio_caudal=0.5)
+    spec = fv.RandomFieldOfView(probability=0.4, cranio_caudal=0.5)
     draws = [spec.draw((60, 28, 24), 2.0, rng(s)) for s in range(400)]
     cut = [d for d in draws if d is not None]
     cranio_caudal = np.mean([(d.min(axis=(0, 1)) == d.max(axis=(0, 1))).all() and d[:, :, 0].any() != d[:, :, -1].any()
                              for d in cut])
     assert 0.33 < len(cut) / len(draws) < 0.47 and 0.4 < cranio_caudal < 0.6
     np.testing.assert_array_equal(spec.draw((60, 28, 24), 2.0, rng(3)), spec.draw((60, 28, 24), 2.0, rng(3)))
-    assert all(fv.FieldOfViewCut(probability=0.0).draw((8, 8, 8), 2.0, rng(s)) is None for s in range(20))
+    assert all(fv.RandomFieldOfView(probability=0.0).draw((8, 8, 8), 2.0, rng(s)) is None for s in range(20))
     with pytest.raises(ValueError, match="cranio_caudal"):
-        fv.FieldOfViewCut(cranio_caudal=1.5)
+        fv.RandomFieldOfView(cranio_caudal=1.5)
     with pytest.raises(ValueError, match="left_right_mm"):
-        fv.FieldOfViewCut(left_right_mm=(30.0, 20.0))
+        fv.RandomFieldOfView(left_right_mm=(30.0, 20.0))
 
 
 def test_a_cut_training_crop_is_blank_and_unknown_beyond_the_scan_and_keeps_its_truth(phantom_root, tmp_path):
