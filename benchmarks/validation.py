@@ -81,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     from gnnreg.registration.affine_icp import AffineICPMethod
     from gnnreg.registration.checkpoint import load_module
     from gnnreg.registration.identity import CentreAlignment
+    from gnnreg.registration.ours import GNNRegMethod
     from gnnreg.registration.phi import Phi
 
     common = ["--config", str(args.config), "--data.cache_dir", args.cache_dir]
@@ -141,11 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.scan_end_mm is not None:
         cuts.append((f"with the scan ending {args.scan_end_mm:g} mm above the crop centre",
                      scan_end_field_of_view(crop, spacing, args.scan_end_mm)))
+    ours = [m for m in methods if isinstance(m, GNNRegMethod)]
     for title, fov in cuts:
         cut_items = [with_field_of_view(it, fov) for it in items]
-        from gnnreg.registration.ours import GNNRegMethod
-
-        ours = [m for m in methods if isinstance(m, GNNRegMethod)]
         for m in ours:
             m._cache.clear()  # the deformed meshes of other crops, and their Phi bases
             m._bases = {k: v for k, v in m._bases.items() if k == "landmarks"}
