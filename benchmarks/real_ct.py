@@ -585,11 +585,26 @@ def format_by_landmark(rows: list[dict], methods: tuple) -> str:
     return "\n".join(lines)
 
 
+def landmark_reach(points: dict[str, np.ndarray], surface: tuple[np.ndarray, np.ndarray] | None) -> str:
+    """How far (mm) each landmark lies from a mask's surface (its nearest vertex), by letter, e.g.
+    ``"B 1, S 4, R 17"``; ``"-"`` without a surface. A landmark the U-Net's mask does not reach
+    (a process tip it did not segment) reads tens of mm; the given mask's own surface gives the
+    floor (the landmark's depth below it, a few mm)."""
+    from scipy.spatial import cKDTree
+
+    if surface is None or not points:
+        return "-"
+    tree = cKDTree(surface[0])
+    return ", ".join(f"{LANDMARK_LETTERS[n]} {tree.query(p)[0]:.0f}" for n, p in points.items())
+
+
 def format_vertebrae(vertebrae: dict) -> str:
     """The cross-patient vertebrae: CT or not, sides cut by the image border, landmarks held and
-    those left out (why), how the crop centre was found, and the modes Ours ran in."""
-    lines = ["| patient | vertebra | CT | cut by the image border | landmarks | left out | crop centre | Ours ran |",
-             "|---|---|---|---|---|---|---|---|"]
+    those left out (why), how the crop centre was found, the modes Ours ran in, and how far each
+    landmark lies from the given mask's and from the U-Net's mask's surface (:func:`landmark_reach`)."""
+    lines = ["| patient | vertebra | CT | cut by the image border | landmarks | left out | crop centre | Ours ran "
+             "| landmarks to the given mask (mm) | to the U-Net's mask (mm) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for (patient, name), v in vertebrae.items():
         lm = v.landmarks
         held = "".join(LANDMARK_LETTERS[n] for n in lm.points)
@@ -598,7 +613,8 @@ def format_vertebrae(vertebrae: dict) -> str:
                  if seg is not None]
         lines.append(f"| {patient} | {name} | {'yes' if v.ct else 'no'} | "
                      f"{''.join(lm.cut_sides) or '-'} | {held} | {left} | {v.centre_note or 'vertebra_centre'} | "
-                     f"{', '.join(modes) or '-'} |")
+                     f"{', '.join(modes) or '-'} | {landmark_reach(lm.points, v.surface)} | "
+                     f"{landmark_reach(lm.points, v.unet_surface)} |")
     notes = [f"{patient} {name}: {n}" for (patient, name), v in vertebrae.items() for n in v.notes]
     return "\n".join(lines + notes)
 

@@ -250,3 +250,27 @@ def test_cross_patient_rows_of_a_known_rigid_map():
     table = real_ct.format_pairs(mask_rows, real_ct.MASK_TRACK, ("landmarks", "cut")).splitlines()
     assert table[0] == "| pair | landmarks | cut | Ours (given masks) | Affine ICP (given masks) | centre alignment |"
     assert table[2].split(" | ")[3] == "-" and table[-2].startswith("| mean |") and table[-1].startswith("| worst |")
+
+
+def test_landmark_reach_says_how_far_a_mask_leaves_each_landmark():
+    """The cross-patient vertebra table's reach columns on a known geometry: a sphere of radius
+    10 mm around the body centre; a tip 25 mm out lies 15 mm from it, a point on it 0 mm, and a
+    vertebra Ours did not segment has no U-Net reach."""
+    from types import SimpleNamespace
+
+    real_ct = real_ct_benchmark()
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(4000, 3))
+    sphere = 10.0 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    points = {"body centre": np.zeros(3), "spinous tip": np.array([0.0, -25.0, 0.0]),
+              "right TP tip": np.array([10.0, 0.0, 0.0])}
+    assert real_ct.landmark_reach(points, (sphere, sphere / 10.0)) == "B 10, S 15, R 0"
+    assert real_ct.landmark_reach(points, None) == "-"
+    lm = SimpleNamespace(points=points, missing={}, cut_sides=())
+    v = real_ct.PatientVertebra(lm, np.zeros(3), (sphere, sphere / 10.0), ct=True,
+                                unet_surface=(sphere * 0.5, sphere / 10.0))
+    w = real_ct.PatientVertebra(lm, np.zeros(3), (sphere, sphere / 10.0))
+    rows = real_ct.format_vertebrae({("A", "L3"): v, ("B", "L3"): w}).splitlines()
+    assert rows[0].endswith("| landmarks to the given mask (mm) | to the U-Net's mask (mm) |")
+    assert rows[2].endswith("| B 10, S 15, R 0 | B 5, S 20, R 5 |")
+    assert rows[3].endswith("| B 10, S 15, R 0 | - |")
