@@ -165,6 +165,13 @@ TP_SCALE = (0.9, 1.1)
 
 SP_SCALE = (0.85, 1.05)
 
+#: the transverse process's sweep behind the frontal plane (mean, sd; degrees, clipped at 2 sd)
+#: and its thickness ranges (mm, uniform; superior-inferior, anterior-posterior). The real lumbar
+#: processes of the label maps are 6-10 mm high and 3-7.5 mm thick and sweep back; generator
+#: version 2 drew them 12 x 7 mm, nearly straight out
+TP_SWEEP_DEG = (12.0, 7.0)
+TP_THICKNESS_MM = ((6.0, 12.0), (3.5, 7.0))
+
 
 #: how far (mm, before the subject's scale) the superior articular processes rise above the upper
 #: endplate and the inferior ones reach below the lower one: with the body height they give the
@@ -211,13 +218,16 @@ def _sample_vertebra(rng: np.random.Generator, level: str, scale: float, sd: flo
         # laminae: from the pedicles' posterior ends to the midline behind the canal (a V roof)
         parts[f"{side}L"] = {"a": (s * (px - 0.5), back + 3.0, pz - 2.0), "b": (s * lam_mid[0] + s * 1.0, lam_mid[1],
                              lam_mid[2]), "up": (0, 0, 1), "half_up": j(10.0), "half_side": j(3.0), "round": 2.5}
-        # transverse process: from the pedicle-lamina junction, lateral and a little posterior
-        sweep, elev = angle(8.0, 5.0), angle(3.0, 4.0)
+        # transverse process: from the pedicle-lamina junction, lateral and swept back (TP_SWEEP_DEG)
+        sweep, elev = angle(*TP_SWEEP_DEG), angle(3.0, 4.0)
         base = np.array([s * (px + ped_half_w - 1.0), back * 0.55, pz - 1.0])
-        length = max(m["tp_span"] / 2.0 - abs(base[0]), 8.0)
+        # the span is tip to tip (left-right), so a process swept back is longer
+        length = max(m["tp_span"] / 2.0 - abs(base[0]), 8.0) / (math.cos(sweep) * math.cos(elev))
         tip = base + length * np.array([s * math.cos(sweep) * math.cos(elev), -math.sin(sweep), math.sin(elev)])
-        parts[f"{side}TP"] = {"a": tuple(base), "b": tuple(tip), "up": (0, 0, 1), "half_up": j(6.0),
-                              "half_side": j(3.5), "round": 3.0, "taper": 0.6}
+        # its thickness: the size factors here, the sizes drawn last (below), so that this
+        # vertebra's other parts keep the draws of generator version 2
+        parts[f"{side}TP"] = {"a": tuple(base), "b": tuple(tip), "up": (0, 0, 1), "half_up": j(0.5),
+                              "half_side": j(0.5), "taper": 0.6}
         # articular processes: the superior pair lateral, the inferior pair medial, so a vertebra's
         # inferior processes sit inside the superior ones of the vertebra below (facet joints)
         sap_tilt = angle(6.0, 4.0)
@@ -237,6 +247,11 @@ def _sample_vertebra(rng: np.random.Generator, level: str, scale: float, sd: flo
     sp_b = sp_a + m["sp_length"] * np.array([0.0, -math.cos(sp_down), -math.sin(sp_down)])
     parts["SP"] = {"a": tuple(sp_a), "b": tuple(sp_b),
                    "up": (0, 0, 1), "half_up": j(10.5), "half_side": j(3.5), "round": 2.5, "taper": 1.05}
+    for side in ("R", "L"):
+        tp = parts[f"{side}TP"]
+        height_tp, thick_tp = (rng.uniform(*r) for r in TP_THICKNESS_MM)
+        tp.update(half_up=tp["half_up"] * height_tp, half_side=tp["half_side"] * thick_tp,
+                  round=min(3.0, thick_tp / 2.0))
     return _plain(parts)
 
 

@@ -26,7 +26,13 @@ from data_modules.phantoms.rendering import _CHUNK, RENDER_BLUR_MM, _central_bou
 from data_modules.phantoms.scanner import _sample_scanner, _scan
 from gnnreg.mesh.frames import apply_affine
 
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"
+
+#: the cortex's HU and the posterior elements' cortical thickness (mm; uniform ranges). Real lumbar
+#: processes read about 200 HU on clinical CTs (their thin cortex blurred with the cancellous bone
+#: inside), so the ranges reach down to a thin, faint cortex as well as up to a thick, dense one
+CORTICAL_HU = (400.0, 1400.0)
+POSTERIOR_CORTEX_MM = (0.4, 2.5)
 
 
 @dataclass
@@ -73,13 +79,13 @@ def _sample_scene(rng: np.random.Generator, level: str = "L3") -> dict:
                        "height": gap + 2.0, "exponent": 2.4}
     scene["discs"] = discs
     scene["tissue"] = _sample_tissue(rng, central)
-    scene["hu"] = {"cortical": rng.uniform(700, 1400), "cancellous": rng.uniform(40, 260),
+    scene["hu"] = {"cortical": rng.uniform(*CORTICAL_HU), "cancellous": rng.uniform(40, 260),
                    "texture": rng.uniform(40, 130), "texture_mm": rng.uniform(0.6, 1.2),
                    "disc": rng.uniform(60, 110), "muscle": rng.uniform(30, 65), "fat": rng.uniform(-120, -70),
                    "tissue": rng.uniform(-90, 20), "viscera": rng.uniform(15, 45),
                    "vessel": rng.choice([rng.uniform(30, 60), rng.uniform(150, 320)]),
                    "csf": rng.uniform(0, 25), "air": -1000.0, "cortical_mm": rng.uniform(0.6, 1.4),
-                   "posterior_cortical_mm": rng.uniform(1.2, 2.5)}
+                   "posterior_cortical_mm": rng.uniform(*POSTERIOR_CORTEX_MM)}
     scene["scanner"] = _sample_scanner(rng)
     return _plain(scene)
 
