@@ -274,10 +274,13 @@ class GNNRegModule(L.LightningModule):
                 else:
                     # the given mask's surface where there is one, the U-Net's elsewhere (made only there)
                     targets = given_surfaces() if given is not None else [None] * len(logits)
+                    # where each target's surface is known: the given mask's region, else the scan's
+                    known = [given[1][b] if t is not None else None if fov is None else fov[b]
+                             for b, t in enumerate(targets)]
                     if any(t is None for t in targets):
                         predicted = self.pose_stage.predicted_targets(logits, known=fov)
                         targets = [t if t is not None else p for t, p in zip(targets, predicted, strict=True)]
-                    result.append(self.pose_stage(verts, targets))
+                    result.append(self.pose_stage(verts, targets, known))
                 return result[-1].affine
 
         out = self.network(x, verts, ref.faces.to(x.device), ref.edge_index.to(x.device), pose=pose)

@@ -234,3 +234,32 @@ def _query_in_worker(data, queries):
 
     torch.set_num_threads(1)
     icp.KDTree(data).query(queries)
+
+
+@pytest.mark.parametrize("kind", ["rigid", "affine"])
+def test_a_target_the_scan_cuts_is_fitted_from_the_source_points_it_could_show(kind):
+    """A scan's range ends inside the target (a third of it above is missing). Told which moved
+    source points the scan holds, the fit recovers the map; paired everywhere, the source's part
+    beyond the scan's end pulls it onto the visible part."""
+    rng = np.random.default_rng(2)
+    mesh = _bumpy_mesh()
+    src = np.asarray(mesh.vertices)
+    truth = _transform(kind, rng)
+    tgt, normals = _moved(mesh, truth, rng.permutation(len(src)))
+    end = np.quantile(tgt[:, 2], 0.65)
+    visible = tgt[:, 2] <= end
+    extent = np.ptp(tgt, axis=0).max()
+
+    def error(fit):
+        return np.abs(frames.apply_affine(fit.affine, src) - frames.apply_affine(truth, src)).max()
+
+    kw = dict(target_normals=normals[visible], trim=0.05, iterations=(60, 60, 60), max_points=10**6)
+    told = icp.fit_pose(src, tgt[visible], kind, source_known=lambda p: p[:, 2] <= end, **kw)
+    blind = icp.fit_pose(src, tgt[visible], kind, **kw)
+    assert told.stage == kind and error(told) < 1e-3 * extent, (error(told), extent)
+    assert error(blind) > 0.01 * extent, (error(blind), extent)  # rigid 0.8 mm, affine more
+    # everywhere known is the plain fit
+    plain = icp.fit_pose(src, tgt, kind, **{**kw, "target_normals": normals})
+    same = icp.fit_pose(src, tgt, kind, source_known=lambda p: np.ones(len(p), bool),
+                        **{**kw, "target_normals": normals})
+    np.testing.assert_array_equal(plain.affine, same.affine)

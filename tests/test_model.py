@@ -410,6 +410,29 @@ def _vertebra_like_mask(shape=(24, 24, 16), scale=(1.0, 1.0, 1.0), shift=(0.0, 0
     return body | bar
 
 
+def test_the_pose_stage_fits_only_the_references_part_the_scan_holds():
+    """The scan ends inside the target vertebra (its superior half is blank): told where the scan
+    holds the crop, the pose stage fits the reference's part there and recovers the shift; not
+    told, the reference's part beyond the scan's end pulls it towards the visible part."""
+    from gnnreg.model.pose_stage import PoseStage, surface_from_logits
+
+    crop, spacing = (24, 24, 16), 2.0
+    ref_v, _ = surface_from_logits(_vertebra_like_mask(crop).astype(float) * 2 - 1, crop, spacing)
+    target = _vertebra_like_mask(crop, shift=(1.0, -0.5, 0.5))
+    known = np.ones(crop, np.float32)
+    known[:, :, 8:] = 0.0
+    t = lambda a: torch.from_numpy(np.asarray(a, np.float32))[None, None]  # noqa: E731
+    stage = PoseStage("rigid").set_geometry(crop, spacing)
+    surface = stage.predicted_targets(t(target * 2.0 - 1.0), known=t(known))[0]
+    ref = torch.as_tensor(ref_v, dtype=torch.float32)
+    half = 23 * spacing / 2  # model unit in mm
+    told = stage(ref, [surface], [t(known)[0]]).affine[0].double().numpy()
+    blind = stage(ref, [surface]).affine[0].double().numpy()
+    shift = np.array([1.0, -0.5, 0.5]) * spacing
+    assert np.linalg.norm(told[:3, 3] * half - shift) < 1.0  # half a voxel (0.8 mm)
+    assert np.linalg.norm(blind[:3, 3] * half - shift) > 1.5  # 2.2 mm
+
+
 def test_pose_stage_fits_the_reference_to_a_predicted_surface_and_falls_back_on_an_empty_mask():
     from gnnreg.model.pose_stage import PoseStage, surface_from_logits
 

@@ -24,7 +24,7 @@ Units are the caller's (the checks are in millimetres, so give points in mm).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -232,23 +232,40 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
-def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: KDTree, trim: float):
+def _seen(moved: np.ndarray, known) -> np.ndarray:
+    """Which moved source points the target could show (``known``: a callable on points, None: all).
+    Where the scan ends, the target has no surface, so no source point there is paired forwards."""
+    if known is None:
+        return np.ones(len(moved), bool)
+    seen = np.asarray(known(moved), bool)
+    return seen if seen.sum() >= 4 else np.ones(len(moved), bool)
+
+
+def _kept_seen(d_fwd: np.ndarray, seen: np.ndarray, trim: float) -> np.ndarray:
+    """The forward pairs kept: trimmed among the source points the target could show."""
+    keep = np.zeros(len(d_fwd), bool)
+    keep[seen] = _kept(d_fwd[seen], trim)
+    return keep
+
+
+def _pairs(moved: np.ndarray, tgt: np.ndarray, tgt_normals, tgt_tree: KDTree, trim: float, known=None):
     """Symmetric trimmed closest-point pairs: (indices into the source, target points, target
-    normals or None, trimmed Chamfer distance)."""
+    normals or None, trimmed Chamfer distance); forwards only from the source points ``known``
+    says the target could show (:func:`_seen`)."""
     d_fwd, i_fwd = tgt_tree.query(moved)
     d_bwd, i_bwd = KDTree(moved).query(tgt)
-    keep_f, keep_b = _kept(d_fwd, trim), _kept(d_bwd, trim)
+    keep_f, keep_b = _kept_seen(d_fwd, _seen(moved, known), trim), _kept(d_bwd, trim)
     src_idx = np.concatenate([np.flatnonzero(keep_f), i_bwd[keep_b]])
     tgt_idx = np.concatenate([i_fwd[keep_f], np.flatnonzero(keep_b)])
     normals = None if tgt_normals is None else tgt_normals[tgt_idx]
     return src_idx, tgt[tgt_idx], normals, 0.5 * (d_fwd[keep_f].mean() + d_bwd[keep_b].mean())
 
 
-def _icp(src, tgt, tgt_normals, tgt_tree, affine, stage, iterations, trim, tol=1e-4):
+def _icp(src, tgt, tgt_normals, tgt_tree, affine, stage, iterations, trim, tol=1e-4, known=None):
     prev = np.inf  # stops when the trimmed Chamfer distance changes by less than tol (relative)
     for _ in range(int(iterations)):
         moved = apply_affine(affine, src)
-        idx, y, n, cost = _pairs(moved, tgt, tgt_normals, tgt_tree, trim)
+        idx, y, n, cost = _pairs(moved, tgt, tgt_normals, tgt_tree, trim, known)
         affine = solve_increment(moved[idx], y, n, stage) @ affine
         if stage != "affine":  # keep the composed map exactly in its group
             affine = _project(affine, stage)
@@ -274,12 +291,13 @@ def surface_overlap(d_fwd: np.ndarray, d_bwd: np.ndarray, overlap_mm: float) -> 
     return 0.5 * (float(np.mean(d_fwd <= overlap_mm)) + float(np.mean(d_bwd <= overlap_mm)))
 
 
-def _score(src, tgt, tgt_tree, affine, trim, overlap_mm):
+def _score(src, tgt, tgt_tree, affine, trim, overlap_mm, known=None):
     moved = apply_affine(affine, src)
     d_fwd, _ = tgt_tree.query(moved)
     d_bwd, _ = KDTree(moved).query(tgt)
-    residual = 0.5 * (d_fwd[_kept(d_fwd, trim)].mean() + d_bwd[_kept(d_bwd, trim)].mean())
-    return float(residual), surface_overlap(d_fwd, d_bwd, overlap_mm)
+    seen = _seen(moved, known)
+    residual = 0.5 * (d_fwd[_kept_seen(d_fwd, seen, trim)].mean() + d_bwd[_kept(d_bwd, trim)].mean())
+    return float(residual), surface_overlap(d_fwd[seen], d_bwd, overlap_mm)
 
 
 def rotation_starts(angle_deg: float) -> list[np.ndarray]:
@@ -297,10 +315,16 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
              iterations: Sequence[int] = (15, 15, 15), start_angle_deg: float = 15.0, start_iterations: int = 5,
              start_points: int = 600,
              max_points: int = 2000, icp_points: int | None = None, polish_iterations: int = 0,
-             tol: float = 1e-4, checks: PoseChecks | None = None, seed: int = 0) -> PoseFit:
+             tol: float = 1e-4, checks: PoseChecks | None = None, seed: int = 0,
+             source_known: Callable[[np.ndarray], np.ndarray] | None = None) -> PoseFit:
     """Fit ``source`` points (N, 3) onto ``target`` points (M, 3) (any order, any counts) by
     centroid alignment, then trimmed symmetric ICP through the stages up to ``mode``
     (``rigid`` | ``similarity`` | ``affine``; ``none`` returns the centroid translation).
+
+    ``source_known``: for a target that a scan's field of view cuts, a callable that says which
+    (moved) source points lie where the scan holds the target (``None``: everywhere). Only those
+    are paired forwards and scored, and the centroid alignment uses their centroid, so the
+    source's part beyond the scan's end does not pull the fit onto the visible part.
 
     ``iterations`` per stage (rigid, similarity, affine); ``start_angle_deg`` the rotation starts
     (:func:`rotation_starts`), each fitted rigidly for ``start_iterations`` on up to
@@ -350,10 +374,11 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
         fine = _sample(len(tgt), icp_points, rng)
         fine_tgt, fine_n = tgt[fine], None if tgt_n is None else tgt_n[fine]
         fine_tree = KDTree(fine_tgt)
-    c_src, c_tgt = source.mean(axis=0), target.mean(axis=0)
+    known = source_known
+    c_src, c_tgt = source[_seen(source, known)].mean(axis=0), target.mean(axis=0)
     centroid = homogeneous(np.eye(3), c_tgt - c_src)
     def centroid_fit(rejected: dict[str, str]) -> PoseFit:  # scored only when it is the answer
-        residual, overlap = _score(src, tgt, tgt_tree, centroid, trim, checks.overlap_mm)
+        residual, overlap = _score(src, tgt, tgt_tree, centroid, trim, checks.overlap_mm, known)
         return PoseFit(centroid, "centroid", residual, overlap, "centroid" if mode == "none" else mode, rejected)
 
     if mode == "none":
@@ -366,16 +391,18 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     candidates = []
     for rot in rotation_starts(start_angle_deg):
         start = homogeneous(rot, c_tgt - rot @ c_src)
-        fitted = _icp(coarse_src, coarse_tgt, coarse_n, coarse_tree, start, "rigid", start_iterations, trim, tol)
-        candidates.append((_score(coarse_src, coarse_tgt, coarse_tree, fitted, trim, checks.overlap_mm)[0], fitted))
+        fitted = _icp(coarse_src, coarse_tgt, coarse_n, coarse_tree, start, "rigid", start_iterations, trim, tol,
+                      known)
+        candidates.append((_score(coarse_src, coarse_tgt, coarse_tree, fitted, trim, checks.overlap_mm, known)[0],
+                           fitted))
     order = sorted(range(len(candidates)), key=lambda i: candidates[i][0])  # stable: ties keep start order
 
     def chain(affine: np.ndarray) -> list[tuple[str, np.ndarray]]:
         fits = []
         for stage, n_iter in zip(STAGES[1:], iterations, strict=True):
-            affine = _icp(fine_src, fine_tgt, fine_n, fine_tree, affine, stage, n_iter, trim, tol)
+            affine = _icp(fine_src, fine_tgt, fine_n, fine_tree, affine, stage, n_iter, trim, tol, known)
             if stage == mode and polish_iterations and fine_src is not src:
-                affine = _icp(src, tgt, tgt_n, tgt_tree, affine, stage, polish_iterations, trim, tol)
+                affine = _icp(src, tgt, tgt_n, tgt_tree, affine, stage, polish_iterations, trim, tol, known)
             fits.append((stage, affine))
             if stage == mode:
                 break
@@ -385,7 +412,7 @@ def fit_pose(source: np.ndarray, target: np.ndarray, mode: str = "affine", *,
     for rank, i in enumerate(order):
         rejected = {}
         for stage, affine in reversed(chain(candidates[i][1])):  # the highest stage that passes
-            residual, overlap = _score(src, tgt, tgt_tree, affine, trim, checks.overlap_mm)
+            residual, overlap = _score(src, tgt, tgt_tree, affine, trim, checks.overlap_mm, known)
             why = checks.failures(affine, residual, overlap)
             if not why:
                 fit = PoseFit(affine, stage, residual, overlap, mode, best_rejected if rank else rejected, rank)

@@ -61,6 +61,23 @@ def surface_from_logits(logits: np.ndarray, crop_size, spacing: float) -> tuple[
     return np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
 
 
+def _scan_holds(inside: np.ndarray | None, half: float):
+    """For :func:`gnnreg.mesh.icp.fit_pose`'s ``source_known``: a callable that says which points
+    (mm, the model frame times ``half``) lie where the scan holds the crop (``inside``, bool, the
+    crop's shape, eroded by a voxel as the target's edge is); ``None`` where the scan holds it all."""
+    from scipy import ndimage
+
+    if inside is None or inside.all():
+        return None
+    inner = ndimage.binary_erosion(inside, iterations=1, border_value=1)
+
+    def holds(points_mm: np.ndarray) -> np.ndarray:
+        vox = frames.nearest_voxel(inner.shape, np.asarray(points_mm) / half)
+        return inner[vox[:, 0], vox[:, 1], vox[:, 2]]
+
+    return holds
+
+
 def _in_known(found: tuple[np.ndarray, np.ndarray], inside: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """A surface's (vertices, normals) without those outside the known region ``inside`` (bool,
     the crop's shape) or on its edge (the cap that closes a mask the scan cuts); ``None`` when
@@ -116,34 +133,41 @@ class PoseStage(Part):
             raise RuntimeError("PoseStage: the crop size is not set (no DataModule or checkpoint)")
         return frames.half_extent_mm(self.crop_size, self.spacing)
 
-    def fit(self, reference_model: np.ndarray, target_model: np.ndarray, target_normals: np.ndarray | None):
+    def fit(self, reference_model: np.ndarray, target_model: np.ndarray, target_normals: np.ndarray | None,
+            inside: np.ndarray | None = None):
         """One item: (4x4 model-frame pose, PoseFit). When no stage passes its checks the pose is
         the identity: the crop is centred on the vertebra, so that is centre alignment, and it
-        does not trust the centroid of a surface that just failed every check."""
+        does not trust the centroid of a surface that just failed every check. ``inside`` (bool,
+        the crop's shape): where the scan holds the crop, for a target the scan cuts; only the
+        reference's part there is fitted (``source_known`` of :func:`gnnreg.mesh.icp.fit_pose`)."""
         half = self._half()
         fit = icp.fit_pose(np.asarray(reference_model, dtype=np.float64) * half,
                            np.asarray(target_model, dtype=np.float64) * half, self.mode,
                            target_normals=target_normals, trim=self.trim, checks=self.checks,
                            icp_points=self.icp_points, polish_iterations=self.polish_iterations,
-                           start_points=self.start_points)
+                           start_points=self.start_points, source_known=_scan_holds(inside, half))
         # model = mm / half: the linear part is unchanged, the translation scales
         pose = fit.affine.copy() if fit.stage != "centroid" else np.eye(4)
         pose[:3, 3] /= half
         return pose, fit
 
-    def __call__(self, reference_model: torch.Tensor, targets: list) -> PoseResult:
+    def __call__(self, reference_model: torch.Tensor, targets: list, known: list | None = None) -> PoseResult:
         """Poses for a batch: ``targets`` holds, per item, (vertices, normals) in the model frame
-        or ``None`` (no surface: the identity, which is centroid alignment of the crops)."""
+        or ``None`` (no surface: the identity, which is centroid alignment of the crops);
+        ``known`` per item where the scan (or the given mask) holds the crop (a tensor of the
+        crop's shape, or ``None``: all of it), for targets the field of view cuts."""
         ref = reference_model.detach().double().cpu().numpy()
         poses, fits = [], []
-        for target in targets:
+        known = known or [None] * len(targets)
+        for target, inside in zip(targets, known, strict=True):
             if target is None:
                 poses.append(np.eye(4))
                 fits.append("pose none (no predicted surface)")
                 continue
             verts, normals = (np.asarray(t.detach().cpu() if torch.is_tensor(t) else t, dtype=np.float64)
                               for t in target)
-            pose, fit = self.fit(ref, verts, normals)
+            inside = None if inside is None else inside.detach().float().cpu().numpy().reshape(self.crop_size) > 0.5
+            pose, fit = self.fit(ref, verts, normals, inside)
             if fit.fell_back:
                 log.info("pose stage fell back: %s", fit.describe())
             poses.append(pose)
