@@ -20,7 +20,10 @@ Size. The parts' dimensions come from published lumbar morphometry
 (:data:`LUMBAR_MORPHOMETRY`: vertebral body width/depth/height, pedicle width/height, canal
 width/depth, transverse-process span, spinous-process length for L1-L5) times a subject scale
 (:data:`SUBJECT_SCALE`, shared by the three vertebrae of a case), with extra spread of the
-transverse and spinous processes (:data:`TP_SCALE`, :data:`SP_SCALE`). Over seeds the L3's
+transverse and spinous processes (:data:`TP_SCALE`, :data:`SP_SCALE`). The transverse processes
+are thin and sweep back as real ones do (:data:`TP_THICKNESS_MM`, :data:`TP_SWEEP_DEG`; generator
+version 3: before it they were thick bars straight out, and a U-Net trained on them segmented no
+real transverse process). Over seeds the L3's
 whole-vertebra extents cover those of real lumbar CTs (left-right, anterior-posterior and
 superior-inferior; tests/test_phantoms.py checks the range), large vertebrae included; each
 case's measured size (:func:`vertebra_sizes`) is in its ``params["sizes"]`` and in the dataset's
@@ -35,7 +38,9 @@ the superior ones of the vertebra below (facet joints in contact).
 Intensities (HU), as real CT shows them. Soft tissue (subcutaneous fat, then a fat/muscle mix
 with psoas, erector spinae and quadratus lumborum muscles, aorta and vena cava, plain or
 contrast-enhanced, viscera in front, air behind the skin), CSF in the canal, discs, and bone: a
-thin bright cortex (thinner over the body than over the slender posterior elements; :mod:`.anatomy`) over
+thin bright cortex (thinner over the body than over the slender posterior elements; from as faint
+and thin as a real process's, about 200 HU on a clinical CT, to dense: :data:`CORTICAL_HU`,
+:data:`POSTERIOR_CORTEX_MM`) over
 cancellous bone of lower density with a trabecular-like texture (band-pass noise of millimetre
 grain). The anatomy is rendered analytically on the signed distance d: a layer boundary at depth
 t contributes ``(I_in - I_out) * Phi((-d - t) / sigma)`` with ``sigma^2 = RENDER_BLUR_MM^2 +
@@ -69,11 +74,21 @@ from data_modules.phantoms.anatomy import (
     SP_SCALE,
     SUBJECT_SCALE,
     TP_SCALE,
+    TP_SWEEP_DEG,
+    TP_THICKNESS_MM,
     scene_levels,
 )
-from data_modules.phantoms.case import GENERATOR_VERSION, PhantomCase, make_phantom, vertebra_sizes
+from data_modules.phantoms.case import (
+    CORTICAL_HU,
+    GENERATOR_VERSION,
+    POSTERIOR_CORTEX_MM,
+    PhantomCase,
+    make_phantom,
+    vertebra_sizes,
+)
 from data_modules.phantoms.writer import case_level, case_seed, dataset_levels, dataset_metadata, write_phantom_dataset
 
-__all__ = ["FOV_MM", "GENERATOR_VERSION", "LEVELS", "LEVEL_LABELS", "LUMBAR_MORPHOMETRY", "MARGIN_MM", "ROLES",
-           "SP_SCALE", "SUBJECT_SCALE", "TP_SCALE", "PhantomCase", "case_level", "case_seed", "dataset_levels",
+__all__ = ["CORTICAL_HU", "FOV_MM", "GENERATOR_VERSION", "LEVELS", "LEVEL_LABELS", "LUMBAR_MORPHOMETRY", "MARGIN_MM",
+           "POSTERIOR_CORTEX_MM", "ROLES", "SP_SCALE", "SUBJECT_SCALE", "TP_SCALE", "TP_SWEEP_DEG", "TP_THICKNESS_MM",
+           "PhantomCase", "case_level", "case_seed", "dataset_levels",
            "dataset_metadata", "make_phantom", "scene_levels", "vertebra_sizes", "write_phantom_dataset"]
