@@ -230,9 +230,13 @@ class VertebraDataModule(L.LightningDataModule):
     def _reference_source(self) -> Path:
         train = self.samples["train"]
         if self.reference_case is None:
+            # drawn among whole vertebrae: one the image border cuts trains, but as the reference
+            # its mesh would hold only the visible part (and only some of the ten sub-regions)
+            whole = [p for p in train if not self._outside_scan(p.name.split(".")[0].partition("__")[0], p)]
+            pool = whole or train
             if self.reference_choice == "medoid":
-                return self._medoid_source(train)
-            return train[int(np.random.default_rng(self.seed).integers(len(train)))]
+                return self._medoid_source(pool)
+            return pool[int(np.random.default_rng(self.seed).integers(len(pool)))]
         for path in train:
             s = path.name.split(".")[0]
             case, _, vertebra = s.partition("__")

@@ -52,8 +52,10 @@ def test_a_single_vertebra_is_its_own_medoid():
 def test_datamodule_reference_choice(phantom_root, tmp_path):
     from data_modules import VertebraDataModule
 
+    # 1000 vertices: some of these vertebrae's 2 mm surfaces have handles (thin processes) that the
+    # quadric decimation cannot keep closed below that, as in the baselines' data module fixture
     common = dict(root=str(phantom_root), cache_dir=str(tmp_path / "cache"), spacing=2.0, crop_size=[56, 56, 32],
-                  reference_vertices=300, split={"train": 4, "test": 2}, seed=0)
+                  reference_vertices=1000, split={"train": 4, "test": 2}, seed=0)
     with pytest.raises(ValueError, match="reference_choice"):
         VertebraDataModule(**common, reference_choice="mean")
     dm = VertebraDataModule(**common, reference_choice="medoid")
@@ -62,7 +64,10 @@ def test_datamodule_reference_choice(phantom_root, tmp_path):
     cached = list((tmp_path / "cache" / "references").glob("medoid.*.json"))
     assert len(cached) == 1
     record = json.loads(cached[0].read_text())
-    train = sorted(p.name for p in dm.samples["train"])
+    # the medoid is chosen among the whole training vertebrae: the ones the image border cuts
+    # train, but their meshes hold only the visible part
+    train = sorted(p.name for p in dm.samples["train"] if not dm._outside_scan(p.name.split("__")[0], p))
+    assert len(train) < len(dm.samples["train"])  # this split holds cut ones
     assert sorted(record["mean_residual_mm"]) == train
     scores = record["mean_residual_mm"]
     assert dm.reference_source.name == record["medoid"] == min(scores, key=scores.get)

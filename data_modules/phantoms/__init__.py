@@ -39,7 +39,7 @@ Intensities (HU), as real CT shows them. Soft tissue (subcutaneous fat, then a f
 with psoas, erector spinae and quadratus lumborum muscles, aorta and vena cava, plain or
 contrast-enhanced, viscera in front, air behind the skin), CSF in the canal, discs, and bone: a
 thin bright cortex (thinner over the body than over the slender posterior elements; from as faint
-and thin as a real process's, about 200 HU on a clinical CT, to dense: :data:`CORTICAL_HU`,
+and thin as a real process's on a clinical CT to dense: :data:`CORTICAL_HU`,
 :data:`POSTERIOR_CORTEX_MM`) over
 cancellous bone of lower density with a trabecular-like texture (band-pass noise of millimetre
 grain). The anatomy is rendered analytically on the signed distance d: a layer boundary at depth

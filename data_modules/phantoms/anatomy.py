@@ -166,9 +166,9 @@ TP_SCALE = (0.9, 1.1)
 SP_SCALE = (0.85, 1.05)
 
 #: the transverse process's sweep behind the frontal plane (mean, sd; degrees, clipped at 2 sd)
-#: and its thickness ranges (mm, uniform; superior-inferior, anterior-posterior). The real lumbar
-#: processes of the label maps are 6-10 mm high and 3-7.5 mm thick and sweep back; generator
-#: version 2 drew them 12 x 7 mm, nearly straight out
+#: and its thickness ranges (mm, uniform; superior-inferior, anterior-posterior): thin and swept
+#: back as on the real label maps; generator version 2 drew thick bars nearly straight out (the
+#: measurements: docs/notes/2026-12-22-real-processes.md)
 TP_SWEEP_DEG = (12.0, 7.0)
 TP_THICKNESS_MM = ((6.0, 12.0), (3.5, 7.0))
 

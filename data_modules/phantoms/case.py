@@ -29,8 +29,8 @@ from gnnreg.mesh.frames import apply_affine
 GENERATOR_VERSION = "3"
 
 #: the cortex's HU and the posterior elements' cortical thickness (mm; uniform ranges). Real lumbar
-#: processes read about 200 HU on clinical CTs (their thin cortex blurred with the cancellous bone
-#: inside), so the ranges reach down to a thin, faint cortex as well as up to a thick, dense one
+#: processes read faint on clinical CTs (their thin cortex blurred with the cancellous bone inside),
+#: so the ranges reach down to a thin, faint cortex as well as up to a thick, dense one
 CORTICAL_HU = (400.0, 1400.0)
 POSTERIOR_CORTEX_MM = (0.4, 2.5)
 
