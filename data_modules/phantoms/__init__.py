@@ -22,8 +22,8 @@ width/depth, transverse-process span, spinous-process length for L1-L5) times a 
 (:data:`SUBJECT_SCALE`, shared by the three vertebrae of a case), with extra spread of the
 transverse and spinous processes (:data:`TP_SCALE`, :data:`SP_SCALE`). The transverse processes
 are thin and sweep back as real ones do (:data:`TP_THICKNESS_MM`, :data:`TP_SWEEP_DEG`; generator
-version 3: before it they were thick bars straight out, and a U-Net trained on them segmented no
-real transverse process). Over seeds the L3's
+version 3: before it they were thick bars straight out, and a U-Net trained on them segmented hardly
+any real transverse process). Over seeds the L3's
 whole-vertebra extents cover those of real lumbar CTs (left-right, anterior-posterior and
 superior-inferior; tests/test_phantoms.py checks the range), large vertebrae included; each
 case's measured size (:func:`vertebra_sizes`) is in its ``params["sizes"]`` and in the dataset's
