@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
                            "validation", "validation data")
     val.prepare_data(progress=False)
     val.setup()
-    paths = [q for q in val.samples["train"] if not val._outside_scan(q.name.split("__")[0], q)]
+    paths = val.whole_samples("train")
     items = [VertebraDataset(paths, train.preprocess.crop_size, train.preprocess.spacing)[i] for i in range(len(paths))]
     if args.corrupt_given:
         corrupt_given(items, args.corrupt_given, train.preprocess.spacing)

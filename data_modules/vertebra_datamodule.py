@@ -207,7 +207,7 @@ class VertebraDataModule(L.LightningDataModule):
             # evaluated: its ground-truth targets would be those of the visible part
             self.samples[name] = [p for c, ps in sorted(prepared.items())
                                   if self._records[c].subject in keep for p in ps
-                                  if name == "train" or not self._outside_scan(c, p)]
+                                  if name == "train" or not self._outside_scan(p)]
         if not self.samples.get("train"):
             raise DataError(self.root, f"no training vertebrae after the split {self.split}")
         self.reference_source = self._reference_source()
@@ -215,10 +215,17 @@ class VertebraDataModule(L.LightningDataModule):
         if self.reference_pool_enabled:
             self.reference_pool = [self._reference(path) for path in self.samples["train"]]
 
-    def _outside_scan(self, case: str, path: Path) -> bool:
+    def _outside_scan(self, path: Path) -> bool:
+        """Whether the image border cuts the prepared vertebra ``path`` (``<case>__<vertebra>.*``)."""
+        case, _, vertebra = path.name.split(".")[0].partition("__")
         rec = self._records[case]
         index = self.cache.index(rec, case_key(rec, self.preprocess, self.vertebrae)) or {}
-        return path.name.split(".")[0].partition("__")[2] in index.get("outside_scan", [])
+        return vertebra in index.get("outside_scan", [])
+
+    def whole_samples(self, split: str) -> list[Path]:
+        """The prepared vertebrae of ``split`` that the image border does not cut (the held-out
+        splits hold only those; training also keeps the cut ones)."""
+        return [p for p in self.samples[split] if not self._outside_scan(p)]
 
     def landmarks(self, case: str, vertebra: str) -> dict[str, np.ndarray]:
         """Landmark name -> world point (mm) of one prepared vertebra, from its case's landmarks
@@ -232,8 +239,7 @@ class VertebraDataModule(L.LightningDataModule):
         if self.reference_case is None:
             # drawn among whole vertebrae: one the image border cuts trains, but as the reference
             # its mesh would hold only the visible part (and only some of the ten sub-regions)
-            whole = [p for p in train if not self._outside_scan(p.name.split(".")[0].partition("__")[0], p)]
-            pool = whole or train
+            pool = self.whole_samples("train") or train
             if self.reference_choice == "medoid":
                 return self._medoid_source(pool)
             return pool[int(np.random.default_rng(self.seed).integers(len(pool)))]

@@ -66,7 +66,7 @@ def test_datamodule_reference_choice(phantom_root, tmp_path):
     record = json.loads(cached[0].read_text())
     # the medoid is chosen among the whole training vertebrae: the ones the image border cuts
     # train, but their meshes hold only the visible part
-    train = sorted(p.name for p in dm.samples["train"] if not dm._outside_scan(p.name.split("__")[0], p))
+    train = sorted(p.name for p in dm.whole_samples("train"))
     assert len(train) < len(dm.samples["train"])  # this split holds cut ones
     assert sorted(record["mean_residual_mm"]) == train
     scores = record["mean_residual_mm"]
