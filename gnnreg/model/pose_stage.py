@@ -61,35 +61,37 @@ def surface_from_logits(logits: np.ndarray, crop_size, spacing: float) -> tuple[
     return np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
 
 
-def _scan_holds(inside: np.ndarray | None, half: float):
-    """For :func:`gnnreg.mesh.icp.fit_pose`'s ``source_known``: a callable that says which points
-    (mm, the model frame times ``half``) lie where the scan holds the crop (``inside``, bool, the
-    crop's shape, eroded by a voxel as the target's edge is); ``None`` where the scan holds it all."""
+def _within_known(inside: np.ndarray):
+    """A callable that says which model-frame points lie inside the known region ``inside`` (bool,
+    the crop's shape) and off its edge (the region eroded by a voxel: the cap that closes a mask
+    the scan cuts lies on that edge)."""
     from scipy import ndimage
 
-    if inside is None or inside.all():
-        return None
     inner = ndimage.binary_erosion(inside, iterations=1, border_value=1)
 
-    def holds(points_mm: np.ndarray) -> np.ndarray:
-        vox = frames.nearest_voxel(inner.shape, np.asarray(points_mm) / half)
+    def within(points_model: np.ndarray) -> np.ndarray:
+        vox = frames.nearest_voxel(inner.shape, points_model)
         return inner[vox[:, 0], vox[:, 1], vox[:, 2]]
 
-    return holds
+    return within
+
+
+def _scan_holds(inside: np.ndarray | None, half: float):
+    """For :func:`gnnreg.mesh.icp.fit_pose`'s ``source_known``: :func:`_within_known` on points in mm
+    (the model frame times ``half``); ``None`` where the scan holds the whole crop."""
+    if inside is None or inside.all():
+        return None
+    within = _within_known(inside)
+    return lambda points_mm: within(np.asarray(points_mm) / half)
 
 
 def _in_known(found: tuple[np.ndarray, np.ndarray], inside: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """A surface's (vertices, normals) without those outside the known region ``inside`` (bool,
-    the crop's shape) or on its edge (the cap that closes a mask the scan cuts); ``None`` when
-    fewer than 8 are left."""
-    from scipy import ndimage
-
+    the crop's shape) or on its edge (:func:`_within_known`); ``None`` when fewer than 8 are left."""
     verts, normals = found
     if inside.all():
         return found
-    inner = ndimage.binary_erosion(inside, iterations=1, border_value=1)
-    vox = frames.nearest_voxel(inside.shape, verts)
-    keep = inner[vox[:, 0], vox[:, 1], vox[:, 2]]
+    keep = _within_known(inside)(verts)
     return (verts[keep], normals[keep]) if keep.sum() >= 8 else None
 
 
