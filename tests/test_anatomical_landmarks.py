@@ -20,7 +20,7 @@ SPACING = 2.0
 #: the generator's name of each landmark
 EXACT = {"body centre": "VB centre", "spinous tip": "SP tip", "right TP tip": "RTP tip", "left TP tip": "LTP tip"}
 #: tolerance (mm): a voxel for the body's centroid (the warp bends the body, so its centroid is off
-#: the warped centre: 0.2-1.8 mm over twelve seeds), two voxels for a tip (an extreme of a voxelised mask)
+#: the warped centre), two voxels for a tip (an extreme of a voxelised mask)
 TOLERANCE = {"body centre": SPACING, "spinous tip": 2 * SPACING, "right TP tip": 2 * SPACING,
              "left TP tip": 2 * SPACING}
 

@@ -257,7 +257,7 @@ def test_a_target_the_scan_cuts_is_fitted_from_the_source_points_it_could_show(k
     told = icp.fit_pose(src, tgt[visible], kind, source_known=lambda p: p[:, 2] <= end, **kw)
     blind = icp.fit_pose(src, tgt[visible], kind, **kw)
     assert told.stage == kind and error(told) < 1e-3 * extent, (error(told), extent)
-    assert error(blind) > 0.01 * extent, (error(blind), extent)  # rigid 0.8 mm, affine more
+    assert error(blind) > 0.01 * extent, (error(blind), extent)
     # everywhere known is the plain fit
     plain = icp.fit_pose(src, tgt, kind, **{**kw, "target_normals": normals})
     same = icp.fit_pose(src, tgt, kind, source_known=lambda p: np.ones(len(p), bool),

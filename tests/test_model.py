@@ -429,8 +429,8 @@ def test_the_pose_stage_fits_only_the_references_part_the_scan_holds():
     told = stage(ref, [surface], [t(known)[0]]).affine[0].double().numpy()
     blind = stage(ref, [surface]).affine[0].double().numpy()
     shift = np.array([1.0, -0.5, 0.5]) * spacing
-    assert np.linalg.norm(told[:3, 3] * half - shift) < 1.0  # half a voxel (0.8 mm)
-    assert np.linalg.norm(blind[:3, 3] * half - shift) > 1.5  # 2.2 mm
+    assert np.linalg.norm(told[:3, 3] * half - shift) < 1.0  # half a voxel
+    assert np.linalg.norm(blind[:3, 3] * half - shift) > 1.5
 
 
 def test_pose_stage_fits_the_reference_to_a_predicted_surface_and_falls_back_on_an_empty_mask():

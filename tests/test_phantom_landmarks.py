@@ -59,8 +59,8 @@ def test_landmarks_lie_on_the_anatomy_the_image_shows(case):
         if name.endswith(" mid") or name == "VB centre":
             assert central[i, j, k], name
             assert SUBREGIONS[case.subregions[i, j, k] - 1] == SUBREGION_OF[landmark_part(name)], name
-        # the body's anterior middle sits on its waist, which the voxelised mask rounds off: over
-        # seeds 0-5 it lies 1-2.2 voxels outside the mask (generator versions 2 and 3 alike)
+        # the body's anterior middle sits on its waist, which the voxelised mask rounds off: it
+        # lies up to a few voxels outside the mask, in generator versions 2 and 3 alike
         assert outside[i, j, k] <= (2.5 if name == "VB anterior" else 1.5), name
 
 

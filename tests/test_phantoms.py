@@ -189,8 +189,8 @@ def test_thin_bright_cortex_over_textured_cancellous_bone(fine):
     depth = ndimage.distance_transform_edt(vb)  # mm at 1 mm spacing
     layers = [np.median(img[(depth > a) & (depth <= a + 1)]) for a in range(6)]
     interior = np.median(img[depth > 6])
-    # real CTs: TPTBox L3's rim reads 297 HU over an interior of 65; the phantoms' cortex reaches
-    # down to such a faint one (data_modules.phantoms.case.CORTICAL_HU)
+    # a real CT's rim can be as faint (docs/notes/2026-12-22-surface-fit.md); the phantoms' cortex
+    # reaches down to such a one (data_modules.phantoms.case.CORTICAL_HU)
     assert int(np.argmax(layers)) == 0 and layers[0] > interior + 100
     assert abs(layers[3] - interior) < 0.25 * (layers[0] - interior)  # the shell is thin
     canal = fine.params["central"]["shape"]["canal"]

@@ -53,7 +53,7 @@ def test_datamodule_reference_choice(phantom_root, tmp_path):
     from data_modules import VertebraDataModule
 
     # 1000 vertices: some of these vertebrae's 2 mm surfaces have handles (thin processes) that the
-    # quadric decimation cannot keep closed below that, as in the baselines' data module fixture
+    # quadric decimation cannot keep closed at fewer, as in the baselines' data module fixture
     common = dict(root=str(phantom_root), cache_dir=str(tmp_path / "cache"), spacing=2.0, crop_size=[56, 56, 32],
                   reference_vertices=1000, split={"train": 4, "test": 2}, seed=0)
     with pytest.raises(ValueError, match="reference_choice"):
