@@ -64,6 +64,20 @@ def _scan_at(scan: torch.Tensor, verts_model: torch.Tensor) -> torch.Tensor:
     return inner[vox[:, 0], vox[:, 1], vox[:, 2]] > 0.5
 
 
+def set_predicted_fit(module: GNNRegModule, fields: list[str]) -> None:
+    """Give ``module`` another :attr:`GNNRegModule.predicted_fit` from ``FIELD=VALUE`` strings:
+    :class:`SurfaceFit` fields over its own, and ``grow_to=P`` for its pose stage's reading of the
+    U-Net's mask (:func:`gnnreg.model.pose_stage.grown_mask`), which that fit uses too."""
+    from gnnreg.parts import from_fields
+
+    grow = [f for f in fields if f.partition("=")[0] == "grow_to"]
+    module.predicted_fit = from_fields(SurfaceFit, [f for f in fields if f not in grow], base=module.predicted_fit)
+    for item in grow:
+        stage = module.pose_stage
+        module.pose_stage = PoseStage(**{**stage._part_arguments, "grow_to": float(item.partition("=")[2])})
+        module.pose_stage.set_geometry(stage.crop_size, stage.spacing)
+
+
 class GNNRegModule(L.LightningModule):
     """CNN-GNN registration-by-segmentation (the paper's "Ours").
 
@@ -78,6 +92,10 @@ class GNNRegModule(L.LightningModule):
         optimisation: learning rates and weight decay (:class:`gnnreg.optimisation.Optimisation`).
         surface_fit: at inference with a given mask, the fit of the network's mesh onto that mask's
             surface (our addition, :class:`gnnreg.model.surface_fit.SurfaceFit`); off by default.
+        predicted_fit: at inference without a given mask, the same fit onto the U-Net's own mask's
+            surface (the pose stage's target, :meth:`PoseStage.predicted_targets`); off by default.
+            Where the U-Net reaches a part the GNN's mesh falls short of (a real vertebra's long
+            spinous process), the mesh follows the mask by up to its ``trim_mm``.
         spacing_mm: the data's voxel spacing (linked from the data config); None: the network's.
         reference_landmarks: what carries the reference's own points (its atlas landmarks, its
             sub-region centroids) to a target (our addition). ``"mesh"`` (the paper, Sec. 2): the
@@ -104,6 +122,7 @@ class GNNRegModule(L.LightningModule):
         reference_landmarks: str = "mesh",
         variable_reference: bool = False,
         surface_fit: SurfaceFit | None = None,
+        predicted_fit: SurfaceFit | None = None,
         **flat_hparams,
     ):
         super().__init__()
@@ -125,6 +144,7 @@ class GNNRegModule(L.LightningModule):
         self.phi = build(phi, Phi, "phi")
         self.optimisation = build(optimisation, Optimisation, "optimisation")
         self.surface_fit = build(surface_fit, SurfaceFit, "surface_fit")
+        self.predicted_fit = build(predicted_fit, SurfaceFit, "predicted_fit")
         if spacing_mm is None:
             spacing_mm = self.network.spacing_mm if self.network.spacing_mm is not None else 0.5
         if self.network.spacing_mm is None:
@@ -138,7 +158,7 @@ class GNNRegModule(L.LightningModule):
             "network": spec(self.network), "loss": spec(self.loss), "pose_stage": spec(self.pose_stage),
             "phi": spec(self.phi), "optimisation": spec(self.optimisation), "spacing_mm": float(spacing_mm),
             "reference_landmarks": reference_landmarks, "variable_reference": bool(variable_reference),
-            "surface_fit": spec(self.surface_fit)})
+            "surface_fit": spec(self.surface_fit), "predicted_fit": spec(self.predicted_fit)})
         self.reference: ReferenceState | None = None
         self.reference_pool: list[ReferenceState] = []
         self.crop_size: tuple[int, int, int] | None = None
@@ -286,28 +306,51 @@ class GNNRegModule(L.LightningModule):
         out = self.network(x, verts, ref.faces.to(x.device), ref.edge_index.to(x.device), pose=pose)
         if result:
             out["pose_fits"] = result[-1].fits
-        if not self.training and self.surface_fit.enabled and given is not None:
-            out["meshes"] = [*out["meshes"][:-1], self.fit_to_given(out["meshes"][-1], given_surfaces(), given[1], ref)]
+        if not self.training and (self.surface_fit.enabled and given is not None or self.predicted_fit.enabled):
+            out["meshes"] = [*out["meshes"][:-1], self.fit_final(out["meshes"][-1], out["seg_logits"], given,
+                                                                 given_surfaces, fov, ref)]
         return out
 
-    def fit_to_given(self, meshes: torch.Tensor, surfaces: list, known: torch.Tensor,
-                     ref: ReferenceState) -> torch.Tensor:
-        """The batch's final meshes (B, V, 3, model frame) fitted (:attr:`surface_fit`) onto the
-        given masks' ``surfaces`` (:meth:`PoseStage.given_targets`); an item with no mask keeps its
-        mesh, and vertices where the mask is unknown (``known``) follow the fit of the others. The
-        fit runs in mm (the model frame scaled by the crop's half extent), where its ``trim_mm``
-        is meant."""
+    def fit_final(self, meshes: torch.Tensor, seg_logits: torch.Tensor, given, given_surfaces, fov,
+                  ref: ReferenceState) -> torch.Tensor:
+        """The batch's final meshes (B, V, 3, model frame) fitted onto a mask's surface: an item with
+        a given mask onto that mask's (:attr:`surface_fit`, :meth:`PoseStage.given_targets`), one
+        without onto the U-Net's own (:attr:`predicted_fit`, :meth:`PoseStage.predicted_targets`);
+        an item whose fit is off keeps its mesh. ``given`` is the (mask, mask_known) pair or None,
+        ``given_surfaces`` makes the given masks' surfaces, ``fov`` where the scan holds each crop."""
+        surfaces = given_surfaces() if given is not None else [None] * len(meshes)
+        shape = tuple(seg_logits.shape[-3:])
+        everywhere = torch.ones(shape, dtype=torch.bool, device=meshes.device)
+        jobs = []
+        for b, found in enumerate(surfaces):
+            if found is not None:
+                jobs.append((self.surface_fit, found, given[1][b, 0] > 0.5) if self.surface_fit.enabled else None)
+            else:
+                jobs.append(None)
+        if self.predicted_fit.enabled and any(found is None for found in surfaces):
+            predicted = self.pose_stage.predicted_targets(seg_logits, known=fov)
+            for b, found in enumerate(surfaces):
+                if found is None and predicted[b] is not None:
+                    jobs[b] = (self.predicted_fit, predicted[b], everywhere if fov is None else fov[b, 0] > 0.5)
+        return self._fitted(meshes, jobs, ref)
+
+    def _fitted(self, meshes: torch.Tensor, jobs: list, ref: ReferenceState) -> torch.Tensor:
+        """Per item, ``None`` (the mesh as it is) or (fit, (surface points, normals), known region):
+        the mesh fitted onto that surface; vertices outside the known region (where the scan or the
+        mask says nothing) follow the fit of the others. The fit runs in mm (the model frame scaled
+        by the crop's half extent), where its ``trim_mm`` is meant."""
         faces = ref.faces.cpu().numpy()
         edges = ref.edge_index.cpu().numpy().T
-        mm = frames.half_extent_mm(tuple(known.shape[-3:]), float(self.network.spacing_mm))
         fitted = []
-        for b, found in enumerate(surfaces):
+        for b, job in enumerate(jobs):
             verts = meshes[b].detach().double().cpu().numpy()
-            if found is None:
+            if job is None:
                 fitted.append(verts)
                 continue
-            inside = _scan_at(known[b, 0] > 0.5, meshes[b]).cpu().numpy()
-            fitted.append(self.surface_fit(verts * mm, faces, edges, np.asarray(found[0]) * mm, found[1], inside) / mm)
+            fit, found, known = job
+            mm = frames.half_extent_mm(tuple(known.shape), float(self.network.spacing_mm))
+            inside = _scan_at(known, meshes[b]).cpu().numpy()
+            fitted.append(fit(verts * mm, faces, edges, np.asarray(found[0]) * mm, found[1], inside) / mm)
         return torch.as_tensor(np.stack(fitted), dtype=meshes.dtype, device=meshes.device)
 
     @staticmethod

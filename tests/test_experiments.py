@@ -44,7 +44,9 @@ EXPECTED_CHANGES = {
     "ours_pose": {POSE + "mode": "affine"},
     "ours_pose_part": {POSE + "mode": "affine", LOSS + "lambda_part": 3.0, M + "reference_landmarks": "image",
                        M + "phi": {"kind": "thin_plate", "smoothing": 3.0, "tangential_weight": 0.03, "centres": 200,
-                                   "inverse_consistent": True}},
+                                   "inverse_consistent": True},
+                       M + "predicted_fit": {"iterations": 5, "stiffness": [10.0, 3.0, 1.0], "trim_mm": 10.0,
+                                             "normal_agreement": 0.0}},
 }
 
 
@@ -101,9 +103,10 @@ def test_each_ablation_changes_exactly_its_keys(profile):
     assert base[M + "reference_landmarks"] == "mesh"
     assert base[M + "phi"] is None  # Phi's defaults: the paper's piecewise linear interpolator
     assert base.get("data.init_args.fov_cut") is None
+    assert base[M + "predicted_fit"] is None  # no fit onto the U-Net's mask
     changed = {k for k in set(base) | set(profile_cfg) if base.get(k) != profile_cfg.get(k)}
     assert changed <= {POSE + "mode", LOSS + "lambda_part", M + "reference_landmarks", M + "phi",
-                       "data.init_args.fov_cut"}
+                       "data.init_args.fov_cut", M + "predicted_fit"}
     fov_cut = "data.init_args.fov_cut"
     for exp in registry.ABLATIONS:
         expected = dict(EXPECTED_CHANGES[exp.name])

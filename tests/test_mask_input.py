@@ -214,15 +214,90 @@ def test_the_modules_fit_trims_pairs_in_mm_not_in_model_units():
                           spacing_mm=spacing, input_mode="image+mask",
                           surface_fit=SurfaceFit(iterations=30, stiffness=(1e4,), trim_mm=6.0)).eval()
     ref = ReferenceState(verts, torch.as_tensor(np.asarray(sphere.faces)))
-    known = torch.ones((1, 1, *shape))
+    known = torch.ones(shape, dtype=torch.bool)
     normals = np.asarray(sphere.vertex_normals)
     moved = {}
     for shift_mm in (3.0, 40.0):
         surface = np.asarray(sphere.vertices) + np.array([shift_mm / half, 0.0, 0.0])
-        out = module.fit_to_given(verts[None], [(surface, normals)], known, ref)[0].double().numpy()
+        out = module._fitted(verts[None], [(module.surface_fit, (surface, normals), known)], ref)[0].double().numpy()
         moved[shift_mm] = (out - verts.double().numpy()).mean(axis=0) * half
     np.testing.assert_allclose(moved[3.0], [3.0, 0.0, 0.0], atol=0.1)
     np.testing.assert_allclose(moved[40.0], [0.0, 0.0, 0.0], atol=1e-3)
+
+
+def test_the_unets_mask_grows_into_its_faint_voxels_only_from_its_sure_ones():
+    """grow_to: a faint arm (probability 0.4) attached to the sure core (0.9) joins the mask, a faint
+    blob that touches no sure voxel does not, and an arm fainter than grow_to stays out; 0.5 is
+    the plain mask. The pose stage's U-Net surface then reaches along the arm."""
+    from gnnreg.mesh import frames
+    from gnnreg.model.pose_stage import PoseStage, grown_mask
+
+    def logit(p):
+        return float(np.log(p / (1 - p)))
+
+    shape = (24, 24, 16)
+    logits = np.full(shape, logit(0.01), np.float32)
+    logits[8:16, 8:16, 5:11] = logit(0.9)   # the core
+    logits[16:22, 11:13, 7:9] = logit(0.4)  # an arm touching it
+    logits[2:5, 2:5, 2:5] = logit(0.4)      # a faint blob apart
+    logits[11:13, 2:8, 7:9] = logit(0.2)    # a fainter arm touching it
+    core = logits > 0
+    np.testing.assert_array_equal(grown_mask(logits, 0.5), core)
+    grown = grown_mask(logits, 0.3)
+    arm = np.zeros(shape, bool)
+    arm[16:22, 11:13, 7:9] = True
+    np.testing.assert_array_equal(grown, core | arm)
+    with pytest.raises(ValueError, match="grow_to"):
+        PoseStage("affine", grow_to=0.6)
+    reach = {}
+    for grow_to in (0.5, 0.3):
+        stage = PoseStage("affine", grow_to=grow_to).set_geometry(shape, 2.0)
+        verts, _ = stage.predicted_targets(torch.from_numpy(logits)[None, None])[0]
+        reach[grow_to] = frames.world_to_voxel(frames.model_frame(shape, 2.0), verts)[:, 0].max()
+    assert reach[0.5] < 16.5 and reach[0.3] > 20.5, reach
+
+
+def test_predicted_fit_brings_the_mesh_onto_the_unets_mask_only_without_a_given_mask():
+    """predicted_fit: with no given mask the final mesh is fitted onto the U-Net's own mask's
+    surface (here a box the logits draw), within trim_mm; an item with a given mask is left to
+    surface_fit (off here), and with predicted_fit off nothing moves."""
+    import trimesh
+
+    from gnnreg.lightning_module import GNNRegModule
+    from gnnreg.mesh import frames
+    from gnnreg.mesh.kdtree import KDTree
+    from gnnreg.model.pose_stage import surface_from_logits
+    from gnnreg.model.reference_state import ReferenceState
+    from gnnreg.model.surface_fit import SurfaceFit
+
+    shape, spacing = (24, 24, 16), 2.0
+    logits = torch.full((2, 1, *shape), -5.0)
+    logits[:, :, 6:18, 7:17, 4:12] = 5.0  # the U-Net's mask: a 24 x 20 x 16 mm box
+    box, _ = surface_from_logits(logits[0, 0].numpy(), shape, spacing)
+    half = frames.half_extent_mm(shape, spacing)
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=6.0 / half)
+    verts = torch.as_tensor(np.asarray(sphere.vertices), dtype=torch.float32)
+    ref = ReferenceState(verts, torch.as_tensor(np.asarray(sphere.faces)))
+    meshes = verts[None].repeat(2, 1, 1)
+    mask = torch.ones((2, 1, *shape))
+    known = torch.ones((2, 1, *shape))
+    known[1] = 0.0  # item 1: no mask given (nothing of it known)
+    tree = KDTree(np.asarray(box, np.float64) * half)
+
+    def gap(v):
+        return tree.query(np.ascontiguousarray(v.double().numpy() * half), k=1)[0].mean()
+
+    out = {}
+    for iterations in (0, 5):
+        module = GNNRegModule(encoder_channels=[4, 8], gnn_hidden=8, gnn_layers_per_step=1, steps=1, alphas=[0.0],
+                              spacing_mm=spacing, input_mode="image+mask",
+                              predicted_fit=SurfaceFit(iterations=iterations, trim_mm=8.0)).eval()
+        module.pose_stage.set_geometry(shape)
+        surfaces = module.pose_stage.given_targets(mask, known)
+        out[iterations] = module.fit_final(meshes, logits, (mask, known), lambda s=surfaces: s, None, ref)
+    torch.testing.assert_close(out[0], meshes)
+    torch.testing.assert_close(out[5][0], meshes[0])  # the given mask's item: surface_fit is off
+    assert gap(out[5][1]) < 0.5 * gap(meshes[1]), (gap(out[5][1]), gap(meshes[1]))
 
 
 def test_the_cap_a_scan_edge_closes_is_left_out_of_the_pose_stages_targets():

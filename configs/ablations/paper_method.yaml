@@ -3,7 +3,8 @@
 # carried from the reference mesh, and its training crops uncut by a field of view. Table 3's
 # paper rows apply it before their own override.
 # `phi: null` starts Phi afresh from its defaults, the paper's: a profile's thin-plate options
-# would otherwise carry over into it.
+# would otherwise carry over into it. `predicted_fit: null` turns the profile's fit of the mesh
+# onto the U-Net's mask off.
 model:
   init_args:
     pose_stage:
@@ -14,6 +15,7 @@ model:
       init_args:
         lambda_part: 0.0
     phi: null
+    predicted_fit: null
     reference_landmarks: mesh
 # and its training crops as the paper had them: no field-of-view cuts
 data:
