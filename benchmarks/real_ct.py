@@ -664,8 +664,7 @@ def main(argv: list[str] | None = None) -> int:
                         "own setting (gnnreg.model.surface_fit.SurfaceFit fields; iterations=0: off)")
     p.add_argument("--predicted-fit", nargs="+", metavar="FIELD=VALUE", default=None,
                    help="image only, fit Ours' mesh onto the U-Net's mask this way instead of the checkpoint's own "
-                        "setting (SurfaceFit fields over its own, and grow_to=P: "
-                        "gnnreg.lightning_module.set_predicted_fit)")
+                        "setting (gnnreg.model.surface_fit.SurfaceFit fields over its own, e.g. grow_to=0.3)")
     args = p.parse_args(argv)
     cases, patients = real_cases(args.real), real_patients(args.real)
     if not cases and not patients:
@@ -681,16 +680,16 @@ def main(argv: list[str] | None = None) -> int:
 
         model.module.surface_fit = from_fields(SurfaceFit, args.surface_fit)
     if args.predicted_fit is not None:
-        from gnnreg.lightning_module import set_predicted_fit
+        from gnnreg.model.surface_fit import SurfaceFit
+        from gnnreg.parts import from_fields
 
-        set_predicted_fit(model.module, args.predicted_fit)
+        model.module.predicted_fit = from_fields(SurfaceFit, args.predicted_fit, base=model.module.predicted_fit)
     cfg = model.config
     print(f"{args.checkpoint}: {cfg.spacing} mm, crop {'x'.join(map(str, cfg.crop_size))} voxels, "
           f"centred on the {cfg.crop_centre}; preprocessing from {cfg.source}")
     print(f"Ours' Phi: {model.phi}")
     print(f"Ours' fit onto a given mask: {model.module.surface_fit}")
-    print(f"Ours' fit onto the U-Net's mask: {model.module.predicted_fit}, the mask grown to probability "
-          f"{model.module.pose_stage.grow_to:g}")
+    print(f"Ours' fit onto the U-Net's mask: {model.module.predicted_fit}")
     no_masks = given_mask_mode(model)
     if no_masks:
         print(f"Ours (given masks): not run, {no_masks}")

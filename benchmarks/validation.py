@@ -64,8 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                         "the mask (gnnreg.model.surface_fit.SurfaceFit fields, e.g. iterations=5); repeatable")
     p.add_argument("--predicted-fit", nargs="+", metavar="FIELD=VALUE", action="append", default=None,
                    help="image only, also each model with this fit of its mesh onto the U-Net's mask "
-                        "(SurfaceFit fields over its own, and grow_to=P: gnnreg.lightning_module.set_predicted_fit); "
-                        "repeatable")
+                        "(gnnreg.model.surface_fit.SurfaceFit fields over its own, e.g. grow_to=0.3); repeatable")
     p.add_argument("--phi", nargs="+", metavar="FIELD=VALUE", action="append", default=None,
                    help="also each model with this interpolator instead of its own, on each track it runs on "
                         "(gnnreg.registration.phi.Phi fields over the model's own, e.g. smoothing=1); repeatable")
@@ -80,7 +79,6 @@ def main(argv: list[str] | None = None) -> int:
     from data_modules.field_of_view import left_right_field_of_view, scan_end_field_of_view, with_field_of_view
     from gnnreg.evaluation.protocol import Reference, evaluate
     from gnnreg.evaluation.report import summary
-    from gnnreg.lightning_module import set_predicted_fit
     from gnnreg.model.surface_fit import SurfaceFit
     from gnnreg.parts import from_fields
     from gnnreg.registration.affine_icp import AffineICPMethod
@@ -117,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
                 methods.append(other.registration_method(train, name=label, use_masks=True))
         for fields in args.predicted_fit or []:
             fitted = load_module(ckpt)
-            set_predicted_fit(fitted, fields)
+            fitted.predicted_fit = from_fields(SurfaceFit, fields, base=module.predicted_fit)
             methods.append(fitted.registration_method(train, name=f"{name} U-Net fit {' '.join(fields)}"))
         if getattr(module, "uses_mask", False):
             methods.append(module.registration_method(train, name=name, use_masks=True))

@@ -32,15 +32,15 @@ model:
       init_args:
         mode: affine
         target: gt   # training-time ICP target: the ground-truth surface (or: predicted)
-        # the U-Net's mask grown into its connected voxels above probability 0.3: a phantom-trained
-        # U-Net is unsure of a real vertebra's thin processes (chosen on the validation split and the real CTs)
-        grow_to: 0.3
-    # image only, the final mesh fitted onto that mask's surface (gnnreg.model.surface_fit) by up
-    # to trim_mm: where the U-Net reaches a part the GNN's mesh falls short of
+    # image only, the final mesh fitted onto the U-Net's mask (gnnreg.model.surface_fit) by up to
+    # trim_mm, where the U-Net reaches a part the GNN's mesh falls short of; the mask first grown
+    # into its connected voxels above probability grow_to, as a phantom-trained U-Net is unsure of
+    # a real vertebra's thin processes (chosen on the validation split and the real CTs)
     predicted_fit:
       init_args:
         iterations: 5
         trim_mm: 10.0
+        grow_to: 0.3
     phi:
       init_args:
         kind: thin_plate

@@ -64,20 +64,6 @@ def _scan_at(scan: torch.Tensor, verts_model: torch.Tensor) -> torch.Tensor:
     return inner[vox[:, 0], vox[:, 1], vox[:, 2]] > 0.5
 
 
-def set_predicted_fit(module: GNNRegModule, fields: list[str]) -> None:
-    """Give ``module`` another :attr:`GNNRegModule.predicted_fit` from ``FIELD=VALUE`` strings:
-    :class:`SurfaceFit` fields over its own, and ``grow_to=P`` for its pose stage's reading of the
-    U-Net's mask (:func:`gnnreg.model.pose_stage.grown_mask`), which that fit uses too."""
-    from gnnreg.parts import from_fields
-
-    grow = [f for f in fields if f.partition("=")[0] == "grow_to"]
-    module.predicted_fit = from_fields(SurfaceFit, [f for f in fields if f not in grow], base=module.predicted_fit)
-    for item in grow:
-        stage = module.pose_stage
-        module.pose_stage = PoseStage(**{**stage._part_arguments, "grow_to": float(item.partition("=")[2])})
-        module.pose_stage.set_geometry(stage.crop_size, stage.spacing)
-
-
 class GNNRegModule(L.LightningModule):
     """CNN-GNN registration-by-segmentation (the paper's "Ours").
 
@@ -93,7 +79,7 @@ class GNNRegModule(L.LightningModule):
         surface_fit: at inference with a given mask, the fit of the network's mesh onto that mask's
             surface (our addition, :class:`gnnreg.model.surface_fit.SurfaceFit`); off by default.
         predicted_fit: at inference without a given mask, the same fit onto the U-Net's own mask's
-            surface (the pose stage's target, :meth:`PoseStage.predicted_targets`); off by default.
+            surface (:meth:`PoseStage.predicted_targets`, grown by its ``grow_to``); off by default.
             Where the U-Net reaches a part the GNN's mesh falls short of (a real vertebra's long
             spinous process), the mesh follows the mask by up to its ``trim_mm``.
         spacing_mm: the data's voxel spacing (linked from the data config); None: the network's.
@@ -328,7 +314,7 @@ class GNNRegModule(L.LightningModule):
             else:
                 jobs.append(None)
         if self.predicted_fit.enabled and any(found is None for found in surfaces):
-            predicted = self.pose_stage.predicted_targets(seg_logits, known=fov)
+            predicted = self.pose_stage.predicted_targets(seg_logits, known=fov, grow_to=self.predicted_fit.grow_to)
             for b, found in enumerate(surfaces):
                 if found is None and predicted[b] is not None:
                     jobs[b] = (self.predicted_fit, predicted[b], everywhere if fov is None else fov[b, 0] > 0.5)

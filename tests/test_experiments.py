@@ -46,7 +46,7 @@ EXPECTED_CHANGES = {
                        M + "phi": {"kind": "thin_plate", "smoothing": 3.0, "tangential_weight": 0.03, "centres": 200,
                                    "inverse_consistent": True},
                        M + "predicted_fit": {"iterations": 5, "stiffness": [10.0, 3.0, 1.0], "trim_mm": 10.0,
-                                             "normal_agreement": 0.0}},
+                                             "normal_agreement": 0.0, "grow_to": 0.3}},
 }
 
 

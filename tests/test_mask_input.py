@@ -228,9 +228,11 @@ def test_the_modules_fit_trims_pairs_in_mm_not_in_model_units():
 def test_the_unets_mask_grows_into_its_faint_voxels_only_from_its_sure_ones():
     """grow_to: a faint arm (probability 0.4) attached to the sure core (0.9) joins the mask, a faint
     blob that touches no sure voxel does not, and an arm fainter than grow_to stays out; 0.5 is
-    the plain mask. The pose stage's U-Net surface then reaches along the arm."""
+    the plain mask; nothing grows beyond the scan's end. The U-Net's surface then reaches along
+    the arm."""
     from gnnreg.mesh import frames
     from gnnreg.model.pose_stage import PoseStage, grown_mask
+    from gnnreg.model.surface_fit import SurfaceFit
 
     def logit(p):
         return float(np.log(p / (1 - p)))
@@ -247,12 +249,15 @@ def test_the_unets_mask_grows_into_its_faint_voxels_only_from_its_sure_ones():
     arm = np.zeros(shape, bool)
     arm[16:22, 11:13, 7:9] = True
     np.testing.assert_array_equal(grown, core | arm)
+    scan = np.ones(shape, bool)
+    scan[18:] = False  # the scan ends in the arm: it grows up to there, not beyond
+    np.testing.assert_array_equal(grown_mask(logits, 0.3, within=scan), core | (arm & scan))
     with pytest.raises(ValueError, match="grow_to"):
-        PoseStage("affine", grow_to=0.6)
+        SurfaceFit(grow_to=0.6)
     reach = {}
+    stage = PoseStage("affine").set_geometry(shape, 2.0)
     for grow_to in (0.5, 0.3):
-        stage = PoseStage("affine", grow_to=grow_to).set_geometry(shape, 2.0)
-        verts, _ = stage.predicted_targets(torch.from_numpy(logits)[None, None])[0]
+        verts, _ = stage.predicted_targets(torch.from_numpy(logits)[None, None], grow_to=grow_to)[0]
         reach[grow_to] = frames.world_to_voxel(frames.model_frame(shape, 2.0), verts)[:, 0].max()
     assert reach[0.5] < 16.5 and reach[0.3] > 20.5, reach
 

@@ -36,10 +36,10 @@ def test_a_parts_spec_rebuilds_it():
 def test_the_module_rebuilds_from_its_hyperparameters_alone():
     torch.manual_seed(0)
     module = GNNRegModule(network=CNNGNN(**SMALL), loss=CompositeLoss(lambda_target=0.5),
-                          pose_stage=PoseStage("affine", "predicted", grow_to=0.3), phi=Phi("thin_plate", 2.0),
+                          pose_stage=PoseStage("affine", "predicted"), phi=Phi("thin_plate", 2.0),
                           optimisation=Optimisation(lr_cnn=1e-3), spacing_mm=2.0, reference_landmarks="image",
                           surface_fit=SurfaceFit(iterations=3, stiffness=(5.0, 1.0)),
-                          predicted_fit=SurfaceFit(iterations=2, trim_mm=10.0))
+                          predicted_fit=SurfaceFit(iterations=2, trim_mm=10.0, grow_to=0.3))
     hp = dict(module.hparams)
     assert set(hp) == {"network", "loss", "pose_stage", "phi", "optimisation", "spacing_mm", "reference_landmarks",
                        "variable_reference", "surface_fit", "predicted_fit"}
@@ -48,7 +48,7 @@ def test_the_module_rebuilds_from_its_hyperparameters_alone():
     assert again.phi == Phi("thin_plate", 2.0) and again.pose_stage.target == "predicted"
     assert again.loss.lambda_target == 0.5 and again.optimisation.lr_cnn == 1e-3
     assert again.surface_fit == SurfaceFit(iterations=3, stiffness=(5.0, 1.0))
-    assert again.predicted_fit == SurfaceFit(iterations=2, trim_mm=10.0) and again.pose_stage.grow_to == 0.3
+    assert again.predicted_fit == SurfaceFit(iterations=2, trim_mm=10.0, grow_to=0.3)
     assert again.state_dict().keys() == module.state_dict().keys()
 
 

@@ -48,33 +48,42 @@ class PoseResult:
         return [f.describe() if isinstance(f, icp.PoseFit) else str(f) for f in self.fits]
 
 
-def _checked_grow_to(grow_to: float) -> float:
+def check_grow_to(grow_to: float) -> float:
+    """``grow_to`` (:func:`grown_mask`) as a float, or ``ValueError``."""
     if not 0.0 < grow_to <= 0.5:
         raise ValueError(f"grow_to: a probability in (0, 0.5], got {grow_to}")
     return float(grow_to)
 
 
-def grown_mask(logits: np.ndarray, grow_to: float = 0.5) -> np.ndarray:
+def grown_mask(logits: np.ndarray, grow_to: float = 0.5, within: np.ndarray | None = None) -> np.ndarray:
     """The U-Net's mask ``logits > 0`` (probability above 0.5), grown by hysteresis through the
-    voxels connected to it whose probability exceeds ``grow_to`` (0.5: not grown). A phantom-trained
-    U-Net is under-confident on a real vertebra's thin, faint bone (its transverse and spinous
-    processes): there it reads between ``grow_to`` and 0.5, while the voxels it is sure of seed the
-    growth, so a faint blob that touches no confident bone is not taken."""
+    voxels connected to it whose probability exceeds ``grow_to`` (0.5: not grown), and only
+    ``within`` (bool, the crop's shape: where the scan holds the crop; ``None``: everywhere). A
+    phantom-trained U-Net is under-confident on a real vertebra's thin, faint bone (its transverse
+    and spinous processes): there it reads between ``grow_to`` and 0.5, while the voxels it is sure
+    of seed the growth, so a faint blob that touches no confident bone is not taken. Beyond the
+    scan's end it is unsure for want of evidence, and nothing grows there."""
+    from scipy import ndimage
+
     logits = np.asarray(logits)
-    if _checked_grow_to(grow_to) == 0.5:
-        return logits > 0
-    from skimage.filters import apply_hysteresis_threshold
+    core = logits > 0
+    if check_grow_to(grow_to) == 0.5:
+        return core
+    low = logits > np.log(grow_to / (1.0 - grow_to))
+    if within is not None:
+        low &= within | core
+    parts, _ = ndimage.label(low)
+    seeds = np.unique(parts[core])
+    return np.isin(parts, seeds[seeds > 0])
 
-    return apply_hysteresis_threshold(logits, float(np.log(grow_to / (1.0 - grow_to))), 0.0)
 
-
-def surface_from_logits(logits: np.ndarray, crop_size, spacing: float,
-                        grow_to: float = 0.5) -> tuple[np.ndarray, np.ndarray] | None:
+def surface_from_logits(logits: np.ndarray, crop_size, spacing: float, grow_to: float = 0.5,
+                        within: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """The predicted vertebra's surface (largest component of :func:`grown_mask`): model-frame
     vertices and outward unit vertex normals, or ``None`` for an empty mask. A poor mask (an
     untrained network, a real CT unlike the training data) may give a non-manifold surface; the
     ICP needs only its points and normals, so that is not an error here."""
-    mask = grown_mask(logits, grow_to)
+    mask = grown_mask(logits, grow_to, within)
     if mask.sum() < 8:
         return None
     mesh = mask_to_mesh(mask, frames.model_frame(tuple(crop_size), spacing), smoothing_iterations=5,
@@ -120,14 +129,12 @@ class PoseStage(Part):
     """Fits the reference (model frame) to target surfaces; ``mode`` is ``none`` | ``rigid`` |
     ``similarity`` | ``affine``; ``target`` the training-time target surface, ``gt`` (the
     ground-truth mesh) or ``predicted`` (the U-Net's mask, as at inference, which always uses the
-    prediction); ``trim`` the ICP's outlier fraction; ``grow_to`` how far the U-Net's mask is grown
-    into its less certain voxels before its surface is taken (:func:`grown_mask`; 0.5: not grown).
-    The crop geometry (:meth:`set_geometry`) comes from the data, not from the config."""
+    prediction); ``trim`` the ICP's outlier fraction. The crop geometry (:meth:`set_geometry`)
+    comes from the data, not from the config."""
 
     def __init__(self, mode: str = "none", target: str = "gt", trim: float = 0.1,
                  checks: icp.PoseChecks | None = None, icp_points: int | None = ICP_POINTS,
-                 polish_iterations: int = POLISH_ITERATIONS, start_points: int = START_POINTS,
-                 grow_to: float = 0.5):
+                 polish_iterations: int = POLISH_ITERATIONS, start_points: int = START_POINTS):
         if mode not in MODES:
             raise ValueError(f"pose_init: expected one of {MODES}, got {mode!r}")
         if target not in TARGETS:
@@ -139,7 +146,6 @@ class PoseStage(Part):
         self.checks = checks or icp.PoseChecks()
         self.icp_points, self.start_points = icp_points, int(start_points)
         self.polish_iterations = int(polish_iterations)
-        self.grow_to = _checked_grow_to(grow_to)
         # (case, vertebra, reference) -> (world-frame pose, PoseFit): see ground_truth_poses
         self._ground_truth: dict[tuple, tuple[np.ndarray, object]] = {}
 
@@ -217,16 +223,19 @@ class PoseStage(Part):
             out.append(None if found is None else _in_known(found, inside))
         return out
 
-    def predicted_targets(self, seg_logits: torch.Tensor, known: torch.Tensor | None = None) -> list:
+    def predicted_targets(self, seg_logits: torch.Tensor, known: torch.Tensor | None = None,
+                          grow_to: float = 0.5) -> list:
         """The U-Net's surfaces for a batch of logits (B, 1, D, H, W); with ``known`` (where the
         scan holds the crop, the same shape) the cap that closes a mask the scan cuts is left out,
-        as for a given mask: it is the scan's edge, not the vertebra's surface."""
+        as for a given mask: it is the scan's edge, not the vertebra's surface. ``grow_to``: the
+        mask grown into the U-Net's less certain voxels within the scan (:func:`grown_mask`)."""
         logits = seg_logits.detach().float().cpu().numpy()
         inside = None if known is None else known.detach().float().cpu().numpy() > 0.5
         out = []
         for b in range(len(logits)):
-            found = surface_from_logits(logits[b, 0], self.crop_size, self.spacing, self.grow_to)
-            out.append(found if found is None or inside is None else _in_known(found, inside[b, 0]))
+            within = None if inside is None else inside[b, 0]
+            found = surface_from_logits(logits[b, 0], self.crop_size, self.spacing, grow_to, within)
+            out.append(found if found is None or inside is None else _in_known(found, within))
         return out
 
     def ground_truth_poses(self, reference, batch: dict) -> PoseResult:

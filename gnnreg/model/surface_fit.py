@@ -65,14 +65,21 @@ class SurfaceFit:
         trim_mm: pairs whose surface point lies farther than this from the network's own vertex are
             left out (a gross error of the mask, or of the mesh).
         normal_agreement: least cosine between the two normals of a pair.
+        grow_to: for the fit onto the U-Net's own mask (the module's ``predicted_fit``), that mask
+            grown into its connected voxels above this probability first
+            (:func:`gnnreg.model.pose_stage.grown_mask`; 0.5: not grown). A given mask is not grown.
     """
 
     iterations: int = 0
     stiffness: tuple[float, ...] = (10.0, 3.0, 1.0)
     trim_mm: float = 6.0
     normal_agreement: float = 0.0
+    grow_to: float = 0.5
 
     def __post_init__(self):
+        from gnnreg.model.pose_stage import check_grow_to
+
+        self.grow_to = check_grow_to(self.grow_to)
         self.stiffness = tuple(float(s) for s in self.stiffness)
         if self.iterations < 0 or any(s <= 0 for s in self.stiffness) or self.trim_mm <= 0:
             raise ValueError(f"SurfaceFit: iterations >= 0, stiffness > 0 and trim_mm > 0, got {self}")
