@@ -71,7 +71,10 @@ def test_the_cache_computes_each_content_once_and_a_changed_file_again(smoke_che
     from gnnreg.model.surface_fit import SurfaceFit
 
     model.module.surface_fit = SurfaceFit(iterations=5)
-    assert InferenceCache(model, folder=tmp_path / "cache").key(spec) != again.key(spec)
+    fitted = InferenceCache(model, folder=tmp_path / "cache").key(spec)
+    assert fitted != again.key(spec)
+    model.module.predicted_fit = SurfaceFit(iterations=5)  # so is another fit onto the U-Net's mask
+    assert InferenceCache(model, folder=tmp_path / "cache").key(spec) not in (fitted, again.key(spec))
 
 
 def test_one_source_onto_a_list_with_a_broken_target(smoke_checkpoint, phantom_root, tmp_path, capsys):

@@ -181,7 +181,8 @@ class InferenceCache:
         from gnnreg.parts import spec
 
         config = json.dumps(dataclasses.asdict(model.config), sort_keys=True, default=str)
-        fit = json.dumps(spec(model.module.surface_fit), sort_keys=True, default=str)
+        fit = json.dumps([spec(model.module.surface_fit), spec(model.module.predicted_fit)], sort_keys=True,
+                         default=str)
         self.model_id = hashlib.sha256(
             f"{CACHE_VERSION}|{file_digest(model.checkpoint)}|{config}|{fit}".encode()).hexdigest()
         self.memory: dict[str, object] = {}

@@ -49,8 +49,9 @@ def _model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-mask", action="store_true",
                    help="image only: do not give a mask-conditioned model the label map's vertebra mask")
     p.add_argument("--no-fit", action="store_true",
-                   help="with a given mask, keep the network's mesh instead of fitting it onto the mask's surface "
-                        "(for masks you trust less than the model: the fit follows a mask's errors)")
+                   help="keep the network's mesh instead of fitting it onto the given mask's surface (for masks "
+                        "you trust less than the model: the fit follows a mask's errors) or, image only, onto "
+                        "the U-Net's mask")
 
 
 def _load_model(args, labelled: bool = False):
@@ -69,6 +70,7 @@ def _load_model(args, labelled: bool = False):
         from gnnreg.model.surface_fit import SurfaceFit
 
         model.module.surface_fit = SurfaceFit(iterations=0)
+        model.module.predicted_fit = SurfaceFit(iterations=0)
     return model
 
 
