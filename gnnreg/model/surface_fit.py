@@ -1,4 +1,5 @@
-"""Fitting the deformed reference onto a given mask's surface at inference (our addition).
+"""Fitting the deformed reference onto a mask's surface at inference (our addition): a given
+mask's (the module's ``surface_fit``) or, image only, the U-Net's own (``predicted_fit``).
 
 With a given vertebra mask the network's mesh is a prior, not the answer: the mask's own
 surface is known. :class:`SurfaceFit` moves the network's vertices ``V0`` onto it by a
