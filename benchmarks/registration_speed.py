@@ -3,9 +3,10 @@ ordered pairs of N test vertebrae (N = 5, 10, 20).
 
 "Ours" needs N network passes and then N^2 interpolators (Phi over the deformed meshes); NiftyReg
 needs N^2 reg_f3d runs; VoxelMorph N^2 forward passes; Affine ICP N surfaces and N^2 ICP fits.
-"Ours" is timed as the paper's method (pose stage ``none``); the classical pose stage it may add
-is timed on its own per vertebra: marching cubes of the mask plus the ICP, which is
-what a trained model adds to each network pass. Network weights do not change the cost, so
+"Ours" is timed as the paper's method (pose stage ``none``, no fit); the classical pose stage
+and the fit onto the U-Net's mask (``predicted_fit``) it may add are timed on their own per
+vertebra: marching cubes of the mask plus the ICP, and the grown mask's surface plus the fit,
+which is what a trained model adds to each network pass. Network weights do not change the cost, so
 untrained models with the profile's architecture are timed on real prepared phantom crops.
 
     python benchmarks/registration_speed.py --data data/phantoms [--profile cpu] [--n 5 10 20]
@@ -42,6 +43,7 @@ def main() -> None:
     from gnnreg.config_files import merged_config
     from gnnreg.lightning_module import GNNRegModule
     from gnnreg.model.pose_stage import PoseStage, surface_from_logits
+    from gnnreg.model.surface_fit import SurfaceFit
     from gnnreg.registration.affine_icp import AffineICPMethod
     from gnnreg.registration.ours import GNNRegMethod
 
@@ -69,7 +71,8 @@ def main() -> None:
     items = [ds[i] for i in range(n_max)]
     spacing = dm.preprocess.spacing
     model = cfg["model"]["init_args"]
-    ours = GNNRegModule(spacing_mm=spacing, **{k: v for k, v in model.items() if k not in ("spacing_mm", "pose_stage")})
+    ours = GNNRegModule(spacing_mm=spacing, **{k: v for k, v in model.items()
+                                               if k not in ("spacing_mm", "pose_stage", "predicted_fit")})
     ours.set_data(dm)
     vxm_cfg = yaml.safe_load((ROOT / "configs" / "baselines" / "voxelmorph_bce_ssd.yaml").read_text())
     vxm = VoxelMorphModule(spacing_mm=spacing, **vxm_cfg["model"]["init_args"])
@@ -123,6 +126,17 @@ def main() -> None:
         surface_times.append(time.perf_counter() - t)
         stage(ref_model, [surface])
         pose_times.append(time.perf_counter() - t)
+    # the fit onto the U-Net's mask per vertebra (the profile's predicted_fit, on even if the profile
+    # has it off): the grown mask's surface + the fit of the reference mesh onto it
+    fit_args = (model.get("predicted_fit") or {}).get("init_args") or {}
+    fitter = GNNRegModule(spacing_mm=spacing, predicted_fit=SurfaceFit(**{"iterations": 5, **fit_args}))
+    fitter.pose_stage.set_geometry(dm.preprocess.crop_size, spacing)
+    fit_times = []
+    for item in items:
+        logits = torch.from_numpy(item["mask"][0].numpy() * 2.0 - 1.0)[None, None]
+        t = time.perf_counter()
+        fitter.fit_final(ref_model[None], logits, None, lambda: [None], None, ours.reference)
+        fit_times.append(time.perf_counter() - t)
     header = " | ".join(f"all pairs N={n} (s)" for n in args.n)
     # peak RSS is the process's high-water mark after the method ran (methods run in this order)
     print(f"\n| method | time per pair (s) | process peak RSS (GiB) | {header} |")
@@ -135,10 +149,13 @@ def main() -> None:
     print(f"\npose stage ({stage.mode}: surface of the mask + ICP) per vertebra: median {median:.3f} s, "
           f"max {max(pose_times):.3f} s over {len(pose_times)} vertebrae (median surface "
           f"{median_high(surface_times):.3f} s, ICP {icp_median:.3f} s)")
+    print(f"fit onto the U-Net's mask ({fitter.predicted_fit}) per vertebra: median "
+          f"{median_high(fit_times):.3f} s, max {max(fit_times):.3f} s")
     if args.json:
         table = [{"method": name, "time_per_pair_s": pp, "peak_rss_GiB": rss,
                   **{f"all_pairs_N{n}_s": totals[n][0] for n in totals}} for name, pp, rss, _, totals in rows]
-        args.json.write_text(json.dumps({"device": args.device, "rows": table, "pose_stage_median_s": median}))
+        args.json.write_text(json.dumps({"device": args.device, "rows": table, "pose_stage_median_s": median,
+                                          "predicted_fit_median_s": median_high(fit_times)}))
 
 
 if __name__ == "__main__":
