@@ -87,10 +87,9 @@ def test_a_ct_without_a_plausible_vertebra_is_warned_about(tmp_path, capsys):
     assert "air.nii.gz" in err and "give the vertebra's label map" in err
 
 
-@pytest.mark.skipif(not MASKS_CHECKPOINT.is_file(), reason="no mask-conditioned model")
-def test_no_fit_keeps_the_networks_mesh_with_a_given_mask(tmp_path):
-    """--no-fit: the mask-conditioned model still reads the mask, but its mesh is not fitted onto
-    the mask's surface (the fit moves it by millimetres on this phantom)."""
+def _meshes_with_and_without_fit(tmp_path, extra: list[str]):
+    """``segment`` on a phantom's L3 with its label map, with and without ``--no-fit``: how far
+    each vertex of the fitted mesh lies from the network's own (mm)."""
     import numpy as np
     import trimesh
 
@@ -101,11 +100,27 @@ def test_no_fit_keeps_the_networks_mesh_with_a_given_mask(tmp_path):
     case = make_phantom(5, 2.0)
     save_nifti(case.image, case.affine, tmp_path / "ct.nii.gz")
     save_nifti(case.labels, case.affine, tmp_path / "lab.nii.gz")
-    where = ["--image", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "lab.nii.gz"), "--vertebra", "L3"]
+    where = ["--image", str(tmp_path / "ct.nii.gz"), "--labels", str(tmp_path / "lab.nii.gz"), "--vertebra", "L3",
+             *extra]
     meshes = {}
-    for extra in ([], ["--no-fit"]):
-        out = tmp_path / ("plain" if extra else "fit")
-        assert cmd_segment([*where, "--out", str(out), *extra]) == 0
-        meshes[bool(extra)] = np.asarray(trimesh.load(out / "ct_mesh.ply", process=False).vertices)
-    moved = np.linalg.norm(meshes[True] - meshes[False], axis=1)
+    for no_fit in ([], ["--no-fit"]):
+        out = tmp_path / ("plain" if no_fit else "fit")
+        assert cmd_segment([*where, "--out", str(out), *no_fit]) == 0
+        meshes[bool(no_fit)] = np.asarray(trimesh.load(out / "ct_mesh.ply", process=False).vertices)
+    return np.linalg.norm(meshes[True] - meshes[False], axis=1)
+
+
+@pytest.mark.skipif(not MASKS_CHECKPOINT.is_file(), reason="no mask-conditioned model")
+def test_no_fit_keeps_the_networks_mesh_with_a_given_mask(tmp_path):
+    """--no-fit: the mask-conditioned model still reads the mask, but its mesh is not fitted onto
+    the mask's surface (the fit moves it by millimetres on this phantom)."""
+    moved = _meshes_with_and_without_fit(tmp_path, [])
     assert moved.mean() > 0.2 and moved.max() < 15.0 + 1.0, (moved.mean(), moved.max())
+
+
+def test_the_default_fits_its_mesh_onto_its_unets_mask_unless_no_fit(tmp_path):
+    """Image only, the shipped default fits its mesh onto its U-Net's grown mask (predicted_fit);
+    --no-fit keeps the network's mesh, so the two differ by at most the fit's trim."""
+    assert load_model(DEFAULT_CHECKPOINT).module.predicted_fit.enabled
+    moved = _meshes_with_and_without_fit(tmp_path, ["--checkpoint", str(DEFAULT_CHECKPOINT)])
+    assert moved.mean() > 0.05 and moved.max() < 10.0 + 1.0, (moved.mean(), moved.max())
