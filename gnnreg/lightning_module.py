@@ -193,9 +193,7 @@ class GNNRegModule(L.LightningModule):
     def landmark_frame(self) -> np.ndarray:
         """World vertices (V, 3) that carry the reference's own points, row for row with every
         deformed mesh (``reference_landmarks``): the reference mesh's (``"mesh"``) or this network's
-        deformation of the reference vertebra's crop (``"image"``), not fitted onto a mask: the
-        reference is the vertebra the network knows, and a mask model's U-Net reads it without its
-        mask."""
+        deformation of the reference vertebra's crop (``"image"``)."""
         ref = self.reference
         if self.hparams.reference_landmarks == "mesh":
             return ref.verts_world
@@ -205,7 +203,7 @@ class GNNRegModule(L.LightningModule):
         was_training = self.training
         self.eval()
         try:
-            out = self(ref.image[None].to(self.device), fit=False)
+            out = self(ref.image[None].to(self.device))
         finally:
             self.train(was_training)
         return to_world(ref.image_to_world, out["meshes"][-1][0])
@@ -253,16 +251,14 @@ class GNNRegModule(L.LightningModule):
 
     def forward(self, image: torch.Tensor | None, reference: ReferenceState | None = None, batch: dict | None = None,
                 mask: torch.Tensor | None = None, fov: torch.Tensor | None = None,
-                mask_known: torch.Tensor | None = None, fit: bool = True) -> dict:
+                mask_known: torch.Tensor | None = None) -> dict:
         """The network's output; with the pose stage on, ``out["pose_fits"]`` says per item which
         stage was accepted (or why it fell back). ``image`` is the CT crop (B, 1, D, H, W) or
         ``None`` (mask only); ``mask`` a given vertebra mask on the same grid, ``fov`` where the
         scan holds the crop, ``mask_known`` where the mask is known (:mod:`gnnreg.model.inputs`).
         ``batch`` gives the ground-truth surfaces for a training step with ``pose_target: gt``;
         otherwise the pose is fitted to the given mask's surface where a mask is given, and to
-        the U-Net's mask elsewhere. At inference the final mesh is then fitted onto the given
-        mask's surface (:attr:`surface_fit`) or the U-Net's (:attr:`predicted_fit`), unless ``fit``
-        is False: the network's own mesh."""
+        the U-Net's mask elsewhere."""
         x = self.network_input(image, mask, fov, mask_known)
         ref = reference or self.reference
         verts = ref.verts_model.to(x.device)
@@ -296,7 +292,7 @@ class GNNRegModule(L.LightningModule):
         out = self.network(x, verts, ref.faces.to(x.device), ref.edge_index.to(x.device), pose=pose)
         if result:
             out["pose_fits"] = result[-1].fits
-        if fit and not self.training and (self.surface_fit.enabled and given is not None or self.predicted_fit.enabled):
+        if not self.training and (self.surface_fit.enabled and given is not None or self.predicted_fit.enabled):
             out["meshes"] = [*out["meshes"][:-1], self.fit_final(out["meshes"][-1], out["seg_logits"], given,
                                                                  given_surfaces, fov, ref)]
         return out
