@@ -15,6 +15,10 @@ model:
         gnn_layers_per_step: 1
         steps: 2
         alphas: [-3.0, 0.0, 3.0]
+    # a 4-step U-Net's mask is no surface to fit a mesh onto
+    predicted_fit:
+      init_args:
+        iterations: 0
     loss:
       init_args:
         delay_schedule: {kind: delay, center: 1, scale: 1}
