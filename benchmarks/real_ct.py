@@ -670,19 +670,15 @@ def main(argv: list[str] | None = None) -> int:
     if not cases and not patients:
         print(f"skipped: no real CTs under {args.real}")
         return 0
+    from gnnreg.model.surface_fit import SurfaceFit
+    from gnnreg.parts import from_fields
     from gnnreg.registration.inference import load_model
     from gnnreg.registration.phi import Phi
 
     model = load_model(args.checkpoint)
     if args.surface_fit is not None:
-        from gnnreg.model.surface_fit import SurfaceFit
-        from gnnreg.parts import from_fields
-
         model.module.surface_fit = from_fields(SurfaceFit, args.surface_fit)
     if args.predicted_fit is not None:
-        from gnnreg.model.surface_fit import SurfaceFit
-        from gnnreg.parts import from_fields
-
         model.module.predicted_fit = from_fields(SurfaceFit, args.predicted_fit, base=model.module.predicted_fit)
     cfg = model.config
     print(f"{args.checkpoint}: {cfg.spacing} mm, crop {'x'.join(map(str, cfg.crop_size))} voxels, "

@@ -127,15 +127,15 @@ def main() -> None:
         stage(ref_model, [surface])
         pose_times.append(time.perf_counter() - t)
     # the fit onto the U-Net's mask per vertebra (the profile's predicted_fit, on even if the profile
-    # has it off): the grown mask's surface + the fit of the reference mesh onto it
+    # has it off): the grown mask's surface + the fit of the reference mesh onto it; Ours' own
+    # timing above is done, so its module takes the fit now
     fit_args = (model.get("predicted_fit") or {}).get("init_args") or {}
-    fitter = GNNRegModule(spacing_mm=spacing, predicted_fit=SurfaceFit(**{"iterations": 5, **fit_args}))
-    fitter.pose_stage.set_geometry(dm.preprocess.crop_size, spacing)
+    ours.predicted_fit = SurfaceFit(**{"iterations": 5, **fit_args})
     fit_times = []
     for item in items:
         logits = torch.from_numpy(item["mask"][0].numpy() * 2.0 - 1.0)[None, None]
         t = time.perf_counter()
-        fitter.fit_final(ref_model[None], logits, None, lambda: [None], None, ours.reference)
+        ours.fit_final(ref_model[None], logits, None, lambda: [None], None, ours.reference)
         fit_times.append(time.perf_counter() - t)
     header = " | ".join(f"all pairs N={n} (s)" for n in args.n)
     # peak RSS is the process's high-water mark after the method ran (methods run in this order)
@@ -149,7 +149,7 @@ def main() -> None:
     print(f"\npose stage ({stage.mode}: surface of the mask + ICP) per vertebra: median {median:.3f} s, "
           f"max {max(pose_times):.3f} s over {len(pose_times)} vertebrae (median surface "
           f"{median_high(surface_times):.3f} s, ICP {icp_median:.3f} s)")
-    print(f"fit onto the U-Net's mask ({fitter.predicted_fit}) per vertebra: median "
+    print(f"fit onto the U-Net's mask ({ours.predicted_fit}) per vertebra: median "
           f"{median_high(fit_times):.3f} s, max {max(fit_times):.3f} s")
     if args.json:
         table = [{"method": name, "time_per_pair_s": pp, "peak_rss_GiB": rss,

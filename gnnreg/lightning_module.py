@@ -305,19 +305,15 @@ class GNNRegModule(L.LightningModule):
         an item whose fit is off keeps its mesh. ``given`` is the (mask, mask_known) pair or None,
         ``given_surfaces`` makes the given masks' surfaces, ``fov`` where the scan holds each crop."""
         surfaces = given_surfaces() if given is not None else [None] * len(meshes)
-        shape = tuple(seg_logits.shape[-3:])
-        everywhere = torch.ones(shape, dtype=torch.bool, device=meshes.device)
-        jobs = []
-        for b, found in enumerate(surfaces):
-            if found is not None:
-                jobs.append((self.surface_fit, found, given[1][b, 0] > 0.5) if self.surface_fit.enabled else None)
-            else:
-                jobs.append(None)
+        jobs = [(self.surface_fit, found, given[1][b, 0] > 0.5) if found is not None and self.surface_fit.enabled
+                else None for b, found in enumerate(surfaces)]
         if self.predicted_fit.enabled and any(found is None for found in surfaces):
             predicted = self.pose_stage.predicted_targets(seg_logits, known=fov, grow_to=self.predicted_fit.grow_to)
-            for b, found in enumerate(surfaces):
-                if found is None and predicted[b] is not None:
-                    jobs[b] = (self.predicted_fit, predicted[b], everywhere if fov is None else fov[b, 0] > 0.5)
+            for b, (found, own) in enumerate(zip(surfaces, predicted, strict=True)):
+                if found is None and own is not None:
+                    scan = fov[b, 0] > 0.5 if fov is not None else torch.ones(
+                        seg_logits.shape[-3:], dtype=torch.bool, device=meshes.device)
+                    jobs[b] = (self.predicted_fit, own, scan)
         return self._fitted(meshes, jobs, ref)
 
     def _fitted(self, meshes: torch.Tensor, jobs: list, ref: ReferenceState) -> torch.Tensor:
